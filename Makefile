@@ -1,0 +1,32 @@
+# Every target creates the virtual environment on first use (torch CPU build first, then the project).
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: venv demo test lint bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet torch==2.13.0
+	$(BIN)/pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+# The main job: the closed-loop virtual testbed through the service (embedded SQLite).
+demo: $(STAMP)
+	$(BIN)/modnn demo --out out/demo
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check service simulator_bridge tests migrations
+
+bench: $(STAMP)
+	$(BIN)/python -m benchmarks.run --out benchmarks/results.json
+
+clean:
+	rm -rf $(VENV) out .pytest_cache
