@@ -1,0 +1,79 @@
+"""The app factory: ``create_app(settings) -> FastAPI``."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+from sqlalchemy import Engine
+
+from service import __version__
+from service.api.errors import install_error_handlers
+from service.api.middleware import BodySizeLimitMiddleware, RequestMetricsMiddleware
+from service.api.routes import buildings, forecasts, health, readings
+from service.config import Settings
+from service.domain.metrics import Metrics
+from service.storage import migrate
+from service.storage.db import make_engine, make_sessionmaker
+
+logger = logging.getLogger(__name__)
+
+OPENAPI_TAGS = [
+    {"name": "buildings", "description": "Buildings, their comfort band, HVAC limits and peak window (admin creates)."},
+    {"name": "readings", "description": "15-minute sensor readings; a reading describes the interval ENDING at its timestamp."},
+    {"name": "forecasts", "description": "Weather forecast issues; the latest issue wins per timestamp."},
+    {"name": "operations", "description": "Liveness, readiness and Prometheus metrics."},
+]
+
+DESCRIPTION = """\
+Learns a physics-consistent ModNN model of each building, gates it, and serves
+15-minute decisions. Auth: `Authorization: Bearer <token>` (the admin token, or a
+building's gateway token). Every error body is
+`{"error": {"code": "<snake_case>", "message": "...", "details": [{"row", "field", "reason"}]}}`.
+"""
+
+
+def create_app(settings: Settings, *, engine: Engine | None = None) -> FastAPI:
+    """Build the API for these settings (an engine may be passed in; otherwise one is made and owned)."""
+    owns_engine = engine is None
+    engine = engine or make_engine(settings.database_url)
+
+    @asynccontextmanager
+    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        yield
+        if owns_engine:
+            engine.dispose()
+
+    app = FastAPI(
+        title="ModNN building-control service",
+        version=__version__,
+        description=DESCRIPTION,
+        openapi_tags=OPENAPI_TAGS,
+        lifespan=lifespan,
+    )
+    metrics = Metrics()
+    app.state.settings = settings
+    app.state.engine = engine
+    app.state.sessionmaker = make_sessionmaker(engine)
+    app.state.metrics = metrics
+    app.state.head_revision = migrate.head_revision()
+
+    install_error_handlers(app)
+    app.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "POST", "PUT", "PATCH", "DELETE"],
+            allow_headers=["Authorization", "Content-Type"],
+        )
+    app.add_middleware(RequestMetricsMiddleware, metrics=metrics)  # outermost: sees every answer
+
+    app.include_router(health.router)
+    app.include_router(buildings.router)
+    app.include_router(readings.router)
+    app.include_router(forecasts.router)
+    return app

@@ -1,0 +1,144 @@
+"""Reusable request dependencies and their ``Annotated`` aliases.
+
+Later routers (decisions, training runs, models, audit) use these:
+
+- ``SessionDep``: a SQLAlchemy session for the request (closed, and rolled back if
+  not committed, at the end).
+- ``SettingsDep``, ``MetricsDep``: the app's settings and metrics.
+- ``PrincipalDep``: who is calling (admin or a building's gateway); 401 without a
+  bearer token, 403 with an unknown one.
+- ``AdminDep``: the admin; 403 for a gateway token.
+- ``BuildingAccessDep``: the ``{building_id}`` path building, if the caller is the
+  admin or that building's gateway (403 otherwise; 404 for the admin if it does not exist).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Awaitable, Callable, Iterator
+from dataclasses import dataclass
+from typing import Annotated, Any, Literal
+
+from fastapi import Depends, Path, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy.orm import Session
+
+from service.config import Settings
+from service.domain import buildings
+from service.domain.errors import AuthenticationRequiredError, BatchTooLargeError, PermissionDeniedError
+from service.domain.metrics import Metrics
+from service.domain.security import tokens_equal
+from service.storage.models import Building
+
+
+def get_settings(request: Request) -> Settings:
+    """Return the app's settings."""
+    return request.app.state.settings  # type: ignore[no-any-return]
+
+
+def get_metrics(request: Request) -> Metrics:
+    """Return the app's metrics."""
+    return request.app.state.metrics  # type: ignore[no-any-return]
+
+
+def get_session(request: Request) -> Iterator[Session]:
+    """Yield a session for the request; it is closed (uncommitted work rolled back) afterwards."""
+    with request.app.state.sessionmaker() as session:
+        yield session
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+MetricsDep = Annotated[Metrics, Depends(get_metrics)]
+SessionDep = Annotated[Session, Depends(get_session)]
+
+bearer_scheme = HTTPBearer(
+    auto_error=False,
+    description="The admin token (MODNN_ADMIN_TOKEN) or a building's gateway token.",
+)
+
+
+@dataclass(frozen=True)
+class Principal:
+    """The caller: the admin, or the gateway of one building."""
+
+    role: Literal["admin", "gateway"]
+    building_id: str | None = None
+
+    @property
+    def is_admin(self) -> bool:
+        """Tell whether the caller holds the admin token."""
+        return self.role == "admin"
+
+    @property
+    def actor(self) -> str:
+        """Return a short name for audit logs ("admin" or "gateway:<building id>")."""
+        return "admin" if self.is_admin else f"gateway:{self.building_id}"
+
+
+def get_principal(
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)],
+    session: SessionDep,
+    settings: SettingsDep,
+) -> Principal:
+    """Resolve the bearer token to a principal (401 if missing, 403 if unknown)."""
+    if credentials is None or not credentials.credentials:
+        raise AuthenticationRequiredError("missing bearer token: send 'Authorization: Bearer <token>'")
+    token = credentials.credentials
+    if tokens_equal(token, settings.admin_token.get_secret_value()):
+        return Principal(role="admin")
+    building = buildings.get_by_gateway_token(session, token=token)
+    if building is None:
+        raise PermissionDeniedError("unknown token")
+    return Principal(role="gateway", building_id=building.id)
+
+
+PrincipalDep = Annotated[Principal, Depends(get_principal)]
+
+
+def require_admin(principal: PrincipalDep) -> Principal:
+    """Return the principal if it is the admin, else 403."""
+    if not principal.is_admin:
+        raise PermissionDeniedError("this operation needs the admin token")
+    return principal
+
+
+AdminDep = Annotated[Principal, Depends(require_admin)]
+
+
+def get_accessible_building(
+    building_id: Annotated[str, Path(description="Building id (uuid)")],
+    principal: PrincipalDep,
+    session: SessionDep,
+) -> Building:
+    """Return the path's building if the caller may use it (403 for another building's gateway)."""
+    if not principal.is_admin and principal.building_id != building_id:
+        # The same answer whether or not the building exists: a gateway learns nothing about others.
+        raise PermissionDeniedError("this token does not grant access to this building")
+    return buildings.get(session, building_id=building_id)
+
+
+BuildingAccessDep = Annotated[Building, Depends(get_accessible_building)]
+
+
+def batch_row_limit(key: str) -> Callable[..., Awaitable[None]]:
+    """Return a dependency answering 413 when the JSON body's ``key`` list is longer than the limit.
+
+    It runs before the body is validated (FastAPI has already parsed the JSON and
+    Starlette caches it), so an oversized batch is refused without validating its rows.
+    """
+
+    async def check(request: Request, settings: SettingsDep) -> None:
+        try:
+            body: Any = await request.json()
+        except ValueError:
+            return  # FastAPI reports the malformed JSON itself
+        rows = body.get(key) if isinstance(body, dict) else None
+        if isinstance(rows, list) and len(rows) > settings.max_batch_rows:
+            raise BatchTooLargeError(
+                f"batch has {len(rows)} {key}; at most {settings.max_batch_rows} per request (MODNN_MAX_BATCH_ROWS)"
+            )
+
+    return check
+
+
+ReadingsRowLimitDep = Annotated[None, Depends(batch_row_limit("readings"))]
+ForecastRowLimitDep = Annotated[None, Depends(batch_row_limit("points"))]

@@ -1,0 +1,178 @@
+"""The one place that maps errors to HTTP: every error body is ``{"error": {code, message, details}}``.
+
+Domain errors map by class (:data:`STATUS_BY_ERROR`); FastAPI's request validation
+errors become ``validation_error`` with row/field/reason details; Starlette's own
+HTTP errors (404 no route, 405, 413 ...) keep their status with a code from
+:data:`CODE_BY_STATUS`; database connectivity errors become 503
+``database_unavailable`` (the request's transaction was rolled back, so nothing of
+it was written); anything else is a logged 500 ``internal_error``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from sqlalchemy import exc as sa_exc
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from service.domain.errors import (
+    AuthenticationRequiredError,
+    BatchTooLargeError,
+    ConflictError,
+    DomainError,
+    ErrorDetail,
+    InvalidInputError,
+    NotFoundError,
+    PermissionDeniedError,
+)
+
+logger = logging.getLogger(__name__)
+
+STATUS_BY_ERROR: dict[type[DomainError], int] = {
+    AuthenticationRequiredError: 401,
+    PermissionDeniedError: 403,
+    NotFoundError: 404,
+    ConflictError: 409,
+    BatchTooLargeError: 413,
+    InvalidInputError: 422,
+}
+
+CODE_BY_STATUS: dict[int, str] = {
+    400: "bad_request",
+    401: "unauthorized",
+    403: "forbidden",
+    404: "not_found",
+    405: "method_not_allowed",
+    409: "conflict",
+    413: "payload_too_large",
+    415: "unsupported_media_type",
+    422: "validation_error",
+    429: "too_many_requests",
+    500: "internal_error",
+    503: "service_unavailable",
+}
+
+# Errors that mean "the database did not answer", not "the request was wrong".
+DATABASE_UNAVAILABLE = (
+    sa_exc.OperationalError,
+    sa_exc.InterfaceError,
+    sa_exc.DisconnectionError,
+    sa_exc.TimeoutError,  # connection pool exhausted
+)
+
+MAX_DETAILS = 1000  # a 10,000-row batch of garbage should not answer with a 10 MB error body
+
+
+def error_body(code: str, message: str, details: Iterable[Mapping[str, Any]] = ()) -> dict[str, Any]:
+    """Return the error body."""
+    return {"error": {"code": code, "message": message, "details": list(details)}}
+
+
+def error_response(
+    status: int,
+    code: str,
+    message: str,
+    details: Sequence[Mapping[str, Any]] = (),
+    headers: Mapping[str, str] | None = None,
+) -> JSONResponse:
+    """Return a JSON error response with the service's error body."""
+    if len(details) > MAX_DETAILS:
+        message = f"{message} (first {MAX_DETAILS} of {len(details)} problems shown)"
+        details = details[:MAX_DETAILS]
+    return JSONResponse(error_body(code, message, details), status_code=status, headers=dict(headers or {}))
+
+
+def status_of(error: DomainError) -> int:
+    """Return the HTTP status of a domain error (by its class, most specific first)."""
+    for cls in type(error).__mro__:
+        if cls in STATUS_BY_ERROR:
+            return STATUS_BY_ERROR[cls]  # type: ignore[index]
+    return 400
+
+
+def validation_details(errors: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Turn pydantic/FastAPI error entries into row/field/reason details.
+
+    ``loc`` ``("body", "readings", 3, "zone_temp_c")`` becomes row 3, field
+    ``zone_temp_c``; ``("query", "start")`` becomes field ``start``.
+    """
+    details: list[dict[str, Any]] = []
+    for err in errors:
+        loc = list(err.get("loc", ()))
+        kind = err.get("type", "")
+        if kind == "json_invalid":
+            ctx = err.get("ctx") or {}
+            where = loc[1] if len(loc) > 1 else "?"
+            details.append(ErrorDetail(reason=f"invalid JSON: {ctx.get('error', 'decode error')} at position {where}").as_dict())
+            continue
+        if loc and loc[0] in ("body", "query", "path", "header", "cookie"):
+            loc = loc[1:]
+        row: int | None = None
+        for i, part in enumerate(loc):
+            if isinstance(part, int):
+                row, loc = part, loc[i + 1 :]
+                break
+        field = ".".join(str(p) for p in loc) or None
+        details.append(ErrorDetail(row=row, field=field, reason=_reason(kind, str(err.get("msg", "")))).as_dict())
+    return details
+
+
+def _reason(kind: str, msg: str) -> str:
+    if kind == "extra_forbidden":
+        return "unknown field"
+    if kind == "missing":
+        return "field required"
+    for prefix in ("Value error, ", "Assertion failed, "):
+        if msg.startswith(prefix):
+            return msg[len(prefix) :]
+    return msg
+
+
+async def _domain_error(_request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, DomainError)
+    status = status_of(exc)
+    headers = {"WWW-Authenticate": "Bearer"} if status == 401 else None
+    return error_response(status, exc.code, exc.message, [d.as_dict() for d in exc.details], headers)
+
+
+async def _request_validation_error(_request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, RequestValidationError)
+    details = validation_details(exc.errors())
+    return error_response(422, "validation_error", f"{len(details)} invalid field(s) in request; nothing was written", details)
+
+
+async def _http_error(_request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, StarletteHTTPException)
+    code = CODE_BY_STATUS.get(exc.status_code, "http_error")
+    message = exc.detail if isinstance(exc.detail, str) else code.replace("_", " ")
+    return error_response(exc.status_code, code, message, headers=exc.headers)
+
+
+async def _database_unavailable(request: Request, exc: Exception) -> JSONResponse:
+    logger.warning("database unavailable during %s %s: %s", request.method, request.url.path, exc)
+    return error_response(
+        503,
+        "database_unavailable",
+        "the database is unavailable; nothing of this request was written, retry later",
+        headers={"Retry-After": "5"},
+    )
+
+
+async def _internal_error(request: Request, exc: Exception) -> JSONResponse:
+    logger.exception("unhandled error during %s %s", request.method, request.url.path, exc_info=exc)
+    return error_response(500, "internal_error", "internal error; the failure was logged")
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    """Register every error mapping on the app."""
+    app.add_exception_handler(DomainError, _domain_error)
+    app.add_exception_handler(RequestValidationError, _request_validation_error)
+    app.add_exception_handler(StarletteHTTPException, _http_error)
+    for exc_type in DATABASE_UNAVAILABLE:
+        app.add_exception_handler(exc_type, _database_unavailable)
+    app.add_exception_handler(Exception, _internal_error)

@@ -1,0 +1,55 @@
+"""Buildings."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Query, status
+
+from service.api.deps import AdminDep, BuildingAccessDep, PrincipalDep, SessionDep
+from service.api.schemas.buildings import BuildingCreate, BuildingCreated, BuildingPublic, BuildingsPublic
+from service.api.schemas.errors import error_responses
+from service.domain import buildings
+
+router = APIRouter(prefix="/v1/buildings", tags=["buildings"])
+
+
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    response_model=BuildingCreated,
+    responses=error_responses(401, 403, 422, 503),
+)
+def create_building(body: BuildingCreate, _admin: AdminDep, session: SessionDep) -> BuildingCreated:
+    """Create a building (admin). The response carries its gateway token, shown this once."""
+    building, token = buildings.create(
+        session,
+        name=body.name,
+        timezone=body.timezone,
+        comfort=body.comfort_band(),
+        hvac=body.hvac_limits(),
+        peak=body.peak_window(),
+    )
+    return BuildingCreated.from_model_and_token(building, token)
+
+
+@router.get("", response_model=BuildingsPublic, responses=error_responses(401, 403, 503))
+def list_buildings(
+    principal: PrincipalDep,
+    session: SessionDep,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> BuildingsPublic:
+    """Retrieve buildings: all for the admin, its own for a gateway."""
+    if principal.is_admin:
+        found = buildings.get_all(session, limit=limit, offset=offset)
+    else:
+        assert principal.building_id is not None
+        found = [buildings.get(session, building_id=principal.building_id)] if offset == 0 else []
+    return BuildingsPublic(buildings=[BuildingPublic.from_model(b) for b in found])
+
+
+@router.get("/{building_id}", response_model=BuildingPublic, responses=error_responses(401, 403, 404, 503))
+def get_building(building: BuildingAccessDep) -> BuildingPublic:
+    """Retrieve a building."""
+    return BuildingPublic.from_model(building)

@@ -1,0 +1,59 @@
+"""Weather forecasts of a building."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Query
+
+from service.api.deps import BuildingAccessDep, ForecastRowLimitDep, MetricsDep, SessionDep
+from service.api.schemas.common import Timestamp
+from service.api.schemas.errors import error_responses
+from service.api.schemas.forecasts import ForecastCreate, ForecastIngestPublic, ForecastPointPublic, ForecastPublic
+from service.domain import forecasts
+from service.domain.errors import ErrorDetail, InvalidInputError
+
+router = APIRouter(prefix="/v1/buildings/{building_id}/forecasts", tags=["forecasts"])
+
+
+@router.post("", response_model=ForecastIngestPublic, responses=error_responses(401, 403, 404, 413, 422, 503))
+def post_forecast(
+    building: BuildingAccessDep,
+    _rows: ForecastRowLimitDep,
+    body: ForecastCreate,
+    session: SessionDep,
+    metrics: MetricsDep,
+) -> ForecastIngestPublic:
+    """Store a forecast issue; for each timestamp the latest ``issued_at`` wins."""
+    result = forecasts.ingest(
+        session, building_id=building.id, issued_at=body.issued_at, points=body.points, values_checked=True
+    )
+    for outcome in ("inserted", "updated", "unchanged"):
+        metrics.forecast_points_ingested.inc(getattr(result, outcome), result=outcome)
+    return ForecastIngestPublic(inserted=result.inserted, updated=result.updated, unchanged=result.unchanged)
+
+
+@router.get("", response_model=ForecastPublic, responses=error_responses(401, 403, 404, 422, 503))
+def get_forecast(
+    building: BuildingAccessDep,
+    session: SessionDep,
+    start: Annotated[Timestamp, Query(description="inclusive")],
+    end: Annotated[Timestamp, Query(description="exclusive")],
+    as_of: Annotated[Timestamp | None, Query(description="only issues issued at or before this time")] = None,
+) -> ForecastPublic:
+    """Retrieve the winning forecast point per timestamp over ``start <= timestamp < end``."""
+    if start >= end:
+        raise InvalidInputError("start must be before end", [ErrorDetail(field="start", reason="must be before end")])
+    if end - start > forecasts.MAX_RANGE:
+        raise InvalidInputError(
+            "range too long", [ErrorDetail(field="end", reason=f"at most {forecasts.MAX_RANGE} after start")]
+        )
+    points = forecasts.get_forecast(session, building_id=building.id, start=start, end=end, as_of=as_of)
+    return ForecastPublic(
+        points=[
+            ForecastPointPublic(
+                timestamp=p.ts, outdoor_temp_c=p.outdoor_temp_c, solar_w_m2=p.solar_w_m2, issued_at=p.issued_at
+            )
+            for p in points
+        ]
+    )

@@ -1,0 +1,41 @@
+"""The one error body every non-2xx response has."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, Field
+
+
+class ErrorDetailPublic(BaseModel):
+    """One problem: the batch row and field it is in (null when not applicable), and why."""
+
+    row: int | None = Field(default=None, examples=[3])
+    field: str | None = Field(default=None, examples=["zone_temp_c"])
+    reason: str = Field(examples=["Input should be less than or equal to 60"])
+
+
+class ErrorInfo(BaseModel):
+    """A stable snake_case code, a human-readable message, and the problems found."""
+
+    code: str = Field(examples=["validation_error"])
+    message: str = Field(examples=["1 invalid field(s) in request; nothing was written"])
+    details: list[ErrorDetailPublic] = Field(default_factory=list)
+
+
+class ErrorResponse(BaseModel):
+    """``{"error": {"code", "message", "details": [...]}}``."""
+
+    error: ErrorInfo
+
+
+def error_responses(*statuses: int) -> dict[int | str, dict[str, object]]:
+    """Return the ``responses=`` entries documenting these error statuses in OpenAPI."""
+    descriptions = {
+        401: "No bearer token (code unauthorized)",
+        403: "Wrong token for this resource (code forbidden)",
+        404: "Not found (code not_found)",
+        409: "Conflicts with the current state (code conflict)",
+        413: "Body or batch too large (code payload_too_large)",
+        422: "Invalid request; details name row, field and reason (code validation_error)",
+        503: "Database unavailable; nothing was written (code database_unavailable)",
+    }
+    return {status: {"model": ErrorResponse, "description": descriptions[status]} for status in statuses}

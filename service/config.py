@@ -1,0 +1,93 @@
+"""The service's one settings object.
+
+Read once (``Settings()`` reads the ``MODNN_*`` environment and an optional
+``.env`` file) at process start and passed down: the app factory, the CLI
+commands and the domain take it as an argument instead of importing this
+module's state.  Outside ``development`` it refuses a missing or placeholder
+admin token, so a production process cannot start with a guessable one.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Annotated, Literal
+
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+logger = logging.getLogger(__name__)
+
+# Admin tokens nobody should run with outside local development (compared lower-cased).
+PLACEHOLDER_TOKENS = frozenset({"", "changethis", "changeme", "change-me", "admin", "secret", "password", "token"})
+# The shortest admin token accepted outside development (a 32-byte urlsafe token has 43 characters).
+MIN_ADMIN_TOKEN_CHARS = 16
+
+
+class Settings(BaseSettings):
+    """Settings of one service process; every field is ``MODNN_<FIELD>`` in the environment."""
+
+    model_config = SettingsConfigDict(env_prefix="MODNN_", env_file=".env", extra="ignore")
+
+    # --- process ---------------------------------------------------------------------------
+    env: Literal["development", "production"] = "development"
+    database_url: str = "sqlite:///./modnn.db"  # SQLAlchemy URL; postgresql:// is read as psycopg 3
+    # Bearer token for building creation, training and promotion. The development default is a
+    # placeholder that is refused outside development.
+    admin_token: SecretStr = SecretStr("changethis")
+    cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)  # comma-separated
+    max_body_bytes: int = Field(default=8 * 1024 * 1024, gt=0)  # request body limit -> 413
+    max_batch_rows: int = Field(default=10_000, gt=0)  # rows per readings/forecast batch -> 413
+    max_future_hours: float = Field(default=24.0, ge=0)  # how far ahead of the server clock a reading may lie
+
+    # --- gate (used by the training/promotion issue) --------------------------------------
+    gate_mmd_max: float = Field(default=0.1, gt=0)  # MMD (Gaussian kernel) upper bound
+    gate_mae_max_c: float = Field(default=1.0, gt=0)  # test MAE upper bound, degC
+    gate_champion_margin_c: float = Field(default=0.1, ge=0)  # may be worse than the champion by this, degC
+
+    # --- schedule --------------------------------------------------------------------------
+    retrain_cron: str = "0 2 * * *"  # nightly; crontab syntax, in the building's time zone
+    retrain_every_days: int = Field(default=7, gt=0)  # retrain a building at most this often
+    first_training_days: int = Field(default=14, gt=0)  # days of readings before the first training
+    # Run the scheduler inside the API process. None -> True for SQLite (one process owns the file),
+    # False for Postgres (run ``modnn scheduler`` as its own process).
+    scheduler_in_process: bool | None = None
+
+    # --- decisions -------------------------------------------------------------------------
+    decision_max_reading_age_min: float = Field(default=30.0, gt=0)  # older latest reading -> fallback
+    decision_budget_ms: float = Field(default=500.0, gt=0)  # policy inference budget -> fallback
+
+    @field_validator("cors_origins", mode="before")
+    @classmethod
+    def _split_origins(cls, value: object) -> object:
+        if isinstance(value, str):
+            return [part.strip() for part in value.split(",") if part.strip()]
+        return value
+
+    @field_validator("database_url")
+    @classmethod
+    def _psycopg3_driver(cls, value: str) -> str:
+        # A bare postgresql:// would make SQLAlchemy look for psycopg2, which is not a dependency.
+        for prefix in ("postgresql://", "postgres://"):
+            if value.startswith(prefix):
+                return "postgresql+psycopg://" + value[len(prefix) :]
+        return value
+
+    @model_validator(mode="after")
+    def _check(self) -> Settings:
+        if self.scheduler_in_process is None:
+            self.scheduler_in_process = self.is_sqlite
+        token = self.admin_token.get_secret_value()
+        weak = token.strip().lower() in PLACEHOLDER_TOKENS or len(token) < MIN_ADMIN_TOKEN_CHARS
+        if weak and self.env != "development":
+            raise ValueError(
+                f"MODNN_ADMIN_TOKEN is missing, a placeholder or shorter than {MIN_ADMIN_TOKEN_CHARS} "
+                f"characters; refusing to start with MODNN_ENV={self.env}"
+            )
+        if weak:
+            logger.warning("MODNN_ADMIN_TOKEN is a placeholder: acceptable for local development only")
+        return self
+
+    @property
+    def is_sqlite(self) -> bool:
+        """Tell whether the database is SQLite (the embedded, one-process default)."""
+        return self.database_url.startswith("sqlite")

@@ -1,0 +1,160 @@
+"""Weather forecasts: issues of points stored with their ``issued_at``; the latest issue wins.
+
+A point at ``ts`` has the same meaning as a reading at ``ts``: the outdoor
+temperature and solar irradiance (global horizontal) of the 15-minute interval
+ending at ``ts``. Posting the same issue again is idempotent; a later issue
+supersedes earlier ones for the timestamps it covers, and older issues stay
+stored (``as_of`` replays what was known at a given time).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from datetime import UTC, datetime, timedelta
+from typing import Protocol
+
+from sqlalchemy import Table, and_, bindparam, func, insert, select, update
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from service.domain.errors import ErrorDetail, InvalidInputError
+from service.domain.readings import READING_RANGES, IngestResult, check_timestamps
+from service.storage.base import utcnow
+from service.storage.db import begin_write
+from service.storage.models import ForecastPoint
+
+FORECAST_FIELDS: tuple[str, ...] = ("outdoor_temp_c", "solar_w_m2")
+MAX_RANGE = timedelta(days=31)  # longest range one GET may ask for (~3000 points)
+_MAX_ATTEMPTS = 3
+
+
+class ForecastPointLike(Protocol):
+    """What forecast ingestion needs of a point (the API schema satisfies it)."""
+
+    timestamp: datetime
+    outdoor_temp_c: float
+    solar_w_m2: float
+
+
+def ingest(
+    session: Session,
+    *,
+    building_id: str,
+    issued_at: datetime,
+    points: Sequence[ForecastPointLike],
+    values_checked: bool = False,
+) -> IngestResult:
+    """Store one forecast issue atomically and idempotently; return the counts."""
+    if issued_at.tzinfo is None or issued_at.utcoffset() is None:
+        raise InvalidInputError(
+            "issued_at must be timezone-aware", [ErrorDetail(field="issued_at", reason="must be timezone-aware")]
+        )
+    issued_at = issued_at.astimezone(UTC)
+    stamps = check_timestamps([p.timestamp for p in points])
+    if not values_checked:
+        _check_values(points)
+    incoming = {ts: (p.outdoor_temp_c, p.solar_w_m2) for ts, p in zip(stamps, points, strict=True)}
+    table: Table = ForecastPoint.__table__  # type: ignore[assignment]
+    for attempt in range(1, _MAX_ATTEMPTS + 1):
+        try:
+            result = _upsert(session, table, building_id, issued_at, incoming)
+            session.commit()
+            return result
+        except IntegrityError:
+            session.rollback()
+            if attempt == _MAX_ATTEMPTS:
+                raise
+    raise AssertionError("unreachable")
+
+
+def _check_values(points: Sequence[ForecastPointLike]) -> None:
+    details: list[ErrorDetail] = []
+    for row, point in enumerate(points):
+        for field in FORECAST_FIELDS:
+            low, high = READING_RANGES[field]
+            value = getattr(point, field)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+                details.append(ErrorDetail(row=row, field=field, reason="must be a finite number"))
+            elif not low <= value <= high:
+                details.append(ErrorDetail(row=row, field=field, reason=f"must be within [{low:g}, {high:g}]"))
+    if details:
+        raise InvalidInputError(f"{len(details)} invalid value(s) in forecast; nothing was written", details)
+
+
+def _upsert(
+    session: Session,
+    table: Table,
+    building_id: str,
+    issued_at: datetime,
+    incoming: dict[datetime, tuple[float, float]],
+) -> IngestResult:
+    begin_write(session)
+    existing: dict[datetime, tuple[float, ...]] = {}
+    if incoming:
+        stmt = select(table.c.ts, table.c.outdoor_temp_c, table.c.solar_w_m2).where(
+            table.c.building_id == building_id,
+            table.c.issued_at == issued_at,
+            table.c.ts >= min(incoming),
+            table.c.ts <= max(incoming),
+        )
+        existing = {row[0]: tuple(row[1:]) for row in session.execute(stmt)}
+    now = utcnow()
+    inserts: list[dict[str, object]] = []
+    updates: list[dict[str, object]] = []
+    unchanged = 0
+    for ts, (outdoor, solar) in incoming.items():
+        old = existing.get(ts)
+        if old is None:
+            inserts.append(
+                {"building_id": building_id, "ts": ts, "issued_at": issued_at, "outdoor_temp_c": outdoor,
+                 "solar_w_m2": solar, "created_at": now}
+            )
+        elif old == (outdoor, solar):
+            unchanged += 1
+        else:
+            updates.append({"b_ts": ts, "outdoor_temp_c": outdoor, "solar_w_m2": solar})
+    if inserts:
+        session.execute(insert(table), inserts)
+    if updates:
+        stmt = (
+            update(table)
+            .where(
+                table.c.building_id == building_id,
+                table.c.issued_at == issued_at,
+                table.c.ts == bindparam("b_ts"),
+            )
+            .values(outdoor_temp_c=bindparam("outdoor_temp_c"), solar_w_m2=bindparam("solar_w_m2"))
+        )
+        session.execute(stmt, updates)
+    return IngestResult(inserted=len(inserts), updated=len(updates), unchanged=unchanged)
+
+
+def get_forecast(
+    session: Session,
+    *,
+    building_id: str,
+    start: datetime,
+    end: datetime,
+    as_of: datetime | None = None,
+) -> Sequence[ForecastPoint]:
+    """Return the winning point per timestamp in ``start <= ts < end`` (latest ``issued_at``), by time.
+
+    With ``as_of``, only issues with ``issued_at <= as_of`` compete (what was known then).
+    """
+    conditions = [ForecastPoint.building_id == building_id, ForecastPoint.ts >= start, ForecastPoint.ts < end]
+    if as_of is not None:
+        conditions.append(ForecastPoint.issued_at <= as_of)
+    latest = (
+        select(ForecastPoint.ts.label("ts"), func.max(ForecastPoint.issued_at).label("issued_at"))
+        .where(*conditions)
+        .group_by(ForecastPoint.ts)
+        .subquery()
+    )
+    stmt = (
+        select(ForecastPoint)
+        .join(latest, and_(ForecastPoint.ts == latest.c.ts, ForecastPoint.issued_at == latest.c.issued_at))
+        .where(ForecastPoint.building_id == building_id)
+        .order_by(ForecastPoint.ts)
+    )
+    return session.scalars(stmt).all()

@@ -1,0 +1,245 @@
+"""Sensor readings: batch rules, the idempotent bulk upsert, and queries.
+
+A reading describes the 15-minute interval that ENDS at its timestamp (DESIGN.md):
+``zone_temp_c`` is the zone air temperature at that instant, the other values are the
+interval's means; ``hvac_power_w`` is thermal power delivered to the zone air,
++ heating / - cooling.
+
+Ingestion is one transaction per batch: the batch is checked whole first (any bad
+row rejects all of it), then the existing rows at the batch's timestamps are read
+in one or a few SELECTs and the new / changed rows are written with one
+executemany INSERT and one executemany UPDATE. A reading equal to the stored one
+is a no-op, so re-posting a batch changes nothing; order does not matter.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
+from typing import Protocol
+
+from sqlalchemy import Table, bindparam, insert, select, update
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from service.domain.errors import ErrorDetail, InvalidInputError
+from service.storage.base import utcnow
+from service.storage.db import begin_write
+from service.storage.models import Reading
+
+logger = logging.getLogger(__name__)
+
+STEP = timedelta(minutes=15)  # the model's grid, dt = 0.25 h
+STEP_S = 900
+
+# Physical range of each value, inclusive; a value outside is a sensor or unit error.
+READING_RANGES: dict[str, tuple[float, float]] = {
+    "zone_temp_c": (-30.0, 60.0),  # degC, zone air
+    "outdoor_temp_c": (-60.0, 60.0),  # degC, dry bulb
+    "solar_w_m2": (0.0, 1500.0),  # W/m2, global horizontal (solar constant ~1361)
+    "occupancy": (0.0, 1.0),  # fraction of the design occupancy
+    "hvac_power_w": (-100_000.0, 100_000.0),  # W delivered to the zone air, + heating / - cooling
+    "supply_airflow_m3s": (0.0, 10.0),  # m3/s
+}
+VALUE_FIELDS: tuple[str, ...] = tuple(READING_RANGES)
+
+# Existing rows are read with a PK range scan when the batch is dense in time, else by IN lists.
+_IN_CHUNK = 500
+_MAX_ATTEMPTS = 3  # a concurrent insert of the same new timestamp (Postgres) retries the batch
+
+
+class ReadingLike(Protocol):
+    """What ingestion needs of a reading (the API schema satisfies it)."""
+
+    timestamp: datetime
+    zone_temp_c: float
+    outdoor_temp_c: float
+    solar_w_m2: float
+    occupancy: float
+    hvac_power_w: float
+    supply_airflow_m3s: float
+
+
+@dataclass(frozen=True)
+class IngestResult:
+    """How a batch changed the table."""
+
+    inserted: int
+    updated: int
+    unchanged: int
+
+
+def is_on_grid(ts: datetime) -> bool:
+    """Tell whether an aware timestamp lies on the 15-minute grid (of UTC; whole seconds)."""
+    return ts.microsecond == 0 and int(ts.timestamp()) % STEP_S == 0
+
+
+def check_timestamps(timestamps: Sequence[datetime], *, latest_allowed: datetime | None = None) -> list[datetime]:
+    """Check a batch's timestamps (aware, on grid, not too far ahead, unique); return them in UTC.
+
+    Raises InvalidInputError listing every bad row (``field`` "timestamp").
+    """
+    details: list[ErrorDetail] = []
+    seen: dict[datetime, int] = {}
+    out: list[datetime] = []
+    for row, ts in enumerate(timestamps):
+        if ts.tzinfo is None or ts.utcoffset() is None:
+            details.append(ErrorDetail(row=row, field="timestamp", reason="timestamp must be timezone-aware"))
+            out.append(ts)
+            continue
+        ts = ts.astimezone(UTC)
+        out.append(ts)
+        if not is_on_grid(ts):
+            details.append(
+                ErrorDetail(
+                    row=row,
+                    field="timestamp",
+                    reason="timestamp must be on the 15-minute grid (minute 00/15/30/45, zero seconds)",
+                )
+            )
+        elif latest_allowed is not None and ts > latest_allowed:
+            details.append(
+                ErrorDetail(row=row, field="timestamp", reason="timestamp is too far in the future")
+            )
+        first = seen.setdefault(ts, row)
+        if first != row:
+            details.append(
+                ErrorDetail(row=row, field="timestamp", reason=f"duplicate timestamp in batch (same as row {first})")
+            )
+    if details:
+        raise InvalidInputError(f"{len(details)} invalid row(s) in batch; nothing was written", details)
+    return out
+
+
+def check_values(readings: Sequence[ReadingLike]) -> None:
+    """Check every value is a finite number within :data:`READING_RANGES`; raise InvalidInputError."""
+    details: list[ErrorDetail] = []
+    for row, reading in enumerate(readings):
+        for field, (low, high) in READING_RANGES.items():
+            value = getattr(reading, field)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+                details.append(ErrorDetail(row=row, field=field, reason="must be a finite number"))
+            elif not low <= value <= high:
+                details.append(ErrorDetail(row=row, field=field, reason=f"must be within [{low:g}, {high:g}]"))
+    if details:
+        raise InvalidInputError(f"{len(details)} invalid value(s) in batch; nothing was written", details)
+
+
+def ingest(
+    session: Session,
+    *,
+    building_id: str,
+    readings: Sequence[ReadingLike],
+    now: datetime | None = None,
+    max_future: timedelta = timedelta(hours=24),
+    values_checked: bool = False,
+) -> IngestResult:
+    """Upsert a batch of readings atomically and idempotently; return the counts.
+
+    ``values_checked=True`` skips :func:`check_values` when the caller (the API schema)
+    has already enforced finiteness and the ranges.
+    """
+    now = now or utcnow()
+    stamps = check_timestamps([r.timestamp for r in readings], latest_allowed=now + max_future)
+    if not values_checked:
+        check_values(readings)
+    incoming = {
+        ts: (r.zone_temp_c, r.outdoor_temp_c, r.solar_w_m2, r.occupancy, r.hvac_power_w, r.supply_airflow_m3s)
+        for ts, r in zip(stamps, readings, strict=True)
+    }
+    table: Table = Reading.__table__  # type: ignore[assignment]
+    for attempt in range(1, _MAX_ATTEMPTS + 1):
+        try:
+            result = _upsert(session, table, building_id, incoming, now)
+            session.commit()
+            return result
+        except IntegrityError:
+            session.rollback()
+            if attempt == _MAX_ATTEMPTS:
+                raise
+            logger.info("readings batch for %s raced a concurrent insert; retrying (%d)", building_id, attempt)
+    raise AssertionError("unreachable")
+
+
+def _upsert(
+    session: Session,
+    table: Table,
+    building_id: str,
+    incoming: dict[datetime, tuple[float, ...]],
+    now: datetime,
+) -> IngestResult:
+    begin_write(session)
+    existing = _existing_values(session, table, building_id, list(incoming))
+    inserts: list[dict[str, object]] = []
+    updates: list[dict[str, object]] = []
+    unchanged = 0
+    for ts, values in incoming.items():
+        old = existing.get(ts)
+        if old is None:
+            row: dict[str, object] = dict(zip(VALUE_FIELDS, values, strict=True))
+            row.update(building_id=building_id, ts=ts, created_at=now, updated_at=now)
+            inserts.append(row)
+        elif old == values:
+            unchanged += 1
+        else:
+            row = dict(zip(VALUE_FIELDS, values, strict=True))
+            row.update(b_building_id=building_id, b_ts=ts, updated_at=now)
+            updates.append(row)
+    if inserts:
+        session.execute(insert(table), inserts)
+    if updates:
+        stmt = (
+            update(table)
+            .where(table.c.building_id == bindparam("b_building_id"), table.c.ts == bindparam("b_ts"))
+            .values({name: bindparam(name) for name in (*VALUE_FIELDS, "updated_at")})
+        )
+        session.execute(stmt, updates)
+    return IngestResult(inserted=len(inserts), updated=len(updates), unchanged=unchanged)
+
+
+def _existing_values(
+    session: Session, table: Table, building_id: str, stamps: list[datetime]
+) -> dict[datetime, tuple[float, ...]]:
+    if not stamps:
+        return {}
+    columns = [table.c.ts, *(table.c[name] for name in VALUE_FIELDS)]
+    base = select(*columns).where(table.c.building_id == building_id)
+    low, high = min(stamps), max(stamps)
+    if (high - low) / STEP <= 4 * len(stamps):
+        # Dense batch (the usual case): one PK range scan.
+        statements = [base.where(table.c.ts >= low, table.c.ts <= high)]
+    else:
+        statements = [base.where(table.c.ts.in_(stamps[i : i + _IN_CHUNK])) for i in range(0, len(stamps), _IN_CHUNK)]
+    wanted = set(stamps)
+    existing: dict[datetime, tuple[float, ...]] = {}
+    for stmt in statements:
+        for row in session.execute(stmt):
+            if row[0] in wanted:
+                existing[row[0]] = tuple(row[1:])
+    return existing
+
+
+def get_all(
+    session: Session,
+    *,
+    building_id: str,
+    start: datetime | None = None,
+    end: datetime | None = None,
+    limit: int = 1000,
+) -> Sequence[Reading]:
+    """Return readings with ``start <= ts < end``, ordered by time, at most ``limit``."""
+    stmt = select(Reading).where(Reading.building_id == building_id)
+    if start is not None:
+        stmt = stmt.where(Reading.ts >= start)
+    if end is not None:
+        stmt = stmt.where(Reading.ts < end)
+    return session.scalars(stmt.order_by(Reading.ts).limit(limit)).all()
+
+
+def get_latest(session: Session, *, building_id: str) -> Reading | None:
+    """Return the building's most recent reading, or None."""
+    stmt = select(Reading).where(Reading.building_id == building_id).order_by(Reading.ts.desc()).limit(1)
+    return session.scalars(stmt).first()

@@ -1,0 +1,74 @@
+"""Engine and session factories, and the one SQLite-specific transaction tweak.
+
+SQLite (the embedded default) runs in WAL mode so readers never wait for the writer.
+Its default deferred transactions would let two writers both read, then fail with
+"database is locked" when the second tries to upgrade; :func:`begin_write` makes a
+session's transaction ``BEGIN IMMEDIATE`` instead, so writers queue on the busy
+timeout rather than fail. On Postgres it is a no-op.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sqlalchemy import Engine, create_engine, event
+from sqlalchemy.orm import Session, sessionmaker
+
+SQLITE_BUSY_TIMEOUT_MS = 10_000
+_IMMEDIATE = "modnn_sqlite_immediate"
+
+
+def make_engine(database_url: str, *, echo: bool = False) -> Engine:
+    """Create an engine with the pragmas and pool settings this service relies on."""
+    if database_url.startswith("sqlite"):
+        engine = create_engine(
+            database_url,
+            echo=echo,
+            # FastAPI runs a request's dependencies and its route in possibly different threads.
+            connect_args={"check_same_thread": False, "timeout": SQLITE_BUSY_TIMEOUT_MS / 1000},
+        )
+        _configure_sqlite(engine)
+        return engine
+    # pool_pre_ping: a replica survives a Postgres restart without serving one error per pooled connection.
+    return create_engine(database_url, echo=echo, pool_pre_ping=True, pool_size=10, max_overflow=10)
+
+
+def _configure_sqlite(engine: Engine) -> None:
+    @event.listens_for(engine, "connect")
+    def _on_connect(dbapi_connection: Any, _record: Any) -> None:
+        # Take transaction control away from the sqlite3 module (it would BEGIN lazily and
+        # deferred), so the "begin" hook below decides how each transaction starts.
+        dbapi_connection.isolation_level = None
+        cursor = dbapi_connection.cursor()
+        cursor.execute("PRAGMA foreign_keys=ON")
+        cursor.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
+        if engine.url.database not in (None, "", ":memory:"):
+            cursor.execute("PRAGMA journal_mode=WAL")
+            # In WAL mode NORMAL loses no committed transaction on an application crash, only
+            # possibly the last ones on power loss; FULL costs an fsync per commit.
+            cursor.execute("PRAGMA synchronous=NORMAL")
+        cursor.close()
+
+    @event.listens_for(engine, "begin")
+    def _on_begin(connection: Any) -> None:
+        immediate = connection.get_execution_options().get(_IMMEDIATE, False)
+        connection.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
+
+
+def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:
+    """Create the session factory (objects stay readable after commit)."""
+    return sessionmaker(bind=engine, expire_on_commit=False)
+
+
+def begin_write(session: Session) -> None:
+    """Start the session's transaction as a write transaction (``BEGIN IMMEDIATE`` on SQLite).
+
+    Call it first in a unit of work that reads and then writes. A read-only transaction
+    already in progress (say, the request's auth lookup) is committed first: loaded
+    objects stay usable (``expire_on_commit=False``).
+    """
+    if session.in_transaction():
+        if session.new or session.dirty or session.deleted:
+            raise RuntimeError("begin_write() called with unflushed changes in the session")
+        session.commit()
+    session.connection(execution_options={_IMMEDIATE: True})
