@@ -1,0 +1,169 @@
+"""Readings domain on both backends: counts, idempotency, order independence, batch rules, atomicity."""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass, replace
+from datetime import UTC, datetime, timedelta, timezone
+
+import pytest
+from sqlalchemy import select
+from sqlalchemy.exc import OperationalError
+from sqlalchemy.orm import Session
+
+from service.domain import buildings, readings
+from service.domain.errors import InvalidInputError
+from service.storage.models import Reading
+
+T0 = datetime(2024, 6, 1, tzinfo=UTC)
+NOW = datetime(2025, 1, 1, tzinfo=UTC)
+
+
+@dataclass(frozen=True)
+class R:
+    timestamp: datetime
+    zone_temp_c: float = 24.0
+    outdoor_temp_c: float = 30.0
+    solar_w_m2: float = 200.0
+    occupancy: float = 1.0
+    hvac_power_w: float = -2000.0
+    supply_airflow_m3s: float = 0.1
+
+
+def series(n: int, start: datetime = T0) -> list[R]:
+    return [R(timestamp=start + timedelta(minutes=15 * i), zone_temp_c=20 + i / 100) for i in range(n)]
+
+
+def table(session: Session, building_id: str) -> list[tuple[object, ...]]:
+    rows = session.execute(
+        select(Reading.ts, Reading.zone_temp_c, Reading.outdoor_temp_c, Reading.solar_w_m2, Reading.occupancy,
+               Reading.hvac_power_w, Reading.supply_airflow_m3s)
+        .where(Reading.building_id == building_id).order_by(Reading.ts)
+    ).all()
+    return [tuple(r) for r in rows]
+
+
+@pytest.fixture
+def building_id(session: Session) -> str:
+    building, _ = buildings.create(session, name="b", timezone="UTC")
+    return building.id
+
+
+def ingest(session: Session, building_id: str, batch: list[R]) -> readings.IngestResult:
+    return readings.ingest(session, building_id=building_id, readings=batch, now=NOW)
+
+
+def test_insert_then_repeat_is_a_no_op(session: Session, building_id: str) -> None:
+    batch = series(50)
+    assert ingest(session, building_id, batch) == readings.IngestResult(inserted=50, updated=0, unchanged=0)
+    before = table(session, building_id)
+    assert ingest(session, building_id, batch) == readings.IngestResult(inserted=0, updated=0, unchanged=50)
+    assert table(session, building_id) == before
+
+
+def test_changed_reading_is_an_update(session: Session, building_id: str) -> None:
+    batch = series(10)
+    ingest(session, building_id, batch)
+    changed = [replace(batch[3], zone_temp_c=25.5)] + batch[4:6] + series(2, start=T0 + timedelta(hours=10))
+    assert ingest(session, building_id, changed) == readings.IngestResult(inserted=2, updated=1, unchanged=2)
+    stored = dict((r[0], r[1]) for r in table(session, building_id))
+    assert stored[batch[3].timestamp] == 25.5
+    assert len(stored) == 12
+
+
+def test_out_of_order_and_late_batches_end_in_the_same_table(session: Session, building_id: str) -> None:
+    other, _ = buildings.create(session, name="other", timezone="UTC")
+    batch = series(300)
+    for i in range(0, 300, 100):
+        ingest(session, building_id, batch[i : i + 100])
+    shuffled = batch[:]
+    random.Random(4).shuffle(shuffled)
+    # The late chunk (earliest data) arrives last, each chunk internally shuffled.
+    for chunk in (shuffled[100:200], shuffled[200:], shuffled[:100]):
+        ingest(session, other.id, chunk)
+    assert table(session, building_id) == table(session, other.id)
+
+
+def test_sparse_batch_uses_exact_lookups(session: Session, building_id: str) -> None:
+    # Far-apart timestamps take the IN-list path rather than the range scan; same semantics.
+    sparse = [R(timestamp=T0 + timedelta(days=30 * i)) for i in range(5)]
+    dense = series(20, start=T0 + timedelta(days=1))
+    ingest(session, building_id, dense)
+    assert ingest(session, building_id, sparse) == readings.IngestResult(inserted=5, updated=0, unchanged=0)
+    assert ingest(session, building_id, sparse + dense[:3]) == readings.IngestResult(inserted=0, updated=0, unchanged=8)
+
+
+def test_offsets_are_normalised_to_utc(session: Session, building_id: str) -> None:
+    local = timezone(timedelta(hours=-7))
+    ingest(session, building_id, [R(timestamp=datetime(2024, 6, 1, 15, 0, tzinfo=local))])
+    result = ingest(session, building_id, [R(timestamp=datetime(2024, 6, 1, 22, 0, tzinfo=UTC))])
+    assert result.unchanged == 1
+
+
+@pytest.mark.parametrize(
+    ("bad", "reason"),
+    [
+        (R(timestamp=T0 + timedelta(minutes=7)), "timestamp must be on the 15-minute grid (minute 00/15/30/45, zero seconds)"),
+        (R(timestamp=T0 + timedelta(seconds=1)), "timestamp must be on the 15-minute grid (minute 00/15/30/45, zero seconds)"),
+        (R(timestamp=datetime(2024, 6, 1, 1, 0)), "timestamp must be timezone-aware"),
+        (R(timestamp=NOW + timedelta(hours=24, minutes=15)), "timestamp is too far in the future"),
+        (R(timestamp=T0), "duplicate timestamp in batch (same as row 0)"),
+    ],
+)
+def test_bad_timestamp_rejects_the_whole_batch(session: Session, building_id: str, bad: R, reason: str) -> None:
+    batch = series(3) + [bad]
+    with pytest.raises(InvalidInputError) as info:
+        ingest(session, building_id, batch)
+    assert [d.as_dict() for d in info.value.details] == [{"row": 3, "field": "timestamp", "reason": reason}]
+    assert table(session, building_id) == []
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "reason"),
+    [
+        ("zone_temp_c", float("nan"), "must be a finite number"),
+        ("outdoor_temp_c", float("inf"), "must be a finite number"),
+        ("solar_w_m2", -1.0, "must be within [0, 1500]"),
+        ("occupancy", 1.5, "must be within [0, 1]"),
+        ("hvac_power_w", 2e5, "must be within [-100000, 100000]"),
+        ("supply_airflow_m3s", True, "must be a finite number"),
+    ],
+)
+def test_bad_value_rejects_the_whole_batch(session: Session, building_id: str, field: str, value: object, reason: str) -> None:
+    batch = series(2)
+    batch[1] = replace(batch[1], **{field: value})  # type: ignore[arg-type]
+    with pytest.raises(InvalidInputError) as info:
+        ingest(session, building_id, batch)
+    assert [d.as_dict() for d in info.value.details] == [{"row": 1, "field": field, "reason": reason}]
+    assert table(session, building_id) == []
+
+
+def test_failure_mid_write_leaves_nothing(session: Session, building_id: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    ingest(session, building_id, series(5))
+    before = table(session, building_id)
+    real_execute = Session.execute
+    calls = {"n": 0}
+
+    def failing_execute(self: Session, statement, params=None, **kw):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        if params is not None and isinstance(params, list) and any("b_ts" in p for p in params):
+            raise OperationalError("UPDATE", {}, Exception("connection lost"))
+        return real_execute(self, statement, params, **kw)
+
+    monkeypatch.setattr(Session, "execute", failing_execute)
+    # New rows (inserted first) plus a changed row (the update fails after the insert ran).
+    batch = [replace(series(5)[0], zone_temp_c=30.0)] + series(5, start=T0 + timedelta(days=1))
+    with pytest.raises(OperationalError):
+        ingest(session, building_id, batch)
+    monkeypatch.undo()
+    session.rollback()
+    assert table(session, building_id) == before
+
+
+def test_get_all_and_latest(session: Session, building_id: str) -> None:
+    ingest(session, building_id, series(10)[::-1])
+    got = readings.get_all(session, building_id=building_id, start=T0 + timedelta(hours=1), end=T0 + timedelta(hours=2))
+    assert [r.ts for r in got] == [T0 + timedelta(minutes=15 * i) for i in range(4, 8)]
+    assert len(readings.get_all(session, building_id=building_id, limit=3)) == 3
+    latest = readings.get_latest(session, building_id=building_id)
+    assert latest is not None and latest.ts == T0 + timedelta(minutes=135)
