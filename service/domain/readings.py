@@ -21,12 +21,13 @@ from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Protocol
 
-from sqlalchemy import Table, bindparam, insert, select, update
+from sqlalchemy import Table, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service.domain.errors import ErrorDetail, InvalidInputError
 from service.storage.base import utcnow
+from service.storage import bulk
 from service.storage.db import begin_write
 from service.storage.models import Reading
 
@@ -147,7 +148,14 @@ def ingest(
     if not values_checked:
         check_values(readings)
     incoming = {
-        ts: (r.zone_temp_c, r.outdoor_temp_c, r.solar_w_m2, r.occupancy, r.hvac_power_w, r.supply_airflow_m3s)
+        ts: (
+            float(r.zone_temp_c),
+            float(r.outdoor_temp_c),
+            float(r.solar_w_m2),
+            float(r.occupancy),
+            float(r.hvac_power_w),
+            float(r.supply_airflow_m3s),
+        )
         for ts, r in zip(stamps, readings, strict=True)
     }
     table: Table = Reading.__table__  # type: ignore[assignment]
@@ -164,6 +172,11 @@ def ingest(
     raise AssertionError("unreachable")
 
 
+_INSERT_COLUMNS = ("building_id", "ts", *VALUE_FIELDS, "created_at", "updated_at")
+_UPDATE_KEYS = ("building_id", "ts")
+_UPDATE_VALUES = (*VALUE_FIELDS, "updated_at")
+
+
 def _upsert(
     session: Session,
     table: Table,
@@ -173,30 +186,21 @@ def _upsert(
 ) -> IngestResult:
     begin_write(session)
     existing = _existing_values(session, table, building_id, list(incoming))
-    inserts: list[dict[str, object]] = []
-    updates: list[dict[str, object]] = []
+    inserts: list[tuple[object, ...]] = []
+    updates: list[tuple[object, ...]] = []
     unchanged = 0
     for ts, values in incoming.items():
         old = existing.get(ts)
         if old is None:
-            row: dict[str, object] = dict(zip(VALUE_FIELDS, values, strict=True))
-            row.update(building_id=building_id, ts=ts, created_at=now, updated_at=now)
-            inserts.append(row)
+            inserts.append((building_id, ts, *values, now, now))
         elif old == values:
             unchanged += 1
         else:
-            row = dict(zip(VALUE_FIELDS, values, strict=True))
-            row.update(b_building_id=building_id, b_ts=ts, updated_at=now)
-            updates.append(row)
-    if inserts:
-        session.execute(insert(table), inserts)
-    if updates:
-        stmt = (
-            update(table)
-            .where(table.c.building_id == bindparam("b_building_id"), table.c.ts == bindparam("b_ts"))
-            .values({name: bindparam(name) for name in (*VALUE_FIELDS, "updated_at")})
-        )
-        session.execute(stmt, updates)
+            updates.append((building_id, ts, *values, now))
+    # Driver-level bulk statements: SQLAlchemy's per-row parameter handling cost 5x the
+    # database work here (see service/storage/bulk.py).
+    bulk.insert_rows(session, table, _INSERT_COLUMNS, inserts)
+    bulk.update_rows(session, table, _UPDATE_KEYS, _UPDATE_VALUES, updates)
     return IngestResult(inserted=len(inserts), updated=len(updates), unchanged=unchanged)
 
 

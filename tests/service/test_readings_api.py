@@ -227,18 +227,17 @@ def test_body_over_byte_limit_is_413(settings_factory, engine: Engine, admin_hea
 
 def test_database_failure_is_503_and_writes_nothing(client, building, engine: Engine, monkeypatch) -> None:  # type: ignore[no-untyped-def]
     from sqlalchemy.exc import OperationalError
-    from sqlalchemy.orm import Session
+
+    from service.storage import bulk
 
     post(client, building, readings_series(3))
     before = stored(engine, building.id)
-    real_execute = Session.execute
 
-    def flaky(self, statement, params=None, **kw):  # type: ignore[no-untyped-def]
-        if isinstance(params, list) and params and "b_ts" in params[0]:  # the UPDATE, after the INSERT ran
-            raise OperationalError("UPDATE readings", {}, Exception("server closed the connection"))
-        return real_execute(self, statement, params, **kw)
+    def failing_update(*args, **kwargs):  # type: ignore[no-untyped-def]
+        # The UPDATE runs after the INSERT of the batch's new rows: the connection dies in between.
+        raise OperationalError("UPDATE readings", {}, Exception("server closed the connection"))
 
-    monkeypatch.setattr(Session, "execute", flaky)
+    monkeypatch.setattr(bulk, "update_rows", failing_update)
     rows = [dict(readings_series(1)[0], zone_temp_c=29.0)] + readings_series(5, start=T0 + timedelta(days=2))
     response = post(client, building, rows)
     monkeypatch.undo()

@@ -139,18 +139,15 @@ def test_bad_value_rejects_the_whole_batch(session: Session, building_id: str, f
 
 
 def test_failure_mid_write_leaves_nothing(session: Session, building_id: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    from service.storage import bulk
+
     ingest(session, building_id, series(5))
     before = table(session, building_id)
-    real_execute = Session.execute
-    calls = {"n": 0}
 
-    def failing_execute(self: Session, statement, params=None, **kw):  # type: ignore[no-untyped-def]
-        calls["n"] += 1
-        if params is not None and isinstance(params, list) and any("b_ts" in p for p in params):
-            raise OperationalError("UPDATE", {}, Exception("connection lost"))
-        return real_execute(self, statement, params, **kw)
+    def failing_update(*args, **kwargs):  # type: ignore[no-untyped-def]
+        raise OperationalError("UPDATE readings", {}, Exception("connection lost"))
 
-    monkeypatch.setattr(Session, "execute", failing_execute)
+    monkeypatch.setattr(bulk, "update_rows", failing_update)
     # New rows (inserted first) plus a changed row (the update fails after the insert ran).
     batch = [replace(series(5)[0], zone_temp_c=30.0)] + series(5, start=T0 + timedelta(days=1))
     with pytest.raises(OperationalError):

@@ -58,3 +58,23 @@ def test_deleting_a_building_cascades(session: Session) -> None:
     session.delete(building)
     session.commit()
     assert session.scalars(select(Reading)).all() == []
+
+
+def test_sqlite_text_format_is_sqlalchemys() -> None:
+    # UTCDateTime writes SQLite text itself (fast path); it must equal what SQLAlchemy's
+    # DATETIME would write, or range queries and equality would compare different strings.
+    from sqlalchemy import DateTime
+    from sqlalchemy.dialects import sqlite
+
+    from service.storage.base import UTCDateTime
+
+    dialect = sqlite.dialect()
+    ours = UTCDateTime().bind_processor(dialect)
+    theirs = DateTime().dialect_impl(dialect).bind_processor(dialect)
+    back = UTCDateTime().result_processor(dialect, None)
+    for ts in [datetime(2024, 6, 1, tzinfo=UTC), datetime(1999, 12, 31, 23, 45, 0, 123456, tzinfo=UTC),
+               datetime(2024, 6, 1, 15, 0, tzinfo=timezone(timedelta(hours=-7)))]:
+        assert ours(ts) == theirs(ts.astimezone(UTC).replace(tzinfo=None))
+        assert back(ours(ts)) == ts and back(ours(ts)).tzinfo is UTC
+    with pytest.raises(ValueError, match="naive"):
+        ours(datetime(2024, 6, 1))
