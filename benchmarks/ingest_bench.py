@@ -44,15 +44,17 @@ def _batch(start_step: int, rows: int) -> bytes:
     readings = []
     for i in range(start_step, start_step + rows):
         ts = T0 + timedelta(minutes=15 * i)
-        readings.append({
-            "timestamp": ts.isoformat(),
-            "zone_temp_c": 22.0 + (i % 50) / 10,
-            "outdoor_temp_c": 20.0 + (i % 70) / 5,
-            "solar_w_m2": float((i * 37) % 900),
-            "occupancy": (i % 5) / 4,
-            "hvac_power_w": -1500.0 - (i % 11) * 100,
-            "supply_airflow_m3s": 0.01 * (i % 17),
-        })
+        readings.append(
+            {
+                "timestamp": ts.isoformat(),
+                "zone_temp_c": 22.0 + (i % 50) / 10,
+                "outdoor_temp_c": 20.0 + (i % 70) / 5,
+                "solar_w_m2": float((i * 37) % 900),
+                "occupancy": (i % 5) / 4,
+                "hvac_power_w": -1500.0 - (i % 11) * 100,
+                "supply_airflow_m3s": 0.01 * (i % 17),
+            }
+        )
     return json.dumps({"readings": readings}).encode()
 
 
@@ -64,9 +66,21 @@ class Server:
         env = {k: v for k, v in os.environ.items() if not k.startswith("MODNN_")}
         env.update(MODNN_DATABASE_URL=database_url, MODNN_ADMIN_TOKEN=ADMIN_TOKEN, MODNN_ENV="production")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
-             "--log-level", "warning", "--no-access-log"],
-            cwd=REPO, env=env,
+            [
+                sys.executable,
+                "-m",
+                "service.cli",
+                "serve",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(self.port),
+                "--log-level",
+                "warning",
+                "--no-access-log",
+            ],
+            cwd=REPO,
+            env=env,
         )
         self.base = f"http://127.0.0.1:{self.port}"
         deadline = time.monotonic() + 60
@@ -91,7 +105,9 @@ class Server:
             self.proc.wait()
 
 
-def _post_all(http: httpx.Client, url: str, headers: dict[str, str], bodies: list[bytes], expect: str) -> float:
+def _post_all(
+    http: httpx.Client, url: str, headers: dict[str, str], bodies: list[bytes], expect: str
+) -> float:
     start = time.perf_counter()
     for body in bodies:
         response = http.post(url, content=body, headers=headers)
@@ -108,12 +124,18 @@ def bench(database_url: str, *, runs: int, batches: int, batch_rows: int) -> dic
     server = Server(database_url)
     try:
         with httpx.Client(base_url=server.base, timeout=60) as http:
-            created = http.post("/v1/buildings", json={"name": "bench", "timezone": "UTC"},
-                                headers={"Authorization": f"Bearer {ADMIN_TOKEN}"})
+            created = http.post(
+                "/v1/buildings",
+                json={"name": "bench", "timezone": "UTC"},
+                headers={"Authorization": f"Bearer {ADMIN_TOKEN}"},
+            )
             created.raise_for_status()
             building = created.json()
             url = f"/v1/buildings/{building['id']}/readings"
-            headers = {"Authorization": f"Bearer {building['gateway_token']}", "Content-Type": "application/json"}
+            headers = {
+                "Authorization": f"Bearer {building['gateway_token']}",
+                "Content-Type": "application/json",
+            }
             # Warm-up (imports, pools, statement caches): not counted.
             _post_all(http, url, headers, [_batch(-2 * batch_rows, batch_rows)], "inserted")
             results: dict[str, list[float]] = {"insert": [], "unchanged": []}
@@ -123,8 +145,11 @@ def bench(database_url: str, *, runs: int, batches: int, batch_rows: int) -> dic
                 rows = batches * batch_rows
                 results["insert"].append(rows / _post_all(http, url, headers, bodies, "inserted"))
                 results["unchanged"].append(rows / _post_all(http, url, headers, bodies, "unchanged"))
-                print(f"  run {run + 1}: insert {results['insert'][-1]:,.0f}/s, "
-                      f"re-post {results['unchanged'][-1]:,.0f}/s", flush=True)
+                print(
+                    f"  run {run + 1}: insert {results['insert'][-1]:,.0f}/s, "
+                    f"re-post {results['unchanged'][-1]:,.0f}/s",
+                    flush=True,
+                )
             return results
     finally:
         server.stop()
@@ -141,7 +166,9 @@ def _postgres_database(admin_url: str) -> tuple[str, str]:
         conninfo += f" password={url.password}"
     with psycopg.connect(conninfo, autocommit=True) as conn:
         conn.execute(f'CREATE DATABASE "{name}"')
-    return url.set(drivername="postgresql+psycopg", database=name).render_as_string(hide_password=False), conninfo
+    return url.set(drivername="postgresql+psycopg", database=name).render_as_string(
+        hide_password=False
+    ), conninfo
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -150,7 +177,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--batches", type=int, default=20, help="batches per run")
     parser.add_argument("--batch-rows", type=int, default=1000)
-    parser.add_argument("--postgres-url", default=os.environ.get("MODNN_BENCH_POSTGRES_URL", DEFAULT_POSTGRES_URL))
+    parser.add_argument(
+        "--postgres-url", default=os.environ.get("MODNN_BENCH_POSTGRES_URL", DEFAULT_POSTGRES_URL)
+    )
     args = parser.parse_args(argv)
 
     backends = ["sqlite", "postgres"] if args.backend == "both" else [args.backend]
@@ -159,21 +188,29 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{backend}: {args.runs} runs x {args.batches} batches x {args.batch_rows} rows", flush=True)
         if backend == "sqlite":
             with tempfile.TemporaryDirectory() as tmp:
-                summary[backend] = bench(f"sqlite:///{tmp}/bench.db", runs=args.runs, batches=args.batches,
-                                         batch_rows=args.batch_rows)
+                summary[backend] = bench(
+                    f"sqlite:///{tmp}/bench.db",
+                    runs=args.runs,
+                    batches=args.batches,
+                    batch_rows=args.batch_rows,
+                )
         else:
             import psycopg
 
             url, conninfo = _postgres_database(args.postgres_url)
             try:
-                summary[backend] = bench(url, runs=args.runs, batches=args.batches, batch_rows=args.batch_rows)
+                summary[backend] = bench(
+                    url, runs=args.runs, batches=args.batches, batch_rows=args.batch_rows
+                )
             finally:
                 with psycopg.connect(conninfo, autocommit=True) as conn:
                     conn.execute(f'DROP DATABASE IF EXISTS "{url.rsplit("/", 1)[1]}" WITH (FORCE)')
     print()
     print(f"{'backend':<10} {'insert readings/s (median)':>28} {'re-post readings/s (median)':>29}")
     for backend, results in summary.items():
-        print(f"{backend:<10} {statistics.median(results['insert']):>28,.0f} {statistics.median(results['unchanged']):>29,.0f}")
+        print(
+            f"{backend:<10} {statistics.median(results['insert']):>28,.0f} {statistics.median(results['unchanged']):>29,.0f}"
+        )
     return 0
 
 

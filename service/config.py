@@ -18,7 +18,9 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 logger = logging.getLogger(__name__)
 
 # Admin tokens nobody should run with outside local development (compared lower-cased).
-PLACEHOLDER_TOKENS = frozenset({"", "changethis", "changeme", "change-me", "admin", "secret", "password", "token"})
+PLACEHOLDER_TOKENS = frozenset(
+    {"", "changethis", "changeme", "change-me", "admin", "secret", "password", "token"}
+)
 # The shortest admin token accepted outside development (a 32-byte urlsafe token has 43 characters).
 MIN_ADMIN_TOKEN_CHARS = 16
 

@@ -39,7 +39,9 @@ from service.storage.base import Base
 from service.storage.db import make_engine, make_sessionmaker
 
 ADMIN_TOKEN = "test-admin-token-0123456789abcdef"
-POSTGRES_URL = os.environ.get("MODNN_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres")
+POSTGRES_URL = os.environ.get(
+    "MODNN_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
+)
 BACKENDS = ["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)]
 T0 = datetime(2024, 6, 1, 0, 0, tzinfo=UTC)  # a grid-aligned start for test series
 
@@ -100,7 +102,9 @@ def _postgres_checked() -> Callable[[], None]:
     return require
 
 
-def _new_database(kind: str, tmp_dir: Any, require_postgres: Callable[[], None]) -> tuple[str, Callable[[], None]]:
+def _new_database(
+    kind: str, tmp_dir: Any, require_postgres: Callable[[], None]
+) -> tuple[str, Callable[[], None]]:
     """Create an empty database of this kind; return its URL and a function that removes it."""
     if kind == "sqlite":
         path = tmp_dir / f"modnn-{uuid.uuid4().hex[:8]}.db"
@@ -111,7 +115,11 @@ def _new_database(kind: str, tmp_dir: Any, require_postgres: Callable[[], None])
 
 
 @pytest.fixture(scope="session", params=BACKENDS)
-def db_url(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory, _postgres_checked: Callable[[], None]) -> Iterator[str]:
+def db_url(
+    request: pytest.FixtureRequest,
+    tmp_path_factory: pytest.TempPathFactory,
+    _postgres_checked: Callable[[], None],
+) -> Iterator[str]:
     """URL of a database migrated to head, one per backend and test session."""
     url, remove = _new_database(request.param, tmp_path_factory.mktemp("db"), _postgres_checked)
     try:
@@ -238,7 +246,9 @@ def make_building(client: TestClient, admin_headers: dict[str, str]) -> Callable
     """Create a building through the API (defaults: the testbed's settings)."""
 
     def make(name: str = "test house", timezone: str = "Etc/GMT+7", **extra: Any) -> CreatedBuilding:
-        response = client.post("/v1/buildings", json={"name": name, "timezone": timezone, **extra}, headers=admin_headers)
+        response = client.post(
+            "/v1/buildings", json={"name": name, "timezone": timezone, **extra}, headers=admin_headers
+        )
         assert response.status_code == 201, response.text
         body = response.json()
         return CreatedBuilding(id=body["id"], token=body["gateway_token"], body=body)

@@ -22,8 +22,14 @@ from service.storage.db import make_engine, make_sessionmaker
 logger = logging.getLogger(__name__)
 
 OPENAPI_TAGS = [
-    {"name": "buildings", "description": "Buildings, their comfort band, HVAC limits and peak window (admin creates)."},
-    {"name": "readings", "description": "15-minute sensor readings; a reading describes the interval ENDING at its timestamp."},
+    {
+        "name": "buildings",
+        "description": "Buildings, their comfort band, HVAC limits and peak window (admin creates).",
+    },
+    {
+        "name": "readings",
+        "description": "15-minute sensor readings; a reading describes the interval ENDING at its timestamp.",
+    },
     {"name": "forecasts", "description": "Weather forecast issues; the latest issue wins per timestamp."},
     {"name": "operations", "description": "Liveness, readiness and Prometheus metrics."},
 ]

@@ -16,16 +16,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", type=int, default=8000, help="port (default 8000)")
     parser.add_argument("--no-migrate", action="store_true", help="do not apply migrations before serving")
     parser.add_argument(
-        "--no-scheduler", action="store_true", help="do not run the retraining scheduler in this process (reserved)"
+        "--no-scheduler",
+        action="store_true",
+        help="do not run the retraining scheduler in this process (reserved)",
     )
     parser.add_argument(
-        "--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"], help="log level"
+        "--log-level",
+        default="info",
+        choices=["critical", "error", "warning", "info", "debug"],
+        help="log level",
     )
     parser.add_argument("--no-access-log", action="store_true", help="do not log every request")
 
 
 def run(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
     try:
         settings = Settings()
     except ValidationError as exc:

@@ -108,7 +108,11 @@ def validation_details(errors: Sequence[Mapping[str, Any]]) -> list[dict[str, An
         if kind == "json_invalid":
             ctx = err.get("ctx") or {}
             where = loc[1] if len(loc) > 1 else "?"
-            details.append(ErrorDetail(reason=f"invalid JSON: {ctx.get('error', 'decode error')} at position {where}").as_dict())
+            details.append(
+                ErrorDetail(
+                    reason=f"invalid JSON: {ctx.get('error', 'decode error')} at position {where}"
+                ).as_dict()
+            )
             continue
         if loc and loc[0] in ("body", "query", "path", "header", "cookie"):
             loc = loc[1:]
@@ -118,7 +122,9 @@ def validation_details(errors: Sequence[Mapping[str, Any]]) -> list[dict[str, An
                 row, loc = part, loc[i + 1 :]
                 break
         field = ".".join(str(p) for p in loc) or None
-        details.append(ErrorDetail(row=row, field=field, reason=_reason(kind, str(err.get("msg", "")))).as_dict())
+        details.append(
+            ErrorDetail(row=row, field=field, reason=_reason(kind, str(err.get("msg", "")))).as_dict()
+        )
     return details
 
 
@@ -143,7 +149,9 @@ async def _domain_error(_request: Request, exc: Exception) -> JSONResponse:
 async def _request_validation_error(_request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, RequestValidationError)
     details = validation_details(exc.errors())
-    return error_response(422, "validation_error", f"{len(details)} invalid field(s) in request; nothing was written", details)
+    return error_response(
+        422, "validation_error", f"{len(details)} invalid field(s) in request; nothing was written", details
+    )
 
 
 async def _http_error(_request: Request, exc: Exception) -> JSONResponse:

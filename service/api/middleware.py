@@ -32,7 +32,9 @@ class BodySizeLimitMiddleware:
                     declared = 0
                 if declared > limit:
                     response = error_response(
-                        413, "payload_too_large", f"request body of {declared} bytes exceeds {limit} (MODNN_MAX_BODY_BYTES)"
+                        413,
+                        "payload_too_large",
+                        f"request body of {declared} bytes exceeds {limit} (MODNN_MAX_BODY_BYTES)",
                     )
                     await response(scope, receive, send)
                     return
@@ -46,7 +48,9 @@ class BodySizeLimitMiddleware:
                 received += len(message.get("body", b""))
                 if received > limit:
                     # FastAPI re-raises HTTPExceptions from reading the body; errors.py renders it.
-                    raise StarletteHTTPException(413, f"request body exceeds {limit} bytes (MODNN_MAX_BODY_BYTES)")
+                    raise StarletteHTTPException(
+                        413, f"request body exceeds {limit} bytes (MODNN_MAX_BODY_BYTES)"
+                    )
             return message
 
         await self.app(scope, limited_receive, send)

@@ -48,7 +48,8 @@ def ingest(
     """Store one forecast issue atomically and idempotently; return the counts."""
     if issued_at.tzinfo is None or issued_at.utcoffset() is None:
         raise InvalidInputError(
-            "issued_at must be timezone-aware", [ErrorDetail(field="issued_at", reason="must be timezone-aware")]
+            "issued_at must be timezone-aware",
+            [ErrorDetail(field="issued_at", reason="must be timezone-aware")],
         )
     issued_at = issued_at.astimezone(UTC)
     stamps = check_timestamps([p.timestamp for p in points])
@@ -77,7 +78,9 @@ def _check_values(points: Sequence[ForecastPointLike]) -> None:
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
                 details.append(ErrorDetail(row=row, field=field, reason="must be a finite number"))
             elif not low <= value <= high:
-                details.append(ErrorDetail(row=row, field=field, reason=f"must be within [{low:g}, {high:g}]"))
+                details.append(
+                    ErrorDetail(row=row, field=field, reason=f"must be within [{low:g}, {high:g}]")
+                )
     if details:
         raise InvalidInputError(f"{len(details)} invalid value(s) in forecast; nothing was written", details)
 
@@ -107,8 +110,14 @@ def _upsert(
         old = existing.get(ts)
         if old is None:
             inserts.append(
-                {"building_id": building_id, "ts": ts, "issued_at": issued_at, "outdoor_temp_c": outdoor,
-                 "solar_w_m2": solar, "created_at": now}
+                {
+                    "building_id": building_id,
+                    "ts": ts,
+                    "issued_at": issued_at,
+                    "outdoor_temp_c": outdoor,
+                    "solar_w_m2": solar,
+                    "created_at": now,
+                }
             )
         elif old == (outdoor, solar):
             unchanged += 1
@@ -117,7 +126,7 @@ def _upsert(
     if inserts:
         session.execute(insert(table), inserts)
     if updates:
-        stmt = (
+        update_stmt = (
             update(table)
             .where(
                 table.c.building_id == building_id,
@@ -126,7 +135,7 @@ def _upsert(
             )
             .values(outdoor_temp_c=bindparam("outdoor_temp_c"), solar_w_m2=bindparam("solar_w_m2"))
         )
-        session.execute(stmt, updates)
+        session.execute(update_stmt, updates)
     return IngestResult(inserted=len(inserts), updated=len(updates), unchanged=unchanged)
 
 

@@ -83,7 +83,11 @@ class Histogram:
     kind = "histogram"
 
     def __init__(
-        self, name: str, help_: str, labelnames: Sequence[str] = (), buckets: Sequence[float] = DEFAULT_LATENCY_BUCKETS_S
+        self,
+        name: str,
+        help_: str,
+        labelnames: Sequence[str] = (),
+        buckets: Sequence[float] = DEFAULT_LATENCY_BUCKETS_S,
     ) -> None:
         self.name, self.help, self.labelnames = name, help_, tuple(labelnames)
         self.buckets = tuple(sorted(buckets)) + (math.inf,)
@@ -138,7 +142,11 @@ class Registry:
         return self._register(Counter(name, help_, labelnames))  # type: ignore[return-value]
 
     def histogram(
-        self, name: str, help_: str, labelnames: Sequence[str] = (), buckets: Sequence[float] = DEFAULT_LATENCY_BUCKETS_S
+        self,
+        name: str,
+        help_: str,
+        labelnames: Sequence[str] = (),
+        buckets: Sequence[float] = DEFAULT_LATENCY_BUCKETS_S,
     ) -> Histogram:
         """Register (or return the already registered) histogram ``name``."""
         return self._register(Histogram(name, help_, labelnames, buckets))  # type: ignore[return-value]
@@ -174,15 +182,18 @@ class Metrics:
     def __init__(self) -> None:
         self.registry = Registry()
         self.http_requests = self.registry.counter(
-            "modnn_http_requests_total", "HTTP requests by method, route template and status.",
+            "modnn_http_requests_total",
+            "HTTP requests by method, route template and status.",
             ("method", "route", "status"),
         )
         self.http_latency = self.registry.histogram(
-            "modnn_http_request_duration_seconds", "HTTP request latency by method and route template.",
+            "modnn_http_request_duration_seconds",
+            "HTTP request latency by method and route template.",
             ("method", "route"),
         )
         self.readings_ingested = self.registry.counter(
-            "modnn_readings_ingested_total", "Readings received, by outcome (inserted, updated, unchanged).",
+            "modnn_readings_ingested_total",
+            "Readings received, by outcome (inserted, updated, unchanged).",
             ("result",),
         )
         self.forecast_points_ingested = self.registry.counter(

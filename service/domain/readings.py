@@ -26,8 +26,8 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service.domain.errors import ErrorDetail, InvalidInputError
-from service.storage.base import utcnow
 from service.storage import bulk
+from service.storage.base import utcnow
 from service.storage.db import begin_write
 from service.storage.models import Reading
 
@@ -78,7 +78,9 @@ def is_on_grid(ts: datetime) -> bool:
     return ts.microsecond == 0 and int(ts.timestamp()) % STEP_S == 0
 
 
-def check_timestamps(timestamps: Sequence[datetime], *, latest_allowed: datetime | None = None) -> list[datetime]:
+def check_timestamps(
+    timestamps: Sequence[datetime], *, latest_allowed: datetime | None = None
+) -> list[datetime]:
     """Check a batch's timestamps (aware, on grid, not too far ahead, unique); return them in UTC.
 
     Raises InvalidInputError listing every bad row (``field`` "timestamp").
@@ -108,7 +110,9 @@ def check_timestamps(timestamps: Sequence[datetime], *, latest_allowed: datetime
         first = seen.setdefault(ts, row)
         if first != row:
             details.append(
-                ErrorDetail(row=row, field="timestamp", reason=f"duplicate timestamp in batch (same as row {first})")
+                ErrorDetail(
+                    row=row, field="timestamp", reason=f"duplicate timestamp in batch (same as row {first})"
+                )
             )
     if details:
         raise InvalidInputError(f"{len(details)} invalid row(s) in batch; nothing was written", details)
@@ -124,7 +128,9 @@ def check_values(readings: Sequence[ReadingLike]) -> None:
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
                 details.append(ErrorDetail(row=row, field=field, reason="must be a finite number"))
             elif not low <= value <= high:
-                details.append(ErrorDetail(row=row, field=field, reason=f"must be within [{low:g}, {high:g}]"))
+                details.append(
+                    ErrorDetail(row=row, field=field, reason=f"must be within [{low:g}, {high:g}]")
+                )
     if details:
         raise InvalidInputError(f"{len(details)} invalid value(s) in batch; nothing was written", details)
 
@@ -147,7 +153,7 @@ def ingest(
     stamps = check_timestamps([r.timestamp for r in readings], latest_allowed=now + max_future)
     if not values_checked:
         check_values(readings)
-    incoming = {
+    incoming: dict[datetime, tuple[float, ...]] = {
         ts: (
             float(r.zone_temp_c),
             float(r.outdoor_temp_c),
@@ -168,7 +174,9 @@ def ingest(
             session.rollback()
             if attempt == _MAX_ATTEMPTS:
                 raise
-            logger.info("readings batch for %s raced a concurrent insert; retrying (%d)", building_id, attempt)
+            logger.info(
+                "readings batch for %s raced a concurrent insert; retrying (%d)", building_id, attempt
+            )
     raise AssertionError("unreachable")
 
 
@@ -216,7 +224,9 @@ def _existing_values(
         # Dense batch (the usual case): one PK range scan.
         statements = [base.where(table.c.ts >= low, table.c.ts <= high)]
     else:
-        statements = [base.where(table.c.ts.in_(stamps[i : i + _IN_CHUNK])) for i in range(0, len(stamps), _IN_CHUNK)]
+        statements = [
+            base.where(table.c.ts.in_(stamps[i : i + _IN_CHUNK])) for i in range(0, len(stamps), _IN_CHUNK)
+        ]
     wanted = set(stamps)
     existing: dict[datetime, tuple[float, ...]] = {}
     for stmt in statements:

@@ -28,7 +28,9 @@ from sqlalchemy.engine import Connection, Dialect
 from sqlalchemy.orm import Session
 
 
-def insert_rows(session: Session, table: Table, columns: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
+def insert_rows(
+    session: Session, table: Table, columns: Sequence[str], rows: Sequence[Sequence[Any]]
+) -> None:
     """INSERT ``rows`` (tuples in ``columns`` order) into ``table`` in one driver call."""
     if not rows:
         return
@@ -38,10 +40,16 @@ def insert_rows(session: Session, table: Table, columns: Sequence[str], rows: Se
     names = ", ".join(_quote(dialect, c) for c in columns)
     if dialect.name == "postgresql":
         arrays = _pg_arrays(dialect, table, columns)
-        conn.exec_driver_sql(f"INSERT INTO {target} ({names}) SELECT * FROM unnest({arrays})", _pg_columns(rows))
+        conn.exec_driver_sql(
+            f"INSERT INTO {target} ({names}) SELECT * FROM unnest({arrays})", _pg_columns(rows)
+        )
         return
     placeholders = ", ".join(_placeholder(dialect) for _ in columns)
-    _executemany(conn, f"INSERT INTO {target} ({names}) VALUES ({placeholders})", _processed(dialect, table, columns, rows))
+    _executemany(
+        conn,
+        f"INSERT INTO {target} ({names}) VALUES ({placeholders})",
+        _processed(dialect, table, columns, rows),
+    )
 
 
 def update_rows(
@@ -105,7 +113,9 @@ def _pg_array_literal(values: Sequence[Any]) -> str | list[Any]:
     return list(values)
 
 
-def _processed(dialect: Dialect, table: Table, columns: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[tuple[Any, ...]]:
+def _processed(
+    dialect: Dialect, table: Table, columns: Sequence[str], rows: Sequence[Sequence[Any]]
+) -> list[tuple[Any, ...]]:
     processors = [table.c[c].type._cached_bind_processor(dialect) for c in columns]
     if not any(processors):
         return [tuple(row) for row in rows]

@@ -10,7 +10,9 @@ from service.storage.db import make_engine
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--database-url", help="SQLAlchemy URL (default: MODNN_DATABASE_URL or the SQLite file)")
+    parser.add_argument(
+        "--database-url", help="SQLAlchemy URL (default: MODNN_DATABASE_URL or the SQLite file)"
+    )
     parser.add_argument("--revision", default="head", help="target revision (default: head)")
 
 

@@ -6,7 +6,10 @@ import pytest
 
 from tests.conftest import T0, readings_series
 
-FORECAST = {"issued_at": T0.isoformat(), "points": [{"timestamp": T0.isoformat(), "outdoor_temp_c": 30, "solar_w_m2": 0}]}
+FORECAST = {
+    "issued_at": T0.isoformat(),
+    "points": [{"timestamp": T0.isoformat(), "outdoor_temp_c": 30, "solar_w_m2": 0}],
+}
 
 
 def requests_on(building_id: str) -> list[tuple[str, str, dict | None]]:
@@ -25,8 +28,13 @@ def test_gateway_a_cannot_read_or_write_building_b(client, make_building) -> Non
     for method, url, body in requests_on(b.id):
         response = client.request(method, url, json=body, headers=a.headers)
         assert response.status_code == 403, (method, url)
-        assert response.json() == {"error": {
-            "code": "forbidden", "message": "this token does not grant access to this building", "details": []}}
+        assert response.json() == {
+            "error": {
+                "code": "forbidden",
+                "message": "this token does not grant access to this building",
+                "details": [],
+            }
+        }
     for method, url, body in requests_on(a.id):
         assert client.request(method, url, json=body, headers=a.headers).status_code == 200, (method, url)
     assert client.get(b.url("/readings"), headers=b.headers).json()["readings"] == []
@@ -47,14 +55,21 @@ def test_gateway_cannot_create_buildings(client, make_building) -> None:  # type
     a = make_building("a")
     response = client.post("/v1/buildings", json={"name": "x", "timezone": "UTC"}, headers=a.headers)
     assert response.status_code == 403
-    assert response.json() == {"error": {"code": "forbidden", "message": "this operation needs the admin token", "details": []}}
+    assert response.json() == {
+        "error": {"code": "forbidden", "message": "this operation needs the admin token", "details": []}
+    }
 
 
-@pytest.mark.parametrize("headers", [{}, {"Authorization": "Basic dXNlcjpwYXNz"}, {"Authorization": "Bearer"}])
+@pytest.mark.parametrize(
+    "headers", [{}, {"Authorization": "Basic dXNlcjpwYXNz"}, {"Authorization": "Bearer"}]
+)
 def test_no_bearer_token_is_401(client, make_building, headers) -> None:  # type: ignore[no-untyped-def]
     a = make_building("a")
-    for method, url, body in [("POST", "/v1/buildings", {"name": "x", "timezone": "UTC"}), ("GET", "/v1/buildings", None),
-                              *requests_on(a.id)]:
+    for method, url, body in [
+        ("POST", "/v1/buildings", {"name": "x", "timezone": "UTC"}),
+        ("GET", "/v1/buildings", None),
+        *requests_on(a.id),
+    ]:
         response = client.request(method, url, json=body, headers=headers)
         assert response.status_code == 401, (method, url)
         assert response.headers["WWW-Authenticate"] == "Bearer"
@@ -64,7 +79,10 @@ def test_no_bearer_token_is_401(client, make_building, headers) -> None:  # type
 def test_unknown_token_is_403(client, make_building) -> None:  # type: ignore[no-untyped-def]
     a = make_building("a")
     wrong = {"Authorization": "Bearer mgw_not-a-real-token"}
-    for method, url, body in [("POST", "/v1/buildings", {"name": "x", "timezone": "UTC"}), *requests_on(a.id)]:
+    for method, url, body in [
+        ("POST", "/v1/buildings", {"name": "x", "timezone": "UTC"}),
+        *requests_on(a.id),
+    ]:
         response = client.request(method, url, json=body, headers=wrong)
         assert response.status_code == 403, (method, url)
         assert response.json()["error"]["code"] == "forbidden"

@@ -12,20 +12,27 @@ from service.storage.models import Building
 
 
 def test_create_with_defaults(client, admin_headers, engine: Engine) -> None:  # type: ignore[no-untyped-def]
-    response = client.post("/v1/buildings", json={"name": " Denver house ", "timezone": "America/Denver"},
-                           headers=admin_headers)
+    response = client.post(
+        "/v1/buildings", json={"name": " Denver house ", "timezone": "America/Denver"}, headers=admin_headers
+    )
     assert response.status_code == 201
     body = response.json()
     assert body["name"] == "Denver house"
-    assert body["comfort"] == {"occupied_lower_c": 18.0, "occupied_upper_c": 24.0,
-                               "unoccupied_lower_c": 18.0, "unoccupied_upper_c": 32.0}
+    assert body["comfort"] == {
+        "occupied_lower_c": 18.0,
+        "occupied_upper_c": 24.0,
+        "unoccupied_lower_c": 18.0,
+        "unoccupied_upper_c": 32.0,
+    }
     assert body["hvac"] == {"supply_air_temp_c": 13.0, "airflow_min_m3s": 0.0, "airflow_max_m3s": 0.16}
     assert body["peak"] == {"start": "15:00", "end": "18:00"}
     assert body["created_at"].endswith("Z")
     token = body["gateway_token"]
     assert len(token) > 40
     with engine.connect() as conn:
-        stored_hash = conn.execute(select(Building.gateway_token_hash).where(Building.id == body["id"])).scalar_one()
+        stored_hash = conn.execute(
+            select(Building.gateway_token_hash).where(Building.id == body["id"])
+        ).scalar_one()
     assert stored_hash == hash_token(token) and token not in stored_hash  # only the hash is kept
 
 
@@ -54,18 +61,32 @@ def test_create_with_settings_and_read_back(client, admin_headers) -> None:  # t
         ({"timezone": "Mars/Olympus"}, "timezone", "unknown IANA time zone 'Mars/Olympus'"),
         ({"timezone": "../../etc/passwd"}, "timezone", None),
         ({"name": ""}, "name", None),
-        ({"comfort": {"occupied_lower_c": 25, "occupied_upper_c": 24}}, "comfort",
-         "occupied_lower_c must be below occupied_upper_c"),
-        ({"hvac": {"airflow_min_m3s": 0.2, "airflow_max_m3s": 0.16}}, "hvac", "airflow_min_m3s must be below airflow_max_m3s"),
+        (
+            {"comfort": {"occupied_lower_c": 25, "occupied_upper_c": 24}},
+            "comfort",
+            "occupied_lower_c must be below occupied_upper_c",
+        ),
+        (
+            {"hvac": {"airflow_min_m3s": 0.2, "airflow_max_m3s": 0.16}},
+            "hvac",
+            "airflow_min_m3s must be below airflow_max_m3s",
+        ),
         ({"hvac": {"airflow_max_m3s": -1}}, "hvac.airflow_max_m3s", None),
-        ({"peak": {"start": "18:00", "end": "15:00"}}, "peak",
-         "start must be before end (the window cannot wrap midnight)"),
+        (
+            {"peak": {"start": "18:00", "end": "15:00"}},
+            "peak",
+            "start must be before end (the window cannot wrap midnight)",
+        ),
         ({"peak": {"start": "25:00"}}, "peak.start", None),
         ({"colour": "red"}, "colour", "unknown field"),
     ],
 )
-def test_create_validation(client, admin_headers, patch: dict[str, Any], field: str, reason: str | None) -> None:  # type: ignore[no-untyped-def]
-    response = client.post("/v1/buildings", json={"name": "b", "timezone": "UTC", **patch}, headers=admin_headers)
+def test_create_validation(
+    client, admin_headers, patch: dict[str, Any], field: str, reason: str | None
+) -> None:  # type: ignore[no-untyped-def]
+    response = client.post(
+        "/v1/buildings", json={"name": "b", "timezone": "UTC", **patch}, headers=admin_headers
+    )
     assert response.status_code == 422, response.text
     detail = response.json()["error"]["details"][0]
     assert detail["field"] == field and detail["row"] is None
@@ -79,10 +100,17 @@ def test_list_admin_sees_all_gateway_sees_its_own(client, admin_headers, make_bu
     assert [x["id"] for x in everything] == [a.id, b.id]
     own = client.get("/v1/buildings", headers=a.headers).json()["buildings"]
     assert [x["id"] for x in own] == [a.id]
-    assert client.get("/v1/buildings", params={"limit": 1, "offset": 1}, headers=admin_headers).json()["buildings"][0]["id"] == b.id
+    assert (
+        client.get("/v1/buildings", params={"limit": 1, "offset": 1}, headers=admin_headers).json()[
+            "buildings"
+        ][0]["id"]
+        == b.id
+    )
 
 
 def test_unknown_building_is_404(client, admin_headers) -> None:  # type: ignore[no-untyped-def]
     response = client.get("/v1/buildings/does-not-exist", headers=admin_headers)
     assert response.status_code == 404
-    assert response.json() == {"error": {"code": "not_found", "message": "building 'does-not-exist' not found", "details": []}}
+    assert response.json() == {
+        "error": {"code": "not_found", "message": "building 'does-not-exist' not found", "details": []}
+    }

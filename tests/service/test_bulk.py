@@ -12,26 +12,58 @@ from service.storage.models import Building, Reading
 
 
 def _building_row(id_: str, name: str, created_at: datetime) -> tuple[object, ...]:
-    return (id_, name, "UTC", 18.0, 24.0, 18.0, 32.0, 13.0, 0.0, 0.16, time(15), time(18), "h" + id_, created_at)
+    return (
+        id_,
+        name,
+        "UTC",
+        18.0,
+        24.0,
+        18.0,
+        32.0,
+        13.0,
+        0.0,
+        0.16,
+        time(15),
+        time(18),
+        "h" + id_,
+        created_at,
+    )
 
 
-COLUMNS = ("id", "name", "timezone", "comfort_occupied_lower_c", "comfort_occupied_upper_c",
-           "comfort_unoccupied_lower_c", "comfort_unoccupied_upper_c", "hvac_supply_air_temp_c",
-           "hvac_airflow_min_m3s", "hvac_airflow_max_m3s", "peak_start", "peak_end", "gateway_token_hash", "created_at")
+COLUMNS = (
+    "id",
+    "name",
+    "timezone",
+    "comfort_occupied_lower_c",
+    "comfort_occupied_upper_c",
+    "comfort_unoccupied_lower_c",
+    "comfort_unoccupied_upper_c",
+    "hvac_supply_air_temp_c",
+    "hvac_airflow_min_m3s",
+    "hvac_airflow_max_m3s",
+    "peak_start",
+    "peak_end",
+    "gateway_token_hash",
+    "created_at",
+)
 
 
 def test_insert_and_update_round_trip_awkward_values(session: Session) -> None:
     table = Building.__table__
-    names = ['plain', 'with "quotes", commas {braces}', "back\\slash", "unicodé ☀", "NULL", ""]
+    names = ["plain", 'with "quotes", commas {braces}', "back\\slash", "unicodé ☀", "NULL", ""]
     created = datetime(2024, 6, 1, 12, 0, 0, 123456, tzinfo=timezone(timedelta(hours=-7)))
-    bulk.insert_rows(session, table, COLUMNS, [_building_row(str(i), n, created) for i, n in enumerate(names)])
+    bulk.insert_rows(
+        session, table, COLUMNS, [_building_row(str(i), n, created) for i, n in enumerate(names)]
+    )
     session.commit()
-    got = session.execute(select(Building.name, Building.created_at, Building.peak_start).order_by(Building.id)).all()
+    got = session.execute(
+        select(Building.name, Building.created_at, Building.peak_start).order_by(Building.id)
+    ).all()
     assert [g[0] for g in got] == names
     assert {g[1] for g in got} == {created} and got[0][1].tzinfo is UTC
     assert got[0][2] == time(15)
 
-    bulk.update_rows(session, table, ("id",), ("name",), [("1", "renamed \"x\""), ("4", "{also}")])
+    bulk.update_rows(session, table, ("id",), ("name",), [("1", 'renamed "x"'), ("4", "{also}")])
     session.commit()
     session.expire_all()
     assert session.get(Building, "1").name == 'renamed "x"'  # type: ignore[union-attr]
@@ -40,11 +72,23 @@ def test_insert_and_update_round_trip_awkward_values(session: Session) -> None:
 
 
 def test_floats_round_trip_exactly(session: Session) -> None:
-    bulk.insert_rows(session, Building.__table__, COLUMNS, [_building_row("b", "b", datetime(2024, 1, 1, tzinfo=UTC))])
+    bulk.insert_rows(
+        session, Building.__table__, COLUMNS, [_building_row("b", "b", datetime(2024, 1, 1, tzinfo=UTC))]
+    )
     values = [0.1, 1 / 3, -1234.5678901234567, 1e-300, 5e-324, 99999.99999999999, 0.0, -0.0]
     t0 = datetime(2024, 6, 1, tzinfo=UTC)
-    cols = ("building_id", "ts", "zone_temp_c", "outdoor_temp_c", "solar_w_m2", "occupancy", "hvac_power_w",
-            "supply_airflow_m3s", "created_at", "updated_at")
+    cols = (
+        "building_id",
+        "ts",
+        "zone_temp_c",
+        "outdoor_temp_c",
+        "solar_w_m2",
+        "occupancy",
+        "hvac_power_w",
+        "supply_airflow_m3s",
+        "created_at",
+        "updated_at",
+    )
     rows = [("b", t0 + timedelta(minutes=15 * i), v, v, v, v, v, v, t0, t0) for i, v in enumerate(values)]
     bulk.insert_rows(session, Reading.__table__, cols, rows)
     session.commit()

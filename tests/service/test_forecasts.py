@@ -35,7 +35,9 @@ def building_id(session: Session) -> str:
 def test_latest_issue_wins_per_timestamp(session: Session, building_id: str) -> None:
     # Issue at 00:00 covers 00:00-06:00 at 20 C; issue at 02:00 covers 02:00-08:00 at 25 C.
     forecasts.ingest(session, building_id=building_id, issued_at=T0, points=issue(T0, 6, 20.0))
-    forecasts.ingest(session, building_id=building_id, issued_at=T0 + 2 * H, points=issue(T0 + 2 * H, 6, 25.0))
+    forecasts.ingest(
+        session, building_id=building_id, issued_at=T0 + 2 * H, points=issue(T0 + 2 * H, 6, 25.0)
+    )
     got = forecasts.get_forecast(session, building_id=building_id, start=T0, end=T0 + 8 * H)
     assert [p.ts for p in got] == [T0 + timedelta(minutes=15 * i) for i in range(32)]
     assert [p.outdoor_temp_c for p in got] == [20.0] * 8 + [25.0] * 24
@@ -45,18 +47,28 @@ def test_latest_issue_wins_per_timestamp(session: Session, building_id: str) -> 
 def test_as_of_replays_what_was_known(session: Session, building_id: str) -> None:
     forecasts.ingest(session, building_id=building_id, issued_at=T0, points=issue(T0, 4, 20.0))
     forecasts.ingest(session, building_id=building_id, issued_at=T0 + H, points=issue(T0, 4, 22.0))
-    then = forecasts.get_forecast(session, building_id=building_id, start=T0, end=T0 + 4 * H, as_of=T0 + timedelta(minutes=30))
+    then = forecasts.get_forecast(
+        session, building_id=building_id, start=T0, end=T0 + 4 * H, as_of=T0 + timedelta(minutes=30)
+    )
     assert {p.outdoor_temp_c for p in then} == {20.0}
     now = forecasts.get_forecast(session, building_id=building_id, start=T0, end=T0 + 4 * H)
     assert {p.outdoor_temp_c for p in now} == {22.0}
 
 
-def test_reposting_an_issue_is_idempotent_and_a_correction_updates(session: Session, building_id: str) -> None:
+def test_reposting_an_issue_is_idempotent_and_a_correction_updates(
+    session: Session, building_id: str
+) -> None:
     points = issue(T0, 1, 20.0)
-    assert forecasts.ingest(session, building_id=building_id, issued_at=T0, points=points) == IngestResult(4, 0, 0)
-    assert forecasts.ingest(session, building_id=building_id, issued_at=T0, points=points) == IngestResult(0, 0, 4)
+    assert forecasts.ingest(session, building_id=building_id, issued_at=T0, points=points) == IngestResult(
+        4, 0, 0
+    )
+    assert forecasts.ingest(session, building_id=building_id, issued_at=T0, points=points) == IngestResult(
+        0, 0, 4
+    )
     corrected = [P(points[0].timestamp, 21.0)] + points[1:]
-    assert forecasts.ingest(session, building_id=building_id, issued_at=T0, points=corrected) == IngestResult(0, 1, 3)
+    assert forecasts.ingest(session, building_id=building_id, issued_at=T0, points=corrected) == IngestResult(
+        0, 1, 3
+    )
     got = forecasts.get_forecast(session, building_id=building_id, start=T0, end=T0 + H)
     assert [p.outdoor_temp_c for p in got] == [21.0, 20.0, 20.0, 20.0]
 
@@ -73,8 +85,11 @@ def test_bad_points_reject_the_issue(session: Session, building_id: str) -> None
         forecasts.ingest(session, building_id=building_id, issued_at=T0, points=points)
     assert [d.as_dict() for d in info.value.details] == [
         {"row": 4, "field": "timestamp", "reason": "duplicate timestamp in batch (same as row 0)"},
-        {"row": 5, "field": "timestamp",
-         "reason": "timestamp must be on the 15-minute grid (minute 00/15/30/45, zero seconds)"},
+        {
+            "row": 5,
+            "field": "timestamp",
+            "reason": "timestamp must be on the 15-minute grid (minute 00/15/30/45, zero seconds)",
+        },
     ]
     with pytest.raises(InvalidInputError) as info:
         forecasts.ingest(session, building_id=building_id, issued_at=T0, points=[P(T0, 99.0)])
@@ -87,29 +102,68 @@ def test_bad_points_reject_the_issue(session: Session, building_id: str) -> None
 def test_forecast_api_round_trip(client, make_building) -> None:  # type: ignore[no-untyped-def]
     b = make_building()
     url = b.url("/forecasts")
-    early = {"issued_at": "2024-05-31T17:00:00-07:00",
-             "points": [{"timestamp": (T0 + timedelta(minutes=15 * i)).isoformat(), "outdoor_temp_c": 20, "solar_w_m2": 0}
-                        for i in range(8)]}
-    late = {"issued_at": "2024-06-01T01:00:00Z",
-            "points": [{"timestamp": (T0 + H + timedelta(minutes=15 * i)).isoformat(), "outdoor_temp_c": 24, "solar_w_m2": 10}
-                       for i in range(8)]}
-    assert client.post(url, json=early, headers=b.headers).json() == {"inserted": 8, "updated": 0, "unchanged": 0}
-    assert client.post(url, json=late, headers=b.headers).json() == {"inserted": 8, "updated": 0, "unchanged": 0}
-    assert client.post(url, json=late, headers=b.headers).json() == {"inserted": 0, "updated": 0, "unchanged": 8}
-    got = client.get(url, params={"start": T0.isoformat(), "end": (T0 + 3 * H).isoformat()}, headers=b.headers).json()
+    early = {
+        "issued_at": "2024-05-31T17:00:00-07:00",
+        "points": [
+            {"timestamp": (T0 + timedelta(minutes=15 * i)).isoformat(), "outdoor_temp_c": 20, "solar_w_m2": 0}
+            for i in range(8)
+        ],
+    }
+    late = {
+        "issued_at": "2024-06-01T01:00:00Z",
+        "points": [
+            {
+                "timestamp": (T0 + H + timedelta(minutes=15 * i)).isoformat(),
+                "outdoor_temp_c": 24,
+                "solar_w_m2": 10,
+            }
+            for i in range(8)
+        ],
+    }
+    assert client.post(url, json=early, headers=b.headers).json() == {
+        "inserted": 8,
+        "updated": 0,
+        "unchanged": 0,
+    }
+    assert client.post(url, json=late, headers=b.headers).json() == {
+        "inserted": 8,
+        "updated": 0,
+        "unchanged": 0,
+    }
+    assert client.post(url, json=late, headers=b.headers).json() == {
+        "inserted": 0,
+        "updated": 0,
+        "unchanged": 8,
+    }
+    got = client.get(
+        url, params={"start": T0.isoformat(), "end": (T0 + 3 * H).isoformat()}, headers=b.headers
+    ).json()
     assert [p["outdoor_temp_c"] for p in got["points"]] == [20] * 4 + [24] * 8
-    assert got["points"][0] == {"timestamp": "2024-06-01T00:00:00Z", "outdoor_temp_c": 20.0, "solar_w_m2": 0.0,
-                                "issued_at": "2024-06-01T00:00:00Z"}
+    assert got["points"][0] == {
+        "timestamp": "2024-06-01T00:00:00Z",
+        "outdoor_temp_c": 20.0,
+        "solar_w_m2": 0.0,
+        "issued_at": "2024-06-01T00:00:00Z",
+    }
 
 
 def test_forecast_api_validation(client, make_building) -> None:  # type: ignore[no-untyped-def]
     b = make_building()
     url = b.url("/forecasts")
-    bad = {"issued_at": "2024-06-01T00:00:00", "points": [{"timestamp": "2024-06-01T00:00:00Z", "outdoor_temp_c": 20,
-                                                           "solar_w_m2": 2000, "wind": 3}]}
+    bad = {
+        "issued_at": "2024-06-01T00:00:00",
+        "points": [
+            {"timestamp": "2024-06-01T00:00:00Z", "outdoor_temp_c": 20, "solar_w_m2": 2000, "wind": 3}
+        ],
+    }
     response = client.post(url, json=bad, headers=b.headers)
     assert response.status_code == 422
     assert [(d["row"], d["field"]) for d in response.json()["error"]["details"]] == [
-        (None, "issued_at"), (0, "solar_w_m2"), (0, "wind")]
-    response = client.get(url, params={"start": "2024-06-01T00:00:00Z", "end": "2024-09-01T00:00:00Z"}, headers=b.headers)
+        (None, "issued_at"),
+        (0, "solar_w_m2"),
+        (0, "wind"),
+    ]
+    response = client.get(
+        url, params={"start": "2024-06-01T00:00:00Z", "end": "2024-09-01T00:00:00Z"}, headers=b.headers
+    )
     assert response.status_code == 422 and response.json()["error"]["details"][0]["field"] == "end"

@@ -44,7 +44,11 @@ def test_constraint_names_follow_the_naming_convention(engine) -> None:  # type:
     insp = inspect(engine)
     assert insp.get_pk_constraint("readings")["name"] == "pk_readings"
     assert insp.get_pk_constraint("readings")["constrained_columns"] == ["building_id", "ts"]
-    assert insp.get_pk_constraint("forecast_points")["constrained_columns"] == ["building_id", "ts", "issued_at"]
+    assert insp.get_pk_constraint("forecast_points")["constrained_columns"] == [
+        "building_id",
+        "ts",
+        "issued_at",
+    ]
     fks = {fk["name"] for fk in insp.get_foreign_keys("readings")}
     assert fks == {"fk_readings_building_id_buildings"}
     uniques = {uq["name"] for uq in insp.get_unique_constraints("buildings")}

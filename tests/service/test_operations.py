@@ -22,31 +22,44 @@ def test_readyz_when_not_migrated(settings_factory, fresh_db_url) -> None:  # ty
     with TestClient(app) as client:
         response = client.get("/readyz")
     assert response.status_code == 503
-    assert response.json() == {"error": {
-        "code": "not_migrated", "message": "database at revision None, code expects 0001: run 'modnn migrate'",
-        "details": []}}
+    assert response.json() == {
+        "error": {
+            "code": "not_migrated",
+            "message": "database at revision None, code expects 0001: run 'modnn migrate'",
+            "details": [],
+        }
+    }
 
 
 def test_readyz_and_requests_when_database_is_down(settings_factory, admin_headers) -> None:  # type: ignore[no-untyped-def]
     from service.api.app import create_app
 
     # A port nothing listens on: connection refused at once.
-    app = create_app(settings_factory(database_url="postgresql+psycopg://postgres@127.0.0.1:1/none?connect_timeout=2"))
+    app = create_app(
+        settings_factory(database_url="postgresql+psycopg://postgres@127.0.0.1:1/none?connect_timeout=2")
+    )
     with TestClient(app) as client:
         ready = client.get("/readyz")
         assert ready.status_code == 503 and ready.json()["error"]["code"] == "database_unavailable"
         assert client.get("/healthz").status_code == 200  # alive all the same
-        response = client.post("/v1/buildings/x/readings", json={"readings": readings_series(2)},
-                               headers={"Authorization": "Bearer mgw_x"})
+        response = client.post(
+            "/v1/buildings/x/readings",
+            json={"readings": readings_series(2)},
+            headers={"Authorization": "Bearer mgw_x"},
+        )
         assert response.status_code == 503
         assert response.json()["error"]["code"] == "database_unavailable"
 
 
 def test_framework_errors_have_the_error_shape(client) -> None:  # type: ignore[no-untyped-def]
-    assert client.get("/v1/nothing-here").json() == {"error": {"code": "not_found", "message": "Not Found", "details": []}}
+    assert client.get("/v1/nothing-here").json() == {
+        "error": {"code": "not_found", "message": "Not Found", "details": []}
+    }
     response = client.delete("/v1/buildings")
     assert response.status_code == 405
-    assert response.json() == {"error": {"code": "method_not_allowed", "message": "Method Not Allowed", "details": []}}
+    assert response.json() == {
+        "error": {"code": "method_not_allowed", "message": "Method Not Allowed", "details": []}
+    }
     assert response.headers["allow"]  # Starlette names the methods of the matching route
 
 
@@ -58,14 +71,18 @@ def test_metrics_exposition(client, make_building) -> None:  # type: ignore[no-u
     assert response.status_code == 200
     assert response.headers["content-type"].startswith("text/plain; version=0.0.4")
     text = response.text
-    assert 'modnn_http_requests_total{method="POST",route="/v1/buildings/{building_id}/readings",status="200"} 1' in text
+    assert (
+        'modnn_http_requests_total{method="POST",route="/v1/buildings/{building_id}/readings",status="200"} 1'
+        in text
+    )
     assert 'modnn_http_requests_total{method="GET",route="unmatched",status="404"} 1' in text
     assert 'modnn_readings_ingested_total{result="inserted"} 3' in text
     assert 'modnn_decisions_total{source="fallback"} 0' in text
     assert 'modnn_decisions_total{source="policy"} 0' in text
     assert re.search(
         r'modnn_http_request_duration_seconds_bucket\{method="POST",route="/v1/buildings/\{building_id\}/readings",le="\+Inf"\} 1',
-        text)
+        text,
+    )
     assert "# TYPE modnn_http_request_duration_seconds histogram" in text
     # Every sample line parses as `name{labels} value`.
     for line in text.splitlines():
@@ -90,7 +107,9 @@ def test_openapi_has_tags_examples_and_error_model(client) -> None:  # type: ign
     post = spec["paths"]["/v1/buildings/{building_id}/readings"]["post"]
     assert post["tags"] == ["readings"]
     assert {"401", "403", "413", "422", "503"} <= set(post["responses"])
-    assert post["responses"]["422"]["content"]["application/json"]["schema"]["$ref"].endswith("/ErrorResponse")
+    assert post["responses"]["422"]["content"]["application/json"]["schema"]["$ref"].endswith(
+        "/ErrorResponse"
+    )
     schemas = spec["components"]["schemas"]
     assert schemas["ReadingCreate"]["additionalProperties"] is False
     assert schemas["ReadingCreate"]["examples"][0]["zone_temp_c"] == 24.3

@@ -17,9 +17,17 @@ from tests.conftest import T0, reading, readings_series
 def stored(engine: Engine, building_id: str) -> list[tuple[Any, ...]]:
     with engine.connect() as conn:
         rows = conn.execute(
-            select(Reading.ts, Reading.zone_temp_c, Reading.outdoor_temp_c, Reading.solar_w_m2, Reading.occupancy,
-                   Reading.hvac_power_w, Reading.supply_airflow_m3s)
-            .where(Reading.building_id == building_id).order_by(Reading.ts)
+            select(
+                Reading.ts,
+                Reading.zone_temp_c,
+                Reading.outdoor_temp_c,
+                Reading.solar_w_m2,
+                Reading.occupancy,
+                Reading.hvac_power_w,
+                Reading.supply_airflow_m3s,
+            )
+            .where(Reading.building_id == building_id)
+            .order_by(Reading.ts)
         ).all()
     return [tuple(r) for r in rows]
 
@@ -48,7 +56,12 @@ def test_changed_and_new_rows_are_counted(client, building, engine: Engine) -> N
     rows = readings_series(4)
     post(client, building, rows)
     batch = [dict(rows[0], zone_temp_c=30.5), rows[1], reading(T0 + timedelta(hours=5))]
-    assert post(client, building, batch).json() == {"inserted": 1, "updated": 1, "unchanged": 1, "training_run": None}
+    assert post(client, building, batch).json() == {
+        "inserted": 1,
+        "updated": 1,
+        "unchanged": 1,
+        "training_run": None,
+    }
     assert stored(engine, building.id)[0][1] == 30.5
 
 
@@ -75,12 +88,24 @@ BAD_ROWS = [
     # (what, row overrides, field, reason)
     ("naive timestamp", {"timestamp": "2024-06-01T00:15:00"}, "timestamp", "Input should have timezone info"),
     ("unparseable timestamp", {"timestamp": "yesterday"}, "timestamp", None),
-    ("numeric timestamp", {"timestamp": 1717200900}, "timestamp",
-     "must be an ISO 8601 string with a UTC offset, e.g. 2024-06-01T15:00:00-07:00"),
-    ("off grid", {"timestamp": "2024-06-01T00:20:00Z"}, "timestamp",
-     "timestamp must be on the 15-minute grid (minute 00/15/30/45, zero seconds)"),
-    ("seconds", {"timestamp": "2024-06-01T00:15:30Z"}, "timestamp",
-     "timestamp must be on the 15-minute grid (minute 00/15/30/45, zero seconds)"),
+    (
+        "numeric timestamp",
+        {"timestamp": 1717200900},
+        "timestamp",
+        "must be an ISO 8601 string with a UTC offset, e.g. 2024-06-01T15:00:00-07:00",
+    ),
+    (
+        "off grid",
+        {"timestamp": "2024-06-01T00:20:00Z"},
+        "timestamp",
+        "timestamp must be on the 15-minute grid (minute 00/15/30/45, zero seconds)",
+    ),
+    (
+        "seconds",
+        {"timestamp": "2024-06-01T00:15:30Z"},
+        "timestamp",
+        "timestamp must be on the 15-minute grid (minute 00/15/30/45, zero seconds)",
+    ),
     ("far future", {"timestamp": "2999-01-01T00:00:00Z"}, "timestamp", "timestamp is too far in the future"),
     ("zone too hot", {"zone_temp_c": 60.5}, "zone_temp_c", "Input should be less than or equal to 60"),
     ("zone too cold", {"zone_temp_c": -31}, "zone_temp_c", "Input should be greater than or equal to -30"),
@@ -88,7 +113,12 @@ BAD_ROWS = [
     ("negative solar", {"solar_w_m2": -0.1}, "solar_w_m2", "Input should be greater than or equal to 0"),
     ("occupancy", {"occupancy": 1.01}, "occupancy", "Input should be less than or equal to 1"),
     ("power", {"hvac_power_w": -100_001}, "hvac_power_w", "Input should be greater than or equal to -100000"),
-    ("airflow", {"supply_airflow_m3s": -0.01}, "supply_airflow_m3s", "Input should be greater than or equal to 0"),
+    (
+        "airflow",
+        {"supply_airflow_m3s": -0.01},
+        "supply_airflow_m3s",
+        "Input should be greater than or equal to 0",
+    ),
     ("string number", {"zone_temp_c": "21.5"}, "zone_temp_c", "Input should be a valid number"),
     ("boolean", {"occupancy": True}, "occupancy", "Input should be a valid number"),
     ("null", {"solar_w_m2": None}, "solar_w_m2", "Input should be a valid number"),
@@ -122,7 +152,9 @@ def test_missing_field(client, building, engine: Engine) -> None:  # type: ignor
     del rows[1]["hvac_power_w"]
     response = post(client, building, rows)
     assert response.status_code == 422
-    assert response.json()["error"]["details"] == [{"row": 1, "field": "hvac_power_w", "reason": "field required"}]
+    assert response.json()["error"]["details"] == [
+        {"row": 1, "field": "hvac_power_w", "reason": "field required"}
+    ]
     assert stored(engine, building.id) == []
 
 
@@ -131,16 +163,23 @@ def test_non_finite_values_are_rejected(client, building, engine: Engine) -> Non
     rows = readings_series(2)
     body = json.dumps({"readings": rows}).replace('"zone_temp_c": 22.1', '"zone_temp_c": NaN')
     assert "NaN" in body
-    response = client.post(building.url("/readings"), content=body,
-                           headers={**building.headers, "Content-Type": "application/json"})
+    response = client.post(
+        building.url("/readings"),
+        content=body,
+        headers={**building.headers, "Content-Type": "application/json"},
+    )
     assert response.status_code == 422
-    assert response.json()["error"]["details"] == [{"row": 1, "field": "zone_temp_c", "reason": "Input should be a finite number"}]
+    assert response.json()["error"]["details"] == [
+        {"row": 1, "field": "zone_temp_c", "reason": "Input should be a finite number"}
+    ]
     assert stored(engine, building.id) == []
 
 
 def test_duplicate_timestamps_in_one_batch_are_rejected(client, building, engine: Engine) -> None:  # type: ignore[no-untyped-def]
     rows = readings_series(3)
-    rows.append(dict(rows[1], zone_temp_c=30.0, timestamp="2024-05-31T17:15:00-07:00"))  # same instant as row 1
+    rows.append(
+        dict(rows[1], zone_temp_c=30.0, timestamp="2024-05-31T17:15:00-07:00")
+    )  # same instant as row 1
     response = post(client, building, rows)
     assert response.status_code == 422
     assert response.json()["error"]["details"] == [
@@ -169,15 +208,23 @@ def test_malformed_batch_envelope(client, building, body: Any, field: str | None
 
 
 def test_invalid_json_is_422(client, building) -> None:  # type: ignore[no-untyped-def]
-    response = client.post(building.url("/readings"), content=b'{"readings": [',
-                           headers={**building.headers, "Content-Type": "application/json"})
+    response = client.post(
+        building.url("/readings"),
+        content=b'{"readings": [',
+        headers={**building.headers, "Content-Type": "application/json"},
+    )
     assert response.status_code == 422
     detail = response.json()["error"]["details"][0]
     assert detail["row"] is None and detail["reason"].startswith("invalid JSON")
 
 
 def test_empty_batch_is_a_no_op(client, building) -> None:  # type: ignore[no-untyped-def]
-    assert post(client, building, []).json() == {"inserted": 0, "updated": 0, "unchanged": 0, "training_run": None}
+    assert post(client, building, []).json() == {
+        "inserted": 0,
+        "updated": 0,
+        "unchanged": 0,
+        "training_run": None,
+    }
 
 
 def test_too_many_rows_is_413_and_writes_nothing(settings_factory, engine: Engine, admin_headers) -> None:  # type: ignore[no-untyped-def]
@@ -192,11 +239,16 @@ def test_too_many_rows_is_413_and_writes_nothing(settings_factory, engine: Engin
         rows[5]["zone_temp_c"] = 999  # a bad row too: the size limit answers first
         response = client.post(f"/v1/buildings/{b['id']}/readings", json={"readings": rows}, headers=headers)
         assert response.status_code == 413
-        assert response.json() == {"error": {
-            "code": "payload_too_large",
-            "message": "batch has 11 readings; at most 10 per request (MODNN_MAX_BATCH_ROWS)",
-            "details": []}}
-        ok = client.post(f"/v1/buildings/{b['id']}/readings", json={"readings": readings_series(10)}, headers=headers)
+        assert response.json() == {
+            "error": {
+                "code": "payload_too_large",
+                "message": "batch has 11 readings; at most 10 per request (MODNN_MAX_BATCH_ROWS)",
+                "details": [],
+            }
+        }
+        ok = client.post(
+            f"/v1/buildings/{b['id']}/readings", json={"readings": readings_series(10)}, headers=headers
+        )
         assert ok.status_code == 200
         assert len(stored(engine, b["id"])) == 10
 
@@ -209,7 +261,9 @@ def test_body_over_byte_limit_is_413(settings_factory, engine: Engine, admin_hea
     with TestClient(app) as client:
         b = client.post("/v1/buildings", json={"name": "b", "timezone": "UTC"}, headers=admin_headers).json()
         headers = {"Authorization": f"Bearer {b['gateway_token']}"}
-        response = client.post(f"/v1/buildings/{b['id']}/readings", json={"readings": readings_series(50)}, headers=headers)
+        response = client.post(
+            f"/v1/buildings/{b['id']}/readings", json={"readings": readings_series(50)}, headers=headers
+        )
         assert response.status_code == 413
         assert response.json()["error"]["code"] == "payload_too_large"
 
@@ -218,8 +272,11 @@ def test_body_over_byte_limit_is_413(settings_factory, engine: Engine, admin_hea
             for i in range(0, len(payload), 500):
                 yield payload[i : i + 500]
 
-        response = client.post(f"/v1/buildings/{b['id']}/readings", content=chunks(),
-                               headers={**headers, "Content-Type": "application/json"})
+        response = client.post(
+            f"/v1/buildings/{b['id']}/readings",
+            content=chunks(),
+            headers={**headers, "Content-Type": "application/json"},
+        )
         assert response.status_code == 413
         assert response.json()["error"]["code"] == "payload_too_large"
         assert stored(engine, b["id"]) == []
@@ -243,10 +300,13 @@ def test_database_failure_is_503_and_writes_nothing(client, building, engine: En
     monkeypatch.undo()
     assert response.status_code == 503
     assert response.headers["Retry-After"] == "5"
-    assert response.json() == {"error": {
-        "code": "database_unavailable",
-        "message": "the database is unavailable; nothing of this request was written, retry later",
-        "details": []}}
+    assert response.json() == {
+        "error": {
+            "code": "database_unavailable",
+            "message": "the database is unavailable; nothing of this request was written, retry later",
+            "details": [],
+        }
+    }
     assert stored(engine, building.id) == before
 
 
@@ -273,8 +333,12 @@ def test_get_readings_range_order_and_pages(client, building) -> None:  # type: 
 
 @pytest.mark.parametrize(
     ("params", "field"),
-    [({"start": "2024-06-01T00:00:00"}, "start"), ({"limit": 0}, "limit"), ({"limit": 10_001}, "limit"),
-     ({"start": "2024-06-02T00:00:00Z", "end": "2024-06-01T00:00:00Z"}, "start")],
+    [
+        ({"start": "2024-06-01T00:00:00"}, "start"),
+        ({"limit": 0}, "limit"),
+        ({"limit": 10_001}, "limit"),
+        ({"start": "2024-06-02T00:00:00Z", "end": "2024-06-01T00:00:00Z"}, "start"),
+    ],
 )
 def test_get_readings_bad_query(client, building, params: dict[str, Any], field: str) -> None:  # type: ignore[no-untyped-def]
     response = client.get(building.url("/readings"), params=params, headers=building.headers)
@@ -283,9 +347,13 @@ def test_get_readings_bad_query(client, building, params: dict[str, Any], field:
 
 
 def test_readings_of_unknown_building_is_404_for_admin(client, admin_headers) -> None:  # type: ignore[no-untyped-def]
-    response = client.post("/v1/buildings/nope/readings", json={"readings": readings_series(1)}, headers=admin_headers)
+    response = client.post(
+        "/v1/buildings/nope/readings", json={"readings": readings_series(1)}, headers=admin_headers
+    )
     assert response.status_code == 404
-    assert response.json() == {"error": {"code": "not_found", "message": "building 'nope' not found", "details": []}}
+    assert response.json() == {
+        "error": {"code": "not_found", "message": "building 'nope' not found", "details": []}
+    }
 
 
 def test_ingested_counter(client, building, app) -> None:  # type: ignore[no-untyped-def]
@@ -293,7 +361,11 @@ def test_ingested_counter(client, building, app) -> None:  # type: ignore[no-unt
     post(client, building, rows)
     post(client, building, rows[:2] + [dict(rows[2], occupancy=0.0)])
     counter = app.state.metrics.readings_ingested
-    assert (counter.value(result="inserted"), counter.value(result="updated"), counter.value(result="unchanged")) == (5, 1, 2)
+    assert (
+        counter.value(result="inserted"),
+        counter.value(result="updated"),
+        counter.value(result="unchanged"),
+    ) == (5, 1, 2)
 
 
 def test_timestamps_of_now_are_accepted(client, building) -> None:  # type: ignore[no-untyped-def]

@@ -36,9 +36,17 @@ def series(n: int, start: datetime = T0) -> list[R]:
 
 def table(session: Session, building_id: str) -> list[tuple[object, ...]]:
     rows = session.execute(
-        select(Reading.ts, Reading.zone_temp_c, Reading.outdoor_temp_c, Reading.solar_w_m2, Reading.occupancy,
-               Reading.hvac_power_w, Reading.supply_airflow_m3s)
-        .where(Reading.building_id == building_id).order_by(Reading.ts)
+        select(
+            Reading.ts,
+            Reading.zone_temp_c,
+            Reading.outdoor_temp_c,
+            Reading.solar_w_m2,
+            Reading.occupancy,
+            Reading.hvac_power_w,
+            Reading.supply_airflow_m3s,
+        )
+        .where(Reading.building_id == building_id)
+        .order_by(Reading.ts)
     ).all()
     return [tuple(r) for r in rows]
 
@@ -90,7 +98,9 @@ def test_sparse_batch_uses_exact_lookups(session: Session, building_id: str) -> 
     dense = series(20, start=T0 + timedelta(days=1))
     ingest(session, building_id, dense)
     assert ingest(session, building_id, sparse) == readings.IngestResult(inserted=5, updated=0, unchanged=0)
-    assert ingest(session, building_id, sparse + dense[:3]) == readings.IngestResult(inserted=0, updated=0, unchanged=8)
+    assert ingest(session, building_id, sparse + dense[:3]) == readings.IngestResult(
+        inserted=0, updated=0, unchanged=8
+    )
 
 
 def test_offsets_are_normalised_to_utc(session: Session, building_id: str) -> None:
@@ -103,14 +113,22 @@ def test_offsets_are_normalised_to_utc(session: Session, building_id: str) -> No
 @pytest.mark.parametrize(
     ("bad", "reason"),
     [
-        (R(timestamp=T0 + timedelta(minutes=7)), "timestamp must be on the 15-minute grid (minute 00/15/30/45, zero seconds)"),
-        (R(timestamp=T0 + timedelta(seconds=1)), "timestamp must be on the 15-minute grid (minute 00/15/30/45, zero seconds)"),
+        (
+            R(timestamp=T0 + timedelta(minutes=7)),
+            "timestamp must be on the 15-minute grid (minute 00/15/30/45, zero seconds)",
+        ),
+        (
+            R(timestamp=T0 + timedelta(seconds=1)),
+            "timestamp must be on the 15-minute grid (minute 00/15/30/45, zero seconds)",
+        ),
         (R(timestamp=datetime(2024, 6, 1, 1, 0)), "timestamp must be timezone-aware"),
         (R(timestamp=NOW + timedelta(hours=24, minutes=15)), "timestamp is too far in the future"),
         (R(timestamp=T0), "duplicate timestamp in batch (same as row 0)"),
     ],
 )
-def test_bad_timestamp_rejects_the_whole_batch(session: Session, building_id: str, bad: R, reason: str) -> None:
+def test_bad_timestamp_rejects_the_whole_batch(
+    session: Session, building_id: str, bad: R, reason: str
+) -> None:
     batch = series(3) + [bad]
     with pytest.raises(InvalidInputError) as info:
         ingest(session, building_id, batch)
@@ -129,7 +147,9 @@ def test_bad_timestamp_rejects_the_whole_batch(session: Session, building_id: st
         ("supply_airflow_m3s", True, "must be a finite number"),
     ],
 )
-def test_bad_value_rejects_the_whole_batch(session: Session, building_id: str, field: str, value: object, reason: str) -> None:
+def test_bad_value_rejects_the_whole_batch(
+    session: Session, building_id: str, field: str, value: object, reason: str
+) -> None:
     batch = series(2)
     batch[1] = replace(batch[1], **{field: value})  # type: ignore[arg-type]
     with pytest.raises(InvalidInputError) as info:
@@ -138,7 +158,9 @@ def test_bad_value_rejects_the_whole_batch(session: Session, building_id: str, f
     assert table(session, building_id) == []
 
 
-def test_failure_mid_write_leaves_nothing(session: Session, building_id: str, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_failure_mid_write_leaves_nothing(
+    session: Session, building_id: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from service.storage import bulk
 
     ingest(session, building_id, series(5))
@@ -159,7 +181,9 @@ def test_failure_mid_write_leaves_nothing(session: Session, building_id: str, mo
 
 def test_get_all_and_latest(session: Session, building_id: str) -> None:
     ingest(session, building_id, series(10)[::-1])
-    got = readings.get_all(session, building_id=building_id, start=T0 + timedelta(hours=1), end=T0 + timedelta(hours=2))
+    got = readings.get_all(
+        session, building_id=building_id, start=T0 + timedelta(hours=1), end=T0 + timedelta(hours=2)
+    )
     assert [r.ts for r in got] == [T0 + timedelta(minutes=15 * i) for i in range(4, 8)]
     assert len(readings.get_all(session, building_id=building_id, limit=3)) == 3
     latest = readings.get_latest(session, building_id=building_id)

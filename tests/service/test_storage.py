@@ -12,8 +12,14 @@ from sqlalchemy.orm import Session
 from service.domain import buildings
 from service.storage.models import Building, Reading
 
-VALUES = dict(zone_temp_c=24.0, outdoor_temp_c=30.0, solar_w_m2=100.0, occupancy=0.5, hvac_power_w=-1000.0,
-              supply_airflow_m3s=0.1)
+VALUES = dict(
+    zone_temp_c=24.0,
+    outdoor_temp_c=30.0,
+    solar_w_m2=100.0,
+    occupancy=0.5,
+    hvac_power_w=-1000.0,
+    supply_airflow_m3s=0.1,
+)
 
 
 def test_aware_times_come_back_aware_utc(session: Session) -> None:
@@ -47,7 +53,9 @@ def test_order_and_comparison_are_by_instant_across_offsets(session: Session) ->
     session.commit()
     got = session.scalars(select(Reading.ts).order_by(Reading.ts)).all()
     assert [t.hour for t in got] == [8, 9]
-    later = session.scalars(select(Reading.ts).where(Reading.ts > datetime(2024, 6, 1, 10, 30, tzinfo=plus2))).all()
+    later = session.scalars(
+        select(Reading.ts).where(Reading.ts > datetime(2024, 6, 1, 10, 30, tzinfo=plus2))
+    ).all()
     assert [t.hour for t in later] == [9]
 
 
@@ -72,8 +80,11 @@ def test_sqlite_text_format_is_sqlalchemys() -> None:
     ours = UTCDateTime().bind_processor(dialect)
     theirs = DateTime().dialect_impl(dialect).bind_processor(dialect)
     back = UTCDateTime().result_processor(dialect, None)
-    for ts in [datetime(2024, 6, 1, tzinfo=UTC), datetime(1999, 12, 31, 23, 45, 0, 123456, tzinfo=UTC),
-               datetime(2024, 6, 1, 15, 0, tzinfo=timezone(timedelta(hours=-7)))]:
+    for ts in [
+        datetime(2024, 6, 1, tzinfo=UTC),
+        datetime(1999, 12, 31, 23, 45, 0, 123456, tzinfo=UTC),
+        datetime(2024, 6, 1, 15, 0, tzinfo=timezone(timedelta(hours=-7))),
+    ]:
         assert ours(ts) == theirs(ts.astimezone(UTC).replace(tzinfo=None))
         assert back(ours(ts)) == ts and back(ours(ts)).tzinfo is UTC
     with pytest.raises(ValueError, match="naive"):

@@ -9,7 +9,12 @@ from fastapi import APIRouter, Query
 from service.api.deps import BuildingAccessDep, ForecastRowLimitDep, MetricsDep, SessionDep
 from service.api.schemas.common import Timestamp
 from service.api.schemas.errors import error_responses
-from service.api.schemas.forecasts import ForecastCreate, ForecastIngestPublic, ForecastPointPublic, ForecastPublic
+from service.api.schemas.forecasts import (
+    ForecastCreate,
+    ForecastIngestPublic,
+    ForecastPointPublic,
+    ForecastPublic,
+)
 from service.domain import forecasts
 from service.domain.errors import ErrorDetail, InvalidInputError
 
@@ -43,7 +48,9 @@ def get_forecast(
 ) -> ForecastPublic:
     """Retrieve the winning forecast point per timestamp over ``start <= timestamp < end``."""
     if start >= end:
-        raise InvalidInputError("start must be before end", [ErrorDetail(field="start", reason="must be before end")])
+        raise InvalidInputError(
+            "start must be before end", [ErrorDetail(field="start", reason="must be before end")]
+        )
     if end - start > forecasts.MAX_RANGE:
         raise InvalidInputError(
             "range too long", [ErrorDetail(field="end", reason=f"at most {forecasts.MAX_RANGE} after start")]
@@ -52,7 +59,10 @@ def get_forecast(
     return ForecastPublic(
         points=[
             ForecastPointPublic(
-                timestamp=p.ts, outdoor_temp_c=p.outdoor_temp_c, solar_w_m2=p.solar_w_m2, issued_at=p.issued_at
+                timestamp=p.ts,
+                outdoor_temp_c=p.outdoor_temp_c,
+                solar_w_m2=p.solar_w_m2,
+                issued_at=p.issued_at,
             )
             for p in points
         ]

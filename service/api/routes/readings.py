@@ -10,7 +10,12 @@ from fastapi import APIRouter, Query
 from service.api.deps import BuildingAccessDep, MetricsDep, ReadingsRowLimitDep, SessionDep, SettingsDep
 from service.api.schemas.common import Timestamp
 from service.api.schemas.errors import error_responses
-from service.api.schemas.readings import ReadingBatchCreate, ReadingIngestPublic, ReadingPublic, ReadingsPublic
+from service.api.schemas.readings import (
+    ReadingBatchCreate,
+    ReadingIngestPublic,
+    ReadingPublic,
+    ReadingsPublic,
+)
 from service.domain import readings
 from service.domain.errors import ErrorDetail, InvalidInputError
 
@@ -53,7 +58,9 @@ def get_readings(
 ) -> ReadingsPublic:
     """Retrieve readings with ``start <= timestamp < end``, ordered by time, one page at a time."""
     if start is not None and end is not None and start >= end:
-        raise InvalidInputError("start must be before end", [ErrorDetail(field="start", reason="must be before end")])
+        raise InvalidInputError(
+            "start must be before end", [ErrorDetail(field="start", reason="must be before end")]
+        )
     rows = readings.get_all(session, building_id=building.id, start=start, end=end, limit=limit)
     page = [
         ReadingPublic(

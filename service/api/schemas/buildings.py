@@ -3,9 +3,17 @@
 from __future__ import annotations
 
 from datetime import datetime, time
-from typing import Annotated
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints, field_serializer, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StringConstraints,
+    field_serializer,
+    field_validator,
+    model_validator,
+)
 
 from service.domain import buildings as domain
 from service.storage.models import Building
@@ -156,7 +164,7 @@ class BuildingsPublic(BaseModel):
     buildings: list[BuildingPublic]
 
 
-def _public_fields(building: Building) -> dict[str, object]:
+def _public_fields(building: Building) -> dict[str, Any]:
     return {
         "id": building.id,
         "name": building.name,

@@ -17,7 +17,10 @@ def _iso_text_only(value: Any) -> Any:
 Timestamp = Annotated[
     AwareDatetime,
     BeforeValidator(_iso_text_only),
-    Field(description="ISO 8601 with a UTC offset; stored and returned in UTC", examples=["2024-06-01T15:00:00-07:00"]),
+    Field(
+        description="ISO 8601 with a UTC offset; stored and returned in UTC",
+        examples=["2024-06-01T15:00:00-07:00"],
+    ),
 ]
 
 

@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from pydantic import BaseModel, ConfigDict, Field
 
 from service.api.schemas.common import Timestamp, bounded
 from service.domain.readings import READING_RANGES as R
 
-_POINT = {"timestamp": "2024-06-01T16:00:00-07:00", "outdoor_temp_c": 32.5, "solar_w_m2": 520.0}
+_POINT: dict[str, Any] = {
+    "timestamp": "2024-06-01T16:00:00-07:00",
+    "outdoor_temp_c": 32.5,
+    "solar_w_m2": 520.0,
+}
 
 
 class ForecastPointBase(BaseModel):
@@ -33,7 +39,9 @@ class ForecastCreate(BaseModel):
     )
 
     issued_at: Timestamp
-    points: list[ForecastPointCreate] = Field(description="At most MODNN_MAX_BATCH_ROWS points, unique timestamps")
+    points: list[ForecastPointCreate] = Field(
+        description="At most MODNN_MAX_BATCH_ROWS points, unique timestamps"
+    )
 
 
 class ForecastPointPublic(ForecastPointBase):

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from pydantic import BaseModel, ConfigDict, Field
 
 from service.api.schemas.common import Timestamp, bounded
 from service.domain.readings import READING_RANGES as R
 
-_EXAMPLE = {
+_EXAMPLE: dict[str, Any] = {
     "timestamp": "2024-06-01T15:15:00-07:00",
     "zone_temp_c": 24.3,
     "outdoor_temp_c": 31.0,
