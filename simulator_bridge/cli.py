@@ -1,0 +1,209 @@
+"""`modnn-bridge`: run the EnergyPlus virtual house with a local or a service controller.
+
+    modnn-bridge run --controller baseline --out out/baseline
+    modnn-bridge run --controller service --out out/svc --service-url http://127.0.0.1:8000 \\
+        --building-id 1 --token GATEWAY_TOKEN [--timeout 2.0] [--wait-for-training]
+    modnn-bridge run --controller constant --airflow 0.08 --out out/const --start 2017-07-01 --end 2017-07-07
+
+Exit codes: 0 done, 1 the run failed (a controller raised, EnergyPlus failed), 2 bad arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from collections.abc import Sequence
+from datetime import date
+from pathlib import Path
+from typing import Any
+
+from .building import HouseConfig
+from .weather import bundled_weather_names
+
+
+def _date(text: str) -> date:
+    try:
+        return date.fromisoformat(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a date (YYYY-MM-DD): {text!r}") from None
+
+
+def _house_option(text: str) -> tuple[str, float]:
+    key, sep, value = text.partition("=")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    try:
+        return key.strip(), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"house option {key!r}: not a number: {value!r}") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the argument parser (exposed for tests and docs)."""
+    parser = argparse.ArgumentParser(prog="modnn-bridge", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser(
+        "run", help="simulate the house for a period and write readings.csv, kpis.json, a plot"
+    )
+    run.add_argument(
+        "--controller", default="baseline", help="baseline | service | constant (default baseline)"
+    )
+    run.add_argument("--out", type=Path, help="output directory (required)")
+    run.add_argument("--start", type=_date, default=date(2017, 6, 1), help="first day (default 2017-06-01)")
+    run.add_argument(
+        "--end", type=_date, default=date(2017, 8, 31), help="last day, inclusive (default 2017-08-31)"
+    )
+    run.add_argument("--seed", type=int, default=0, help="occupancy draws (default 0)")
+    run.add_argument(
+        "--weather",
+        default="usa_co_denver",
+        help="bundled TMY3 climate or an .epw path (default usa_co_denver; see --list-weather)",
+    )
+    run.add_argument("--list-weather", action="store_true", help="print the bundled weather names and exit")
+    run.add_argument(
+        "--house",
+        action="append",
+        type=_house_option,
+        default=[],
+        metavar="KEY=VALUE",
+        help=f"envelope/gain option, repeatable; keys: {', '.join(HouseConfig.field_names())}",
+    )
+    run.add_argument(
+        "--airflow", type=float, default=0.08, help="m3/s for --controller constant (default 0.08)"
+    )
+    run.add_argument("--service-url", help="service base URL (service controller)")
+    run.add_argument("--building-id", help="building id in the service (service controller)")
+    run.add_argument("--token", help="gateway bearer token (service controller)")
+    run.add_argument(
+        "--timeout",
+        type=float,
+        default=2.0,
+        help="per-request timeout in s before the local baseline decides (default 2.0)",
+    )
+    run.add_argument(
+        "--batch-size", type=int, default=1000, help="readings per POST, at most 1000 (default 1000)"
+    )
+    run.add_argument(
+        "--wait-for-training",
+        action="store_true",
+        help="pause the simulation while a training run reported by the readings response is queued/running",
+    )
+    run.add_argument(
+        "--plot-day", type=_date, help="day of the one-day plot (default: the middle of the period)"
+    )
+    run.add_argument(
+        "--design-day",
+        action="store_true",
+        help="also simulate the EPW cooling design day first (never recorded)",
+    )
+    run.add_argument("--quiet", action="store_true", help="no progress display")
+    return parser
+
+
+class _Progress:
+    """One status line on stderr: simulated day, steps, controller counts."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled and sys.stderr is not None
+        self.tty = self.enabled and sys.stderr.isatty()
+        self.t0 = time.perf_counter()
+        self.last_print = 0.0
+
+    def day(self, event: dict[str, Any]) -> None:
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        counts = " ".join(f"{k}={v}" for k, v in sorted(event["counts"].items()))
+        line = f"{event['day']}  steps={event['steps']}  {counts}  ({now - self.t0:.1f} s)"
+        if self.tty:
+            sys.stderr.write("\r" + line.ljust(100))
+            sys.stderr.flush()
+        elif now - self.last_print >= 1.0 or event["day"].day == 1:
+            sys.stderr.write(line + "\n")
+        self.last_print = now
+
+    def message(self, text: str) -> None:
+        if self.enabled:
+            sys.stderr.write(("\n" if self.tty else "") + text + "\n")
+            sys.stderr.flush()
+
+    def done(self) -> None:
+        if self.tty:
+            sys.stderr.write("\n")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of `modnn-bridge`; returns the exit code."""
+    from .engine import SimulationConfig, run_simulation
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if args.list_weather:
+        print("\n".join(bundled_weather_names()))
+        return 0
+    if args.out is None:
+        parser.error("--out DIR is required")
+    progress = _Progress(not args.quiet)
+    try:
+        house = HouseConfig().with_overrides(dict(args.house))
+        config = SimulationConfig(
+            out_dir=args.out,
+            controller=args.controller,
+            start=args.start,
+            end=args.end,
+            seed=args.seed,
+            weather=args.weather,
+            house=house,
+            airflow_m3s=args.airflow,
+            service_url=args.service_url,
+            building_id=args.building_id,
+            token=args.token,
+            timeout_s=args.timeout,
+            batch_size=args.batch_size,
+            wait_for_training=args.wait_for_training,
+            plot_day=args.plot_day,
+            design_day=args.design_day,
+            progress=progress.day,
+            progress_message=progress.message,
+        )
+        config.validate()
+    except ValueError as exc:
+        parser.error(str(exc))  # exits 2 with usage
+    try:
+        result = run_simulation(config)
+    except KeyboardInterrupt:
+        progress.done()
+        print("modnn-bridge: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - one clear line, non-zero exit
+        progress.done()
+        print(f"modnn-bridge: run failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    progress.done()
+    k = result.kpis
+    summary = {
+        key: k[key]
+        for key in (
+            "steps",
+            "occupied_violation_ch",
+            "total_violation_ch",
+            "cooling_energy_kwh",
+            "peak_cooling_kw",
+            "peak_cooling_kw_daily_mean",
+            "controller_counts",
+            "wall_time_s",
+        )
+    }
+    if "service" in k:
+        summary["service"] = k["service"]
+    print(json.dumps(summary, indent=2))
+    print(f"wrote {', '.join(sorted(result.files.values()))}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,305 @@
+"""The service controller: the bridge as a BMS gateway talking to the service over HTTP only.
+
+At the control point of the interval starting at t (docs/architecture.md,
+"Bridge <-> service"):
+
+1. POST /v1/buildings/{id}/readings with every unsent reading (the one that
+   ended at t plus any left over from an outage), in batches of <= 1000;
+2. POST /v1/buildings/{id}/forecasts when one is due (hourly): 96 points from
+   the weather file, each the interval ending at its timestamp;
+3. GET /v1/buildings/{id}/decision?at=t and apply its supply_airflow_m3s
+   (clipped to [0, 0.16]) for [t, t + 15 min).
+
+If any call of the step times out (default 2 s), cannot connect, answers with
+an HTTP error or with a body the bridge cannot use, the step is decided by the
+local on-off baseline ("local-baseline") and the remaining calls of the step
+are skipped, so an outage costs at most one timeout per step. Unsent readings
+stay buffered, in order, and go out first when the service answers again; the
+simulation never stops for the service.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import replace
+from datetime import datetime, timedelta
+from typing import Any
+
+import httpx
+
+from .controllers import (
+    CONTROLLERS,
+    SOURCE_POLICY,
+    SOURCE_SERVICE_FALLBACK,
+    BaselineController,
+    Decision,
+    StepContext,
+    clip_airflow,
+)
+from .weather import WeatherFile
+
+logger = logging.getLogger(__name__)
+
+MAX_BATCH = 1000  # readings per request (the service answers 413 past its limit)
+_RETRYABLE_STATUS = {401, 403, 404, 408, 409, 423, 425, 429}  # plus every 5xx: keep the readings
+_TRAINING_ACTIVE = {"queued", "running"}
+
+
+class ServiceError(Exception):
+    """A call to the service failed; `kind` is a short tag counted in kpis.json."""
+
+    def __init__(self, kind: str, message: str, status: int | None = None) -> None:
+        super().__init__(message)
+        self.kind = kind
+        self.status = status
+
+
+class ServiceClient:
+    """A keep-alive httpx client for one building's gateway endpoints."""
+
+    def __init__(
+        self,
+        base_url: str,
+        building_id: str,
+        token: str,
+        *,
+        timeout_s: float = 2.0,
+        transport: httpx.BaseTransport | None = None,
+    ) -> None:
+        self.building_path = f"/v1/buildings/{building_id}"
+        self._http = httpx.Client(
+            base_url=base_url.rstrip("/"),
+            headers={"Authorization": f"Bearer {token}"},
+            timeout=httpx.Timeout(timeout_s),
+            transport=transport,
+        )
+
+    def _request(self, method: str, path: str, **kwargs: Any) -> dict[str, Any]:
+        try:
+            response = self._http.request(method, self.building_path + path, **kwargs)
+        except httpx.TimeoutException as exc:
+            raise ServiceError("timeout", f"{method} {path}: timed out ({type(exc).__name__})") from exc
+        except httpx.TransportError as exc:
+            raise ServiceError("connect", f"{method} {path}: {type(exc).__name__}: {exc}") from exc
+        if response.status_code >= 400:
+            raise ServiceError(
+                f"http_{response.status_code}",
+                f"{method} {path}: HTTP {response.status_code}: {response.text[:300]}",
+                status=response.status_code,
+            )
+        try:
+            body = response.json()
+        except ValueError as exc:
+            raise ServiceError("bad_response", f"{method} {path}: response is not JSON") from exc
+        if not isinstance(body, dict):
+            raise ServiceError("bad_response", f"{method} {path}: response is not a JSON object")
+        return body
+
+    def post_readings(self, readings: list[dict[str, Any]]) -> dict[str, Any]:
+        """POST a batch of readings; return the response body."""
+        return self._request("POST", "/readings", json={"readings": readings})
+
+    def post_forecast(self, issued_at: datetime, points: list[dict[str, Any]]) -> dict[str, Any]:
+        """POST a weather forecast; return the response body."""
+        return self._request(
+            "POST", "/forecasts", json={"issued_at": issued_at.isoformat(), "points": points}
+        )
+
+    def get_decision(self, at: datetime) -> dict[str, Any]:
+        """GET the decision for the interval starting at `at`."""
+        return self._request("GET", "/decision", params={"at": at.isoformat()})
+
+    def get_training_run(self, run_id: Any) -> dict[str, Any]:
+        """GET one training run (for the training wait hook)."""
+        return self._request("GET", f"/training-runs/{run_id}")
+
+    def close(self) -> None:
+        """Close the connection pool."""
+        self._http.close()
+
+
+def _number(body: dict[str, Any], key: str) -> float:
+    value = body.get(key)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ServiceError("bad_response", f"decision: {key}={value!r} is not a finite number")
+    return float(value)
+
+
+class ServiceController:
+    """Readings out, forecasts out, decisions in; the local baseline whenever the service fails."""
+
+    def __init__(
+        self,
+        client: ServiceClient,
+        *,
+        weather: WeatherFile,
+        baseline: BaselineController,
+        batch_size: int = MAX_BATCH,
+        forecast_every: timedelta = timedelta(hours=1),
+        forecast_steps: int = 96,
+        wait_for_training: bool = False,
+        training_poll_s: float = 0.5,
+        training_wait_max_s: float = 3600.0,
+        final_flush_attempts: int = 3,
+        progress: Callable[[str], None] | None = None,
+    ) -> None:
+        self.client = client
+        self.weather = weather
+        self.baseline = baseline
+        self.batch_size = max(1, min(MAX_BATCH, batch_size))
+        self.forecast_every = forecast_every
+        self.forecast_steps = forecast_steps
+        self.wait_for_training = wait_for_training
+        self.training_poll_s = training_poll_s
+        self.training_wait_max_s = training_wait_max_s
+        self.final_flush_attempts = final_flush_attempts
+        self.progress = progress or (lambda msg: logger.info("%s", msg))
+        self.buffer: deque[dict[str, Any]] = deque()
+        self.errors: Counter[str] = Counter()  # failed steps by kind of the first failure
+        self.readings_sent = 0
+        self.readings_rejected = 0
+        self.forecasts_sent = 0
+        self.training_waits = 0
+        self._next_forecast_at: datetime | None = None
+
+    # -- Controller protocol -------------------------------------------------------------
+    def on_reading(self, reading: dict[str, Any]) -> None:
+        """Buffer the finished interval's reading; it goes out at the next control point."""
+        self.buffer.append(reading)
+
+    def decide(self, ctx: StepContext) -> Decision:
+        """Flush readings, post a due forecast, ask for the decision; baseline on any failure."""
+        t0 = time.perf_counter()
+        try:
+            self._flush()
+            if self._next_forecast_at is None or ctx.interval_start >= self._next_forecast_at:
+                self._post_forecast(ctx.interval_start)
+            decision = self._decision(ctx, self.client.get_decision(ctx.interval_start))
+        except ServiceError as exc:
+            self.errors[exc.kind] += 1
+            logger.debug("step %s: %s", ctx.interval_start, exc)
+            decision = self.baseline.decide(ctx, reason=f"service unavailable: {exc.kind}")
+        return replace(decision, latency_ms=(time.perf_counter() - t0) * 1e3)
+
+    def close(self) -> None:
+        """Send what is left (a few attempts), then close the client."""
+        for attempt in range(self.final_flush_attempts):
+            try:
+                self._flush()
+                break
+            except ServiceError as exc:
+                logger.warning("final flush attempt %d: %s", attempt + 1, exc)
+                time.sleep(0.5)
+        if self.buffer:
+            logger.error("%d readings could not be sent to the service", len(self.buffer))
+        self.client.close()
+
+    def stats(self) -> dict[str, Any]:
+        """Return the service-side counters for kpis.json."""
+        return {
+            "readings_sent": self.readings_sent,
+            "readings_unsent": len(self.buffer),
+            "readings_rejected": self.readings_rejected,
+            "forecasts_sent": self.forecasts_sent,
+            "training_waits": self.training_waits,
+            "failed_steps_by_kind": dict(sorted(self.errors.items())),
+        }
+
+    # -- steps ----------------------------------------------------------------------------
+    def _flush(self) -> None:
+        while self.buffer:
+            batch = [self.buffer[i] for i in range(min(self.batch_size, len(self.buffer)))]
+            try:
+                body = self.client.post_readings(batch)
+            except ServiceError as exc:
+                if exc.status == 413 and self.batch_size > 1:
+                    self.batch_size = max(1, self.batch_size // 2)  # the service's limit is lower
+                    logger.warning("readings batch too large, now %d per request", self.batch_size)
+                    raise
+                if exc.status is not None and exc.status < 500 and exc.status not in _RETRYABLE_STATUS:
+                    # 400/422: the service rejects this data for good; resending cannot help.
+                    logger.error("readings rejected, dropping %d: %s", len(batch), exc)
+                    self.readings_rejected += len(batch)
+                    for _ in batch:
+                        self.buffer.popleft()
+                    continue
+                raise
+            for _ in batch:
+                self.buffer.popleft()
+            self.readings_sent += len(batch)
+            if self.wait_for_training:
+                self._maybe_wait_for_training(body)
+
+    def _post_forecast(self, issued_at: datetime) -> None:
+        self.client.post_forecast(issued_at, self.weather.forecast_points(issued_at, self.forecast_steps))
+        self.forecasts_sent += 1
+        every = self.forecast_every.total_seconds()
+        # Next forecast on the hour grid, even if this one went out late (after an outage).
+        day_start = issued_at.replace(hour=0, minute=0, second=0, microsecond=0)
+        elapsed = (issued_at - day_start).total_seconds()
+        self._next_forecast_at = day_start + timedelta(seconds=(elapsed // every + 1) * every)
+
+    def _decision(self, ctx: StepContext, body: dict[str, Any]) -> Decision:
+        airflow = clip_airflow(_number(body, "supply_airflow_m3s"))
+        setpoint = _number(body, "setpoint_c") if body.get("setpoint_c") is not None else ctx.setpoint_c
+        valid_until = body.get("valid_until")
+        if isinstance(valid_until, str):
+            try:
+                until = datetime.fromisoformat(valid_until.replace("Z", "+00:00"))
+            except ValueError:
+                raise ServiceError("bad_response", f"decision: valid_until={valid_until!r}") from None
+            if until.tzinfo is not None and until <= ctx.interval_start:
+                raise ServiceError(
+                    "stale_decision", f"decision valid until {valid_until}, step {ctx.interval_start}"
+                )
+        source = SOURCE_POLICY if body.get("source") == "policy" else SOURCE_SERVICE_FALLBACK
+        reason = str(body.get("reason") or body.get("source") or "")
+        return Decision(airflow, setpoint, source, reason)
+
+    def _maybe_wait_for_training(self, body: dict[str, Any]) -> None:
+        run = body.get("training_run")
+        if not isinstance(run, dict) or run.get("status") not in _TRAINING_ACTIVE or run.get("id") is None:
+            return
+        self.training_waits += 1
+        run_id, status = run["id"], run["status"]
+        self.progress(f"training run {run_id}: {status}; simulation paused")
+        t0 = time.monotonic()
+        while status in _TRAINING_ACTIVE:
+            if time.monotonic() - t0 > self.training_wait_max_s:
+                self.progress(
+                    f"training run {run_id}: still {status} after {self.training_wait_max_s:.0f} s, resuming"
+                )
+                return
+            time.sleep(self.training_poll_s)
+            try:
+                new = self.client.get_training_run(run_id).get("status", status)
+            except ServiceError as exc:
+                logger.warning("polling training run %s: %s", run_id, exc)
+                continue
+            if new != status:
+                self.progress(f"training run {run_id}: {new}")
+            status = new
+        self.progress(
+            f"training run {run_id}: {status} after {time.monotonic() - t0:.1f} s; simulation resumed"
+        )
+
+
+def _make_service_controller(cfg: Any) -> ServiceController:
+    from .weather import read_epw, resolve_weather
+
+    client = ServiceClient(cfg.service_url, cfg.building_id, cfg.token, timeout_s=cfg.timeout_s)
+    return ServiceController(
+        client,
+        weather=read_epw(resolve_weather(cfg.weather)),
+        baseline=BaselineController(cfg.deadband_c),
+        batch_size=cfg.batch_size,
+        wait_for_training=cfg.wait_for_training,
+        progress=cfg.progress_message,
+    )
+
+
+CONTROLLERS["service"] = _make_service_controller
