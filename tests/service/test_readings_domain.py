@@ -188,3 +188,38 @@ def test_get_all_and_latest(session: Session, building_id: str) -> None:
     assert len(readings.get_all(session, building_id=building_id, limit=3)) == 3
     latest = readings.get_latest(session, building_id=building_id)
     assert latest is not None and latest.ts == T0 + timedelta(minutes=135)
+
+
+def test_concurrent_overlapping_batches(engine, building_id: str) -> None:  # type: ignore[no-untyped-def]
+    # SQLite: writers queue (BEGIN IMMEDIATE). Postgres: the loser of a race on a new
+    # timestamp gets a unique violation, and the batch is retried against the winner's rows.
+    import threading
+
+    from service.storage.db import make_sessionmaker
+
+    factory = make_sessionmaker(engine)
+    batches = [series(200), series(200, start=T0 + timedelta(hours=25)), series(200), series(300)]
+    barrier = threading.Barrier(len(batches))
+    results: list[readings.IngestResult] = []
+    errors: list[BaseException] = []
+
+    def work(batch: list[R]) -> None:
+        try:
+            with factory() as s:
+                barrier.wait()
+                results.append(ingest(s, building_id, batch))
+        except BaseException as exc:  # noqa: BLE001  (reported below)
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work, args=(b,)) for b in batches]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=60)
+    assert errors == []
+    with factory() as s:
+        n = len(table(s, building_id))
+    distinct = len({r.timestamp for b in batches for r in b})
+    assert n == distinct
+    assert sum(r.inserted for r in results) == distinct
+    assert sum(r.inserted + r.unchanged + r.updated for r in results) == sum(len(b) for b in batches)
