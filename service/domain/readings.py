@@ -180,9 +180,7 @@ def ingest(
     raise AssertionError("unreachable")
 
 
-_INSERT_COLUMNS = ("building_id", "ts", *VALUE_FIELDS, "created_at", "updated_at")
-_UPDATE_KEYS = ("building_id", "ts")
-_UPDATE_VALUES = (*VALUE_FIELDS, "updated_at")
+_KEY = ("ts",)
 
 
 def _upsert(
@@ -200,15 +198,29 @@ def _upsert(
     for ts, values in incoming.items():
         old = existing.get(ts)
         if old is None:
-            inserts.append((building_id, ts, *values, now, now))
+            inserts.append((ts, *values))
         elif old == values:
             unchanged += 1
         else:
-            updates.append((building_id, ts, *values, now))
+            updates.append((ts, *values))
     # Driver-level bulk statements: SQLAlchemy's per-row parameter handling cost 5x the
     # database work here (see service/storage/bulk.py).
-    bulk.insert_rows(session, table, _INSERT_COLUMNS, inserts)
-    bulk.update_rows(session, table, _UPDATE_KEYS, _UPDATE_VALUES, updates)
+    bulk.insert_rows(
+        session,
+        table,
+        (*_KEY, *VALUE_FIELDS),
+        inserts,
+        constants={"building_id": building_id, "created_at": now, "updated_at": now},
+    )
+    bulk.update_rows(
+        session,
+        table,
+        _KEY,
+        VALUE_FIELDS,
+        updates,
+        key_constants={"building_id": building_id},
+        value_constants={"updated_at": now},
+    )
     return IngestResult(inserted=len(inserts), updated=len(updates), unchanged=unchanged)
 
 

@@ -2,54 +2,64 @@
 
 Measured (1000-row readings batch, SQLite): ``session.execute(insert(table), dicts)``
 spent ~26 of 31 ms building and processing per-row parameters, the driver 2.5 ms.
-These helpers convert each column once with the column type's own bind processor
-(so stored values are byte-identical to what the ORM writes and queries compare
-against) and hand the driver one statement:
+These helpers convert values with the column type's own bind processor (so stored
+values are identical to what the ORM writes and compares against) and hand the
+driver one statement:
 
-- Postgres: one ``INSERT ... SELECT FROM unnest(<arrays>)`` / ``UPDATE ... FROM unnest(...)``
-  (one round trip whatever the row count). The arrays are sent as array literals built
-  with ``str.join`` (floats by ``repr``, which round-trips exactly; datetimes by
-  ``isoformat``): psycopg's own list adaptation quotes element by element in Python
-  and cost ~25 ms per 1000-row batch, the literals well under 1 ms;
-- SQLite: ``executemany`` of a prepared statement (in-process, no round trips).
+- Postgres: one ``INSERT ... SELECT FROM unnest(<arrays>)`` / ``UPDATE ... FROM unnest(...)``,
+  one round trip whatever the row count. The arrays go as array literals built with
+  ``str.join`` (floats by ``repr``, which round-trips exactly; datetimes by
+  ``isoformat``): psycopg's list adaptation quotes element by element in Python and
+  cost ~25 ms per 1000-row batch.
+- SQLite: ``executemany`` of one prepared statement (in-process, no round trips).
 
-Values must already be what the column type accepts (aware datetimes for UTCDateTime,
-floats for Double); the caller validates them.
+Columns whose value is the same for every row (the building, the batch's ``now``)
+are passed once as ``constants`` rather than repeated per row. Values must already
+be what the column type accepts (aware datetimes for UTCDateTime, floats for Double).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from datetime import datetime
 from typing import Any
 
 from sqlalchemy import Table
-from sqlalchemy.engine import Connection, Dialect
+from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import Session
 
 
 def insert_rows(
-    session: Session, table: Table, columns: Sequence[str], rows: Sequence[Sequence[Any]]
+    session: Session,
+    table: Table,
+    columns: Sequence[str],
+    rows: Sequence[Sequence[Any]],
+    *,
+    constants: Mapping[str, Any] | None = None,
 ) -> None:
-    """INSERT ``rows`` (tuples in ``columns`` order) into ``table`` in one driver call."""
+    """INSERT ``rows`` (tuples in ``columns`` order, plus ``constants`` for every row) in one driver call."""
     if not rows:
         return
+    constants = dict(constants or {})
     conn = session.connection()
     dialect = conn.dialect
+    q = dialect.identifier_preparer.quote
     target = dialect.identifier_preparer.format_table(table)
-    names = ", ".join(_quote(dialect, c) for c in columns)
+    names = ", ".join(q(c) for c in (*columns, *constants))
     if dialect.name == "postgresql":
-        arrays = _pg_arrays(dialect, table, columns)
-        conn.exec_driver_sql(
-            f"INSERT INTO {target} ({names}) SELECT * FROM unnest({arrays})", _pg_columns(rows)
+        select_list = ", ".join(
+            [f"v.{q(c)}" for c in columns] + [f"%s::{_pg_type(dialect, table, c)}" for c in constants]
         )
+        sql = (
+            f"INSERT INTO {target} ({names}) SELECT {select_list} "
+            f"FROM unnest({_pg_arrays(dialect, table, columns)}) AS v({', '.join(q(c) for c in columns)})"
+        )
+        # Positional parameters in text order: the constants of the select list, then the arrays.
+        conn.exec_driver_sql(sql, (*constants.values(), *_pg_literals(rows, len(columns))))
         return
-    placeholders = ", ".join(_placeholder(dialect) for _ in columns)
-    _executemany(
-        conn,
-        f"INSERT INTO {target} ({names}) VALUES ({placeholders})",
-        _processed(dialect, table, columns, rows),
-    )
+    placeholders = ", ".join(_mark(dialect) for _ in (*columns, *constants))
+    params = _sqlite_params(dialect, table, columns, rows, constants)
+    conn.exec_driver_sql(f"INSERT INTO {target} ({names}) VALUES ({placeholders})", params)  # type: ignore[arg-type]
 
 
 def update_rows(
@@ -58,45 +68,63 @@ def update_rows(
     key_columns: Sequence[str],
     value_columns: Sequence[str],
     rows: Sequence[Sequence[Any]],
+    *,
+    key_constants: Mapping[str, Any] | None = None,
+    value_constants: Mapping[str, Any] | None = None,
 ) -> None:
-    """UPDATE ``value_columns`` of the rows matched by ``key_columns``; each row is (*keys, *values)."""
+    """UPDATE the rows matched by keys; each row is (*keys, *values), constants apply to all rows."""
     if not rows:
         return
+    key_constants, value_constants = dict(key_constants or {}), dict(value_constants or {})
     conn = session.connection()
     dialect = conn.dialect
+    q = dialect.identifier_preparer.quote
     target = dialect.identifier_preparer.format_table(table)
     columns = [*key_columns, *value_columns]
     if dialect.name == "postgresql":
-        arrays = _pg_arrays(dialect, table, columns)
-        alias = ", ".join(_quote(dialect, c) for c in columns)
-        sets = ", ".join(f"{_quote(dialect, c)} = v.{_quote(dialect, c)}" for c in value_columns)
-        where = " AND ".join(f"t.{_quote(dialect, c)} = v.{_quote(dialect, c)}" for c in key_columns)
-        sql = f"UPDATE {target} AS t SET {sets} FROM unnest({arrays}) AS v({alias}) WHERE {where}"
-        conn.exec_driver_sql(sql, _pg_columns(rows))
+        sets = [f"{q(c)} = v.{q(c)}" for c in value_columns]
+        sets += [f"{q(c)} = %s::{_pg_type(dialect, table, c)}" for c in value_constants]
+        where = [f"t.{q(c)} = v.{q(c)}" for c in key_columns]
+        where += [f"t.{q(c)} = %s::{_pg_type(dialect, table, c)}" for c in key_constants]
+        sql = (
+            f"UPDATE {target} AS t SET {', '.join(sets)} "
+            f"FROM unnest({_pg_arrays(dialect, table, columns)}) AS v({', '.join(q(c) for c in columns)}) "
+            f"WHERE {' AND '.join(where)}"
+        )
+        # Positional parameters in text order: SET constants, the arrays, WHERE constants.
+        params = (*value_constants.values(), *_pg_literals(rows, len(columns)), *key_constants.values())
+        conn.exec_driver_sql(sql, params)
         return
-    mark = _placeholder(dialect)
-    sets = ", ".join(f"{_quote(dialect, c)} = {mark}" for c in value_columns)
-    where = " AND ".join(f"{_quote(dialect, c)} = {mark}" for c in key_columns)
-    # Statement order is SET values, then WHERE keys: reorder each row accordingly.
+    mark = _mark(dialect)
+    sets = ", ".join(f"{q(c)} = {mark}" for c in (*value_columns, *value_constants))
+    where = " AND ".join(f"{q(c)} = {mark}" for c in (*key_columns, *key_constants))
+    # Statement order: SET values (+ value constants), then WHERE keys (+ key constants).
     n_keys = len(key_columns)
-    reordered = [(*row[n_keys:], *row[:n_keys]) for row in _processed(dialect, table, columns, rows)]
-    _executemany(conn, f"UPDATE {target} SET {sets} WHERE {where}", reordered)
+    reordered = [(*row[n_keys:], *row[:n_keys]) for row in rows]
+    params = _sqlite_params(dialect, table, [*value_columns, *key_columns], reordered, {})
+    vconst = _processed_constants(dialect, table, value_constants)
+    kconst = _processed_constants(dialect, table, key_constants)
+    n_values = len(value_columns)
+    full = [(*p[:n_values], *vconst, *p[n_values:], *kconst) for p in params]
+    conn.exec_driver_sql(f"UPDATE {target} SET {sets} WHERE {where}", full)  # type: ignore[arg-type]
 
 
-def _quote(dialect: Dialect, name: str) -> str:
-    return dialect.identifier_preparer.quote(name)
-
-
-def _placeholder(dialect: Dialect) -> str:
+def _mark(dialect: Dialect) -> str:
     return "?" if dialect.paramstyle == "qmark" else "%s"
 
 
+def _pg_type(dialect: Dialect, table: Table, column: str) -> str:
+    return str(table.c[column].type.compile(dialect=dialect))
+
+
 def _pg_arrays(dialect: Dialect, table: Table, columns: Sequence[str]) -> str:
-    return ", ".join(f"%s::{table.c[c].type.compile(dialect=dialect)}[]" for c in columns)
+    return ", ".join(f"%s::{_pg_type(dialect, table, c)}[]" for c in columns)
 
 
-def _pg_columns(rows: Sequence[Sequence[Any]]) -> tuple[str | list[Any], ...]:
-    return tuple(_pg_array_literal(column) for column in zip(*rows, strict=True))
+def _pg_literals(rows: Sequence[Sequence[Any]], width: int) -> list[str | list[Any]]:
+    if width == 0:
+        return []
+    return [_pg_array_literal(column) for column in zip(*rows, strict=True)]
 
 
 def _pg_array_literal(values: Sequence[Any]) -> str | list[Any]:
@@ -107,35 +135,33 @@ def _pg_array_literal(values: Sequence[Any]) -> str | list[Any]:
     if kinds == {datetime}:
         if any(v.tzinfo is None for v in values):
             raise ValueError("naive datetime: the database stores aware UTC times only")
-        return "{" + ",".join(v.isoformat() for v in values) + "}"
+        return "{" + ",".join(map(datetime.isoformat, values)) + "}"
     if kinds == {str}:
         return "{" + ",".join('"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"' for v in values) + "}"
     return list(values)
 
 
-def _processed(
-    dialect: Dialect, table: Table, columns: Sequence[str], rows: Sequence[Sequence[Any]]
+def _sqlite_params(
+    dialect: Dialect,
+    table: Table,
+    columns: Sequence[str],
+    rows: Sequence[Sequence[Any]],
+    constants: Mapping[str, Any],
 ) -> list[tuple[Any, ...]]:
     processors = [table.c[c].type._cached_bind_processor(dialect) for c in columns]
-    if not any(processors):
-        return [tuple(row) for row in rows]
-    converted = []
-    for processor, column in zip(processors, zip(*rows, strict=True), strict=True):
-        if processor is None:
-            converted.append(column)
-        else:
-            cache: dict[Any, Any] = {}  # constant columns (building_id, created_at) convert once
-            out = []
-            for value in column:
-                try:
-                    out.append(cache[value])
-                except KeyError:
-                    out.append(cache.setdefault(value, processor(value)))
-                except TypeError:  # unhashable
-                    out.append(processor(value))
-            converted.append(tuple(out))
-    return list(zip(*converted, strict=True))
+    const = _processed_constants(dialect, table, constants)
+    if any(processors):
+        converted = [
+            column if proc is None else tuple(map(proc, column))
+            for proc, column in zip(processors, zip(*rows, strict=True), strict=True)
+        ]
+        rows = list(zip(*converted, strict=True))
+    return [(*row, *const) for row in rows] if const else [tuple(row) for row in rows]
 
 
-def _executemany(conn: Connection, sql: str, rows: list[tuple[Any, ...]]) -> None:
-    conn.exec_driver_sql(sql, rows)  # type: ignore[arg-type]
+def _processed_constants(dialect: Dialect, table: Table, constants: Mapping[str, Any]) -> tuple[Any, ...]:
+    out = []
+    for name, value in constants.items():
+        proc = table.c[name].type._cached_bind_processor(dialect)
+        out.append(proc(value) if proc is not None else value)
+    return tuple(out)

@@ -64,11 +64,15 @@ def test_insert_and_update_round_trip_awkward_values(session: Session) -> None:
     assert got[0][2] == time(15)
 
     bulk.update_rows(session, table, ("id",), ("name",), [("1", 'renamed "x"'), ("4", "{also}")])
+    bulk.update_rows(session, table, ("id",), (), [("5",)], value_constants={"timezone": "Europe/Paris"})
+    bulk.update_rows(session, table, (), ("name",), [("by constant key",)], key_constants={"id": "2"})
     session.commit()
     session.expire_all()
     assert session.get(Building, "1").name == 'renamed "x"'  # type: ignore[union-attr]
     assert session.get(Building, "4").name == "{also}"  # type: ignore[union-attr]
     assert session.get(Building, "0").name == "plain"  # type: ignore[union-attr]
+    assert session.get(Building, "5").timezone == "Europe/Paris"  # type: ignore[union-attr]
+    assert session.get(Building, "2").name == "by constant key"  # type: ignore[union-attr]
 
 
 def test_floats_round_trip_exactly(session: Session) -> None:
