@@ -96,17 +96,17 @@ def update_rows(
         conn.exec_driver_sql(sql, params)
         return
     mark = _mark(dialect)
-    sets = ", ".join(f"{q(c)} = {mark}" for c in (*value_columns, *value_constants))
-    where = " AND ".join(f"{q(c)} = {mark}" for c in (*key_columns, *key_constants))
+    set_sql = ", ".join(f"{q(c)} = {mark}" for c in (*value_columns, *value_constants))
+    where_sql = " AND ".join(f"{q(c)} = {mark}" for c in (*key_columns, *key_constants))
     # Statement order: SET values (+ value constants), then WHERE keys (+ key constants).
     n_keys = len(key_columns)
     reordered = [(*row[n_keys:], *row[:n_keys]) for row in rows]
-    params = _sqlite_params(dialect, table, [*value_columns, *key_columns], reordered, {})
+    processed = _sqlite_params(dialect, table, [*value_columns, *key_columns], reordered, {})
     vconst = _processed_constants(dialect, table, value_constants)
     kconst = _processed_constants(dialect, table, key_constants)
     n_values = len(value_columns)
-    full = [(*p[:n_values], *vconst, *p[n_values:], *kconst) for p in params]
-    conn.exec_driver_sql(f"UPDATE {target} SET {sets} WHERE {where}", full)  # type: ignore[arg-type]
+    full = [(*p[:n_values], *vconst, *p[n_values:], *kconst) for p in processed]
+    conn.exec_driver_sql(f"UPDATE {target} SET {set_sql} WHERE {where_sql}", full)  # type: ignore[arg-type]
 
 
 def _mark(dialect: Dialect) -> str:
