@@ -1,0 +1,223 @@
+"""ModNN (paper section 2.2) and the unconstrained seq2seq LSTM baseline. Imports torch only.
+
+Both models work in scaled units (see service.ml.data.Scalers): temperatures
+``(T - 20) / 10``, HVAC power ``u / u_scale_w`` (0 W -> 0), and take the same
+inputs::
+
+    hist_ext  (B, H, 4)  outdoor temp, solar, sin/cos hour  (measured history, t0-H+1 .. t0)
+    hist_int  (B, H, 3)  occupancy, sin/cos hour
+    hist_temp (B, H)     measured zone temp; hist_temp[:, -1] is T0 at the decision point
+    hist_u    (B, H)     measured HVAC power
+    fut_ext   (B, F, 4)  disturbances over the horizon t0+1 .. t0+F
+    fut_int   (B, F, 3)
+    fut_u     (B, F)     HVAC power over the horizon (measured or planned)
+    -> temp   (B, F)     predicted zone temp t0+1 .. t0+F
+
+ModNN's whole-horizon guarantee. The decoder GRUs roll over future
+disturbances only; predicted temperature never feeds a learned module. The
+temperature update is
+
+    T_k = T_{k-1} + a_out (Tout_k - T_{k-1}) + a_am (M_{k-1} - T_{k-1})
+          + b . (q_ext_k + q_int_k + W_h * u_k)
+    M_k = M_{k-1} + a_ma (T_{k-1} - M_{k-1}) + a_mo (Tout_k - M_{k-1}) + q_mass_k
+
+(an optional linear envelope, ``envelope_nodes`` 0, 1 or 2: a positive RC
+network with a hidden mass temperature M whose initial value comes from the
+encoder), with the rates in (0, max) via sigmoids so the state matrix A is
+elementwise >= 0 with a positive diagonal, and b > 0, W_h > 0 elementwise
+(exp + floor, no clamping, no ReLU). Hence T is affine in u and
+
+    dT_k / du_j = (A^(k - j))_00 * (b . W_h) > 0   for j <= k,   = 0 for j > k,
+
+for ANY weights and inputs. Because every u-dependent operation is a
+composition of non-decreasing operations (products with positive constants,
+sums), the computed prediction is monotone in u even in floating point, so
+TRV is exactly 0 without a tolerance (tests/ml/test_guarantee.py).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+N_EXT = 4  # keep in step with service.ml.data.N_EXT
+N_INT = 3  # keep in step with service.ml.data.N_INT
+_POS_FLOOR = 1e-6  # added to exp(raw) so positivity is strict even if exp underflows
+
+
+@dataclass
+class ModelConfig:
+    """Architecture hyperparameters (both kinds read the fields they need)."""
+
+    history_steps: int = 48  # encoder window, 15-min steps (paper: 48 = 12 h)
+    horizon_steps: int = 96  # decoder horizon, 15-min steps (paper: 96 = 24 h)
+    hidden_size: int = 24  # ModNN: GRU hidden size of the external and internal modules
+    latent_size: int = 8  # ModNN: dimension of the latent heat fluxes q_ext, q_int, q_hvac
+    envelope_nodes: int = 2  # ModNN: linear envelope states: 0 none, 1 air (a (Tout - T)), 2 air + mass
+    max_envelope_rate: float = 0.1  # ModNN: bound of the outdoor and mass-side coupling rates per step
+    max_mass_rate: float = 0.4  # ModNN: bound of the air <- mass coupling rate per step (diag of A >= 0.5)
+    # ModNN: solar/internal/mass heat fluxes >= 0 (softplus); heat leaves only through the envelope
+    # term and the HVAC. Without it the disturbance modules learn the controller's mean cooling
+    # (closed-loop data) and the HVAC gain comes out ~3x too small (MMD 0.16 vs 0.03 on the RC fake).
+    nonnegative_gains: bool = True
+    init_hvac_gain: float = 0.02  # ModNN: initial b.W_h, scaled-temp per scaled-u per step
+    lstm_hidden_size: int = 48  # LSTM: hidden size of encoder and decoder
+    lstm_layers: int = 1  # LSTM: stacked layers
+
+    def __post_init__(self) -> None:
+        assert self.history_steps >= 2, "history_steps must be >= 2 (encoder + current cell)"
+        assert self.horizon_steps >= 1, "horizon_steps must be >= 1"
+        assert self.envelope_nodes in (0, 1, 2), "envelope_nodes must be 0, 1 or 2"
+        assert 0 < self.max_envelope_rate and 0 < self.max_mass_rate, "envelope rates must be > 0"
+        assert self.max_envelope_rate + self.max_mass_rate < 1 and 2 * self.max_envelope_rate < 1, (
+            "envelope rate bounds must keep the diagonal of A positive")
+        assert self.init_hvac_gain > 0, "init_hvac_gain must be > 0"
+
+
+class ModNN(nn.Module):
+    """Modularised encoder / current cell / decoder network with positive HVAC and heat-balance modules."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        h, lat = cfg.hidden_size, cfg.latent_size
+        # Encoder: history of each module's disturbances plus the measured T and u (thermal inertia).
+        self.enc_ext = nn.GRU(N_EXT + 2, h, batch_first=True)
+        self.enc_int = nn.GRU(N_INT + 2, h, batch_first=True)
+        # Current cell: folds the measurement at the decision point into the latent state (paper Fig. 2).
+        self.cur_ext = nn.GRUCell(N_EXT + 2, h)
+        self.cur_int = nn.GRUCell(N_INT + 2, h)
+        # Decoder: future disturbances only (no predicted T: keeps dT/du >= 0 over the horizon).
+        self.dec_ext = nn.GRU(N_EXT, h, batch_first=True)
+        self.dec_int = nn.GRU(N_INT, h, batch_first=True)
+        self.head_ext = nn.Linear(h, lat)  # latent heat flux from outside (envelope, solar)
+        self.head_int = nn.Linear(h, lat)  # latent heat flux from inside (people, equipment, lights)
+        # HVAC module: q_hvac = W_h * u, W_h > 0, no bias (0 W -> no heat flux).
+        # Heat balance: dT = b . q_all, b > 0, no ReLU (paper Eq. 3).
+        per = math.sqrt(cfg.init_hvac_gain / lat)
+        self.log_hvac_w = nn.Parameter(torch.full((lat,), math.log(per)))
+        self.log_balance_b = nn.Parameter(torch.full((lat,), math.log(per)))
+        # Linear envelope rates (per step) through sigmoids; initial values: a_out 0.01, a_am 0.1,
+        # a_ma 0.01, a_mo 0.01 (time constants of hours to a day).
+        init = [0.01 / cfg.max_envelope_rate, 0.1 / cfg.max_mass_rate, 0.01 / cfg.max_envelope_rate,
+                0.01 / cfg.max_envelope_rate]
+        self.envelope_raw = nn.Parameter(torch.tensor([math.log(p / (1 - p)) for p in init]))
+        if cfg.envelope_nodes == 2:
+            self.mass0 = nn.Linear(h, 1)  # initial mass temperature offset from the encoder state
+            self.head_mass = nn.Linear(h, 1)  # heat flux into the mass (absorbed solar), from disturbances only
+
+    def hvac_w(self) -> torch.Tensor:
+        return torch.exp(self.log_hvac_w) + _POS_FLOOR  # (L,) > 0
+
+    def balance_b(self) -> torch.Tensor:
+        return torch.exp(self.log_balance_b) + _POS_FLOOR  # (L,) > 0
+
+    def envelope(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Return (A, a_out, a_mo): the nonnegative state matrix (n, n) of the linear envelope
+        (state 0 = zone air, 1 = mass) and the outdoor coupling rates of air and mass per step.
+
+        1 node: A = [[1 - a_out]]. 2 nodes: A = [[1 - a_out - a_am, a_am], [a_ma, 1 - a_ma - a_mo]].
+        Each rate is max_rate * sigmoid(raw), so every entry of A is >= 0 and its diagonal >= 0.5.
+        """
+        n = self.cfg.envelope_nodes
+        r = torch.sigmoid(self.envelope_raw)
+        zero = torch.zeros((), dtype=r.dtype)
+        if n == 0:
+            return torch.ones((1, 1), dtype=r.dtype), zero, zero
+        a_out = self.cfg.max_envelope_rate * r[0]
+        if n == 1:
+            return (1 - a_out).reshape(1, 1), a_out, zero
+        a_am = self.cfg.max_mass_rate * r[1]  # air <- mass coupling per step
+        a_ma = self.cfg.max_envelope_rate * r[2]  # mass <- air coupling per step
+        a_mo = self.cfg.max_envelope_rate * r[3]  # mass <- outdoor per step
+        a = torch.stack([torch.stack([1 - a_out - a_am, a_am]), torch.stack([a_ma, 1 - a_ma - a_mo])])
+        return a, a_out, a_mo
+
+    def forward(self, hist_ext, hist_int, hist_temp, hist_u, fut_ext, fut_int, fut_u):
+        hx = torch.cat([hist_ext, hist_temp[..., None], hist_u[..., None]], dim=-1)  # (B, H, 6)
+        hi = torch.cat([hist_int, hist_temp[..., None], hist_u[..., None]], dim=-1)  # (B, H, 5)
+        _, he = self.enc_ext(hx[:, :-1])  # (1, B, h)
+        _, hn = self.enc_int(hi[:, :-1])
+        he = self.cur_ext(hx[:, -1], he[0])  # (B, h)
+        hn = self.cur_int(hi[:, -1], hn[0])
+        oe, _ = self.dec_ext(fut_ext, he[None])  # (B, F, h)
+        on, _ = self.dec_int(fut_int, hn[None])
+        q_ext, q_int = self.head_ext(oe), self.head_int(on)  # (B, F, L) latent heat fluxes
+        if self.cfg.nonnegative_gains:
+            q_ext, q_int = nn.functional.softplus(q_ext), nn.functional.softplus(q_int)
+        q = q_ext + q_int + fut_u[..., None] * self.hvac_w()  # (B, F, L)
+        d_temp = (q * self.balance_b()).sum(-1)  # (B, F) scaled degC per step, the only path from u
+        temp0 = hist_temp[:, -1]
+        tout = fut_ext[..., 0]
+        mass = self.mass0(he)[:, 0] + temp0 if self.cfg.envelope_nodes == 2 else None  # (B,) from history only
+        mass_drive = None
+        if self.cfg.envelope_nodes == 2:
+            mass_drive = self.head_mass(oe)[..., 0]  # (B, F)
+            if self.cfg.nonnegative_gains:
+                mass_drive = nn.functional.softplus(mass_drive)
+        return self._integrate(temp0, tout, d_temp, mass, mass_drive)
+
+    def _integrate(self, temp0, tout, d_temp, mass0, mass_drive):
+        """x_k = A x_{k-1} + drive_k, T = x[0], as lower-triangular products (exact zeros above the diagonal).
+
+        Air drive: a_out * Tout_k + dT_k; mass drive: a_mo * Tout_k + q_mass_k. With A >= 0 the
+        impulse response (A^(k-j))_00 of dT_j on T_k is > 0 (diagonal of A > 0).
+        """
+        f = d_temp.shape[1]
+        a, a_out, a_mo = (t.to(d_temp.dtype) for t in self.envelope())
+        n = a.shape[0]
+        pows = [torch.eye(n, dtype=a.dtype)]
+        for _ in range(f):
+            pows.append(a @ pows[-1])
+        p = torch.stack(pows)  # (F+1, n, n) A^0 .. A^F
+        k = torch.arange(f)
+        lag = k[:, None] - k[None, :]  # (F, F) i - j
+        lower = lag >= 0
+        lag = lag.clamp(min=0)
+        zero = torch.zeros((), dtype=a.dtype)
+        m_air = torch.where(lower, p[lag, 0, 0], zero)  # (F, F) response of air to the air drive
+        air = (a_out * tout + d_temp) @ m_air.T  # (B, F)
+        if n == 1:
+            return temp0[:, None] * p[1:, 0, 0] + air
+        m_mass = torch.where(lower, p[lag, 0, 1], zero)  # (F, F) response of air to the mass drive
+        x0 = torch.stack([temp0, mass0], dim=1)  # (B, 2)
+        free = x0 @ p[1:, 0, :].T  # (B, F) (A^(i+1) x0)_0
+        return free + air + (a_mo * tout + mass_drive) @ m_mass.T
+
+
+class Seq2SeqLSTM(nn.Module):
+    """Unconstrained encoder-decoder LSTM with the same inputs (paper's baseline): nothing constrains dT/du."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        n_dist = N_EXT + 1  # ext features + occupancy (time of day appears once)
+        self.enc = nn.LSTM(n_dist + 2, cfg.lstm_hidden_size, num_layers=cfg.lstm_layers, batch_first=True)
+        self.dec = nn.LSTM(n_dist + 1, cfg.lstm_hidden_size, num_layers=cfg.lstm_layers, batch_first=True)
+        self.head = nn.Linear(cfg.lstm_hidden_size, 1)
+        # Start as persistence (T_k = T0): the cumulative sum over 96 steps otherwise starts with huge errors.
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+
+    def forward(self, hist_ext, hist_int, hist_temp, hist_u, fut_ext, fut_int, fut_u):
+        hx = torch.cat([hist_ext, hist_int[..., :1], hist_temp[..., None], hist_u[..., None]], dim=-1)
+        _, state = self.enc(hx)  # history incl. measured T and u
+        fx = torch.cat([fut_ext, fut_int[..., :1], fut_u[..., None]], dim=-1)  # (B, F, 6)
+        out, _ = self.dec(fx, state)  # (B, F, hidden)
+        d_temp = self.head(out)[..., 0]  # (B, F)
+        return hist_temp[:, -1:] + torch.cumsum(d_temp, dim=1)
+
+
+MODEL_KINDS: dict[str, type[nn.Module]] = {"modnn": ModNN, "lstm": Seq2SeqLSTM}
+
+
+def build_model(kind: str, cfg: ModelConfig) -> nn.Module:
+    """Build a model of ``kind`` (one of MODEL_KINDS)."""
+    try:
+        cls = MODEL_KINDS[kind]
+    except KeyError:
+        raise ValueError(f"unknown model kind {kind!r}; valid kinds: {', '.join(sorted(MODEL_KINDS))}") from None
+    return cls(cfg)

@@ -1,0 +1,365 @@
+"""Training with early stopping, evaluation on the test split, and the self-describing checkpoint.
+
+``train_and_evaluate(frame, kind, cfg, progress=None)`` splits the readings
+by time (service.ml.data.time_split), fits the scalers on the training rows,
+trains on windows whose horizon lies in the training days (Adam, MSE on the
+scaled horizon, early stopping on the validation days, a max epoch count and
+a wall-time budget), restores the best epoch's weights and computes the
+metrics of service.ml.metrics on every test window.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+from service.ml import metrics as M
+from service.ml.data import (
+    STEP,
+    DataError,
+    Features,
+    ReadingsFrame,
+    Scalers,
+    Split,
+    Windows,
+    build_features,
+    make_windows,
+    time_features,
+    time_split,
+    window_starts,
+)
+from service.ml.models import MODEL_KINDS, ModelConfig, build_model
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_FORMAT = "modnn-checkpoint"
+CHECKPOINT_VERSION = 1
+ProgressFn = Callable[[int, float, float], None]  # (epoch, train_loss degC^2, val_loss degC^2)
+
+
+@dataclass
+class TrainConfig:
+    """Training hyperparameters; ``model`` holds the architecture."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)  # architecture (history/horizon, sizes)
+    max_epochs: int = 80  # hard cap on epochs
+    batch_size: int = 128  # windows per optimiser step
+    learning_rate: float = 3e-3  # Adam step size
+    weight_decay: float = 0.0  # Adam L2 penalty
+    grad_clip: float = 1.0  # max global gradient norm
+    patience: int = 10  # epochs without validation improvement before stopping
+    short_horizon_steps: int = 4  # first steps of the horizon that get the extra loss weight below
+    short_horizon_weight: float = 0.0  # extra MSE weight on the first steps (identifies the one-step u response)
+    lr_decay_patience: int = 3  # epochs without improvement before the step size is halved
+    min_delta: float = 1e-4  # relative improvement of validation loss that counts
+    max_train_seconds: float = 70.0  # wall-time budget of the epoch loop (evaluation comes on top)
+    train_stride: int = 2  # step between training windows' decision points
+    val_stride: int = 4  # step between validation windows
+    test_stride: int = 1  # step between test windows (1 = every test window, as the paper)
+    test_fraction: float = 0.2  # last share of the days held out as test
+    val_fraction: float = 0.15  # last share of the remaining days used for early stopping
+    max_cooling_w: float | None = None  # |u| of maximum cooling for TRV; None = largest training cooling
+    mmd_max_points: int = M.MMD_MAX_POINTS  # subsample size of P and Q
+    seed: int = 0  # torch and numpy seed (weights, shuffling, MMD test sequence)
+    # torch intra-op threads during the run (restored after). 1 by default: on a shared 2-core machine
+    # two OpenMP threads made a GRU batch 10-40x slower under contention (measured), one thread never did.
+    num_threads: int | None = 1
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        d = dict(d)
+        model = ModelConfig(**d.pop("model", {}))
+        return cls(model=model, **d)
+
+
+@dataclass
+class TrainedModel:
+    """A trained model with everything needed to rebuild it (see to_bytes / load_checkpoint)."""
+
+    model: nn.Module
+    kind: str
+    config: TrainConfig
+    scalers: Scalers
+    metrics: dict[str, float]
+    history: list[dict]  # per epoch: epoch, train_loss, val_loss (MSE degC^2), seconds
+    data_window: dict  # start/end ISO, n_readings, split boundaries (ISO and rows)
+
+    @property
+    def model_config(self) -> ModelConfig:
+        return self.config.model
+
+    def to_bytes(self) -> bytes:
+        """Serialise config, weights, scalers, metrics, data window and history (torch.save to bytes)."""
+        buf = io.BytesIO()
+        torch.save(
+            {
+                "format": CHECKPOINT_FORMAT,
+                "format_version": CHECKPOINT_VERSION,
+                "kind": self.kind,
+                "train_config": asdict(self.config),
+                "state_dict": {k: v.detach().cpu().float() for k, v in self.model.state_dict().items()},
+                "scalers": self.scalers.to_dict(),
+                "metrics": dict(self.metrics),
+                "data_window": dict(self.data_window),
+                "history": list(self.history),
+            },
+            buf,
+        )
+        return buf.getvalue()
+
+    def windows(self, frame: ReadingsFrame, t0: np.ndarray) -> Windows:
+        """Build model windows of ``frame`` at decision rows ``t0`` with this model's scalers."""
+        mc = self.model_config
+        return make_windows(build_features(frame, self.scalers), np.asarray(t0), mc.history_steps, mc.horizon_steps)
+
+    def predict_windows(self, w: Windows) -> np.ndarray:
+        """Predict (B, F) zone temperatures in degC for windows ``w`` (float64)."""
+        return self.scalers.t_inv(M.predict_scaled(M.as_float64(self.model), w))
+
+    def predict(self, history: ReadingsFrame, *, outdoor_temp_c, solar_w_m2, occupancy, hvac_power_w) -> np.ndarray:
+        """Predict zone temperature (degC) over the horizon after the last row of ``history``.
+
+        ``history``: at least history_steps contiguous rows ending at the decision point.
+        Forecasts: (F,) arrays for the F steps after it. ``hvac_power_w``: (F,) or (S, F)
+        for S scenarios (W, + heating / - cooling). Returns (F,) or (S, F) degC.
+        """
+        w = self.future_windows(history, outdoor_temp_c=outdoor_temp_c, solar_w_m2=solar_w_m2, occupancy=occupancy)
+        u = np.atleast_2d(np.asarray(hvac_power_w, dtype=np.float64))
+        w = w.take(np.zeros(u.shape[0], dtype=np.int64)).with_u(self.scalers.u(u))
+        out = self.predict_windows(w)
+        return out[0] if np.ndim(hvac_power_w) == 1 else out
+
+    def future_windows(self, history: ReadingsFrame, *, outdoor_temp_c, solar_w_m2, occupancy) -> Windows:
+        """One window from measured history plus forecasts (fut_u zero, target NaN)."""
+        mc, sc = self.model_config, self.scalers
+        h, f = mc.history_steps, mc.horizon_steps
+        if len(history) < h:
+            raise DataError(f"need {h} history rows, got {len(history)}")
+        hist = history.slice(len(history) - h, len(history))
+        if len(hist.segments()) != 1:
+            raise DataError("the last history rows are not contiguous 15-minute readings")
+        fc = {k: np.asarray(v, dtype=np.float64) for k, v in
+              {"outdoor_temp_c": outdoor_temp_c, "solar_w_m2": solar_w_m2, "occupancy": occupancy}.items()}
+        for k, v in fc.items():
+            if v.shape != (f,) or not np.all(np.isfinite(v)):
+                raise DataError(f"forecast {k} must be {f} finite values", column=k)
+        feat = build_features(hist, sc)
+        last = hist.timestamps_utc[-1].astype("datetime64[s]").astype(np.int64)
+        off = int(hist.utc_offset_min[-1])
+        local = last + off * 60 + np.arange(1, f + 1) * int(STEP.total_seconds())
+        s, c = time_features((local % 86400) / 3600.0)
+        fut_ext = np.stack([sc.t(fc["outdoor_temp_c"]), fc["solar_w_m2"] / sc.solar_scale_w_m2, s, c], axis=1)
+        fut_int = np.stack([fc["occupancy"], s, c], axis=1)
+        return Windows(
+            hist_ext=feat.ext[None], hist_int=feat.int_[None], hist_temp=feat.temp[None], hist_u=feat.u[None],
+            fut_ext=fut_ext[None], fut_int=fut_int[None], fut_u=np.zeros((1, f)), target=np.full((1, f), np.nan),
+            decision_index=np.array([h - 1]),
+        )
+
+
+class CheckpointError(ValueError):
+    """The bytes are not a valid, finite checkpoint of a known kind."""
+
+
+def load_checkpoint(data: bytes) -> TrainedModel:
+    """Rebuild a TrainedModel from to_bytes() output; raises CheckpointError on anything invalid."""
+    try:
+        ck = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises several types for corrupt archives
+        raise CheckpointError(f"not a readable checkpoint: {type(err).__name__}: {err}") from None
+    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError("not a modnn checkpoint (missing format marker)")
+    if ck.get("format_version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"unsupported checkpoint format_version {ck.get('format_version')!r}")
+    kind = ck.get("kind")
+    if kind not in MODEL_KINDS:
+        raise CheckpointError(f"unknown model kind {kind!r}; valid kinds: {', '.join(sorted(MODEL_KINDS))}")
+    try:
+        cfg = TrainConfig.from_dict(ck["train_config"])
+        scalers = Scalers.from_dict(ck["scalers"])
+        model = build_model(kind, cfg.model)
+        state = ck["state_dict"]
+        for name, t in state.items():
+            if not torch.is_tensor(t) or not torch.isfinite(t).all():
+                raise CheckpointError(f"weight {name!r} is not finite")
+        model.load_state_dict(state)
+    except CheckpointError:
+        raise
+    except Exception as err:
+        raise CheckpointError(f"checkpoint does not rebuild its model: {type(err).__name__}: {err}") from None
+    model.eval()
+    return TrainedModel(model=model, kind=kind, config=cfg, scalers=scalers, metrics=dict(ck.get("metrics", {})),
+                        history=list(ck.get("history", [])), data_window=dict(ck.get("data_window", {})))
+
+
+# --------------------------------------------------------------------------- training
+
+
+@dataclass
+class Prepared:
+    """Everything derived from a frame before training: split, scalers, features and window rows."""
+
+    split: Split
+    scalers: Scalers
+    features: Features
+    train_t0: np.ndarray
+    val_t0: np.ndarray
+    test_t0: np.ndarray
+
+
+def prepare(frame: ReadingsFrame, cfg: TrainConfig) -> Prepared:
+    """Split by time, fit scalers on the training rows, list the window decision rows of each split."""
+    mc = cfg.model
+    split = time_split(frame, cfg.test_fraction, cfg.val_fraction)
+    sc = Scalers.fit(frame, rows=slice(0, split.val_start), max_cooling_w=cfg.max_cooling_w)
+    feat = build_features(frame, sc)
+    h, f = mc.history_steps, mc.horizon_steps
+    tr = window_starts(frame, h, f, 0, split.val_start, cfg.train_stride)
+    va = window_starts(frame, h, f, split.val_start, split.test_start, cfg.val_stride)
+    te = window_starts(frame, h, f, split.test_start, len(frame), cfg.test_stride)
+    for name, rows in (("training", tr), ("validation", va), ("test", te)):
+        if len(rows) == 0:
+            raise DataError(f"no complete {name} window (history {h} + horizon {f} steps without a gap); "
+                            f"provide more contiguous days of readings")
+    return Prepared(split, sc, feat, tr, va, te)
+
+
+def _batch_tensors(w: Windows) -> dict[str, torch.Tensor]:
+    return M._tensors(w, torch.float32)
+
+
+def fit(model: nn.Module, train_w: Windows, val_w: Windows, cfg: TrainConfig, temp_scale_c: float,
+        progress: ProgressFn | None = None) -> list[dict]:
+    """Train ``model`` in place; restores the best validation epoch. Returns the per-epoch history."""
+    gen = torch.Generator().manual_seed(cfg.seed)
+    tr = _batch_tensors(train_w)
+    tr_y = torch.as_tensor(train_w.target, dtype=torch.float32)
+    va = _batch_tensors(val_w)
+    va_y = torch.as_tensor(val_w.target, dtype=torch.float32)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
+    to_c2 = temp_scale_c**2  # report MSE in degC^2
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=cfg.lr_decay_patience)
+    best, best_state, bad = math.inf, None, 0
+    history: list[dict] = []
+    t_start = time.monotonic()
+    n = tr_y.shape[0]
+    for epoch in range(1, cfg.max_epochs + 1):
+        model.train()
+        perm = torch.randperm(n, generator=gen)
+        tot = 0.0
+        for i in range(0, n, cfg.batch_size):
+            idx = perm[i : i + cfg.batch_size]
+            pred = model(**{k: v[idx] for k, v in tr.items()})
+            err2 = (pred - tr_y[idx]) ** 2  # (B, F)
+            loss = err2.mean()
+            if cfg.short_horizon_weight:
+                loss = loss + cfg.short_horizon_weight * err2[:, : cfg.short_horizon_steps].mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            tot += float(loss.detach()) * len(idx)
+        model.eval()
+        with torch.no_grad():
+            val = float(torch.mean((model(**va) - va_y) ** 2))
+        train_loss, val_loss = tot / n * to_c2, val * to_c2
+        elapsed = time.monotonic() - t_start
+        history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "seconds": elapsed})
+        if progress is not None:
+            progress(epoch, train_loss, val_loss)
+        log.debug("epoch %d train %.4f val %.4f (%.1fs)", epoch, train_loss, val_loss, elapsed)
+        if not math.isfinite(val_loss):
+            log.warning("validation loss is not finite at epoch %d; stopping", epoch)
+            break
+        sched.step(val_loss)
+        if val_loss < best * (1 - cfg.min_delta):
+            best, bad = val_loss, 0
+            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        else:
+            bad += 1
+            if bad >= cfg.patience:
+                break
+        if elapsed > cfg.max_train_seconds:
+            log.info("wall-time budget %.0fs reached after epoch %d", cfg.max_train_seconds, epoch)
+            break
+    if best_state is not None:
+        model.load_state_dict(best_state)
+    model.eval()
+    return history
+
+
+def evaluate(model: nn.Module, frame: ReadingsFrame, prep: Prepared, cfg: TrainConfig) -> dict[str, float]:
+    """Accuracy, TRV+/- and MMD of ``model`` on every test window (float64)."""
+    mc, sc = cfg.model, prep.scalers
+    w = make_windows(prep.features, prep.test_t0, mc.history_steps, mc.horizon_steps)
+    m64 = M.as_float64(model)
+    u_off, u_max = M.trv_scenarios(w, sc)
+    t_orig = M.predict_scaled(m64, w)
+    t_off = M.predict_scaled(m64, w.with_u(u_off))
+    t_max = M.predict_scaled(m64, w.with_u(u_max))
+    out = M.accuracy(sc.t_inv(t_orig), sc.t_inv(w.target))
+    out.update(M.trv_from_predictions(t_orig, t_off, t_max, sc))
+    rng = np.random.default_rng(cfg.seed)
+    q = test_measured_pairs(frame, prep.split)
+    p = M.model_pairs(m64, w, sc, M.random_hvac_sequences(w, rng))
+    out["mmd"], _, _ = M.standardised_mmd(p, q, rng, cfg.mmd_max_points)
+    out["n_test_windows"] = float(len(w))
+    return out
+
+
+def test_measured_pairs(frame: ReadingsFrame, split: Split) -> np.ndarray:
+    """Q of the MMD: measured (delta u, delta T) pairs inside the test split."""
+    segs = [(max(a, split.test_start), b) for a, b in frame.segments() if b > split.test_start]
+    return M.measured_pairs(frame.zone_temp_c, frame.hvac_power_w, segs)
+
+
+def _data_window(frame: ReadingsFrame, split: Split, prep: Prepared) -> dict:
+    n = len(frame)
+    return {
+        "start": frame.iso(0), "end": frame.iso(n - 1), "n_readings": n,
+        "train": [frame.iso(0), frame.iso(split.val_start - 1)],
+        "validation": [frame.iso(split.val_start), frame.iso(split.test_start - 1)],
+        "test": [frame.iso(split.test_start), frame.iso(n - 1)],
+        "split_rows": split.to_dict(),
+        "n_windows": {"train": len(prep.train_t0), "validation": len(prep.val_t0), "test": len(prep.test_t0)},
+    }
+
+
+def train_and_evaluate(frame: ReadingsFrame, kind: str, cfg: TrainConfig | None = None,
+                       progress: ProgressFn | None = None) -> TrainedModel:
+    """Train a model of ``kind`` on ``frame`` by time split and evaluate it on the test split."""
+    cfg = cfg or TrainConfig()
+    if kind not in MODEL_KINDS:
+        raise ValueError(f"unknown model kind {kind!r}; valid kinds: {', '.join(sorted(MODEL_KINDS))}")
+    threads = torch.get_num_threads()
+    if cfg.num_threads:
+        torch.set_num_threads(cfg.num_threads)
+    try:
+        return _train_and_evaluate(frame, kind, cfg, progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train_and_evaluate(frame: ReadingsFrame, kind: str, cfg: TrainConfig, progress: ProgressFn | None) -> TrainedModel:
+    torch.manual_seed(cfg.seed)
+    prep = prepare(frame, cfg)
+    mc = cfg.model
+    model = build_model(kind, mc)
+    t0 = time.monotonic()
+    history = fit(model, make_windows(prep.features, prep.train_t0, mc.history_steps, mc.horizon_steps),
+                  make_windows(prep.features, prep.val_t0, mc.history_steps, mc.horizon_steps),
+                  cfg, prep.scalers.temp_scale_c, progress)
+    fit_s = time.monotonic() - t0
+    metrics = evaluate(model, frame, prep, cfg)
+    metrics["fit_seconds"] = fit_s
+    metrics["epochs"] = float(len(history))
+    return TrainedModel(model=model, kind=kind, config=cfg, scalers=prep.scalers, metrics=metrics,
+                        history=history, data_window=_data_window(frame, prep.split, prep))
