@@ -14,8 +14,12 @@ If any call of the step times out (default 2 s), cannot connect, answers with
 an HTTP error or with a body the bridge cannot use, the step is decided by the
 local on-off baseline ("local-baseline") and the remaining calls of the step
 are skipped, so an outage costs at most one timeout per step. Unsent readings
-stay buffered, in order, and go out first when the service answers again; the
-simulation never stops for the service.
+stay buffered and go out when the service answers again: after a failed step
+the bridge first probes with the newest reading alone (cheap during a long
+outage, and the one the next decision needs), then sends the backlog oldest
+first. 400/422 answers to readings mean the service rejects that data for good:
+those readings are dropped and counted (`readings_rejected`). The simulation
+never stops for the service.
 """
 
 from __future__ import annotations
@@ -165,6 +169,7 @@ class ServiceController:
         self.forecasts_sent = 0
         self.training_waits = 0
         self._next_forecast_at: datetime | None = None
+        self._healthy = True  # False after a failed step: the next flush starts with a probe
 
     # -- Controller protocol -------------------------------------------------------------
     def on_reading(self, reading: dict[str, Any]) -> None:
@@ -180,6 +185,7 @@ class ServiceController:
                 self._post_forecast(ctx.interval_start)
             decision = self._decision(ctx, self.client.get_decision(ctx.interval_start))
         except ServiceError as exc:
+            self._healthy = False
             self.errors[exc.kind] += 1
             logger.debug("step %s: %s", ctx.interval_start, exc)
             decision = self.baseline.decide(ctx, reason=f"service unavailable: {exc.kind}")
@@ -193,7 +199,8 @@ class ServiceController:
                 break
             except ServiceError as exc:
                 logger.warning("final flush attempt %d: %s", attempt + 1, exc)
-                time.sleep(0.5)
+                self._healthy = False
+                time.sleep(0.2)
         if self.buffer:
             logger.error("%d readings could not be sent to the service", len(self.buffer))
         self.client.close()
@@ -211,28 +218,39 @@ class ServiceController:
 
     # -- steps ----------------------------------------------------------------------------
     def _flush(self) -> None:
+        if self.buffer and not self._healthy:
+            # After a failed step, probe with the newest reading alone (the one the next decision
+            # needs most) instead of re-serialising up to 1000 readings every step of an outage.
+            self._post_batch(1, newest=True)
         while self.buffer:
-            batch = [self.buffer[i] for i in range(min(self.batch_size, len(self.buffer)))]
-            try:
-                body = self.client.post_readings(batch)
-            except ServiceError as exc:
-                if exc.status == 413 and self.batch_size > 1:
-                    self.batch_size = max(1, self.batch_size // 2)  # the service's limit is lower
-                    logger.warning("readings batch too large, now %d per request", self.batch_size)
-                    raise
-                if exc.status is not None and exc.status < 500 and exc.status not in _RETRYABLE_STATUS:
-                    # 400/422: the service rejects this data for good; resending cannot help.
-                    logger.error("readings rejected, dropping %d: %s", len(batch), exc)
-                    self.readings_rejected += len(batch)
-                    for _ in batch:
-                        self.buffer.popleft()
-                    continue
+            self._post_batch(min(self.batch_size, len(self.buffer)))
+
+    def _post_batch(self, n: int, newest: bool = False) -> None:
+        """POST the n oldest buffered readings (or the newest one) and drop them once accepted."""
+        batch = [self.buffer[-1]] if newest else [self.buffer[i] for i in range(n)]
+        try:
+            body = self.client.post_readings(batch)
+        except ServiceError as exc:
+            if exc.status == 413 and self.batch_size > 1:
+                self.batch_size = max(1, self.batch_size // 2)  # the service's limit is lower
+                logger.warning("readings batch too large, now %d per request", self.batch_size)
                 raise
+            if exc.status is None or exc.status >= 500 or exc.status in _RETRYABLE_STATUS:
+                raise
+            # 400/422: the service rejects this data for good; resending cannot help.
+            logger.error("readings rejected, dropping %d: %s", len(batch), exc)
+            self.readings_rejected += len(batch)
+            body = None
+        else:
+            self.readings_sent += len(batch)
+            self._healthy = True
+        if newest:
+            self.buffer.pop()
+        else:
             for _ in batch:
                 self.buffer.popleft()
-            self.readings_sent += len(batch)
-            if self.wait_for_training:
-                self._maybe_wait_for_training(body)
+        if body is not None and self.wait_for_training:
+            self._maybe_wait_for_training(body)
 
     def _post_forecast(self, issued_at: datetime) -> None:
         self.client.post_forecast(issued_at, self.weather.forecast_points(issued_at, self.forecast_steps))
