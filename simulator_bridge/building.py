@@ -447,6 +447,10 @@ def build_epjson(
                 "zone_return_air_node_or_nodelist_name": "House Return Outlet",
             }
         },
+        # Constructions and surfaces in the .eio: the tests read them back to check that every
+        # object took effect (EnergyPlus ignores misspelt epJSON fields silently).
+        "Output:Constructions": {"Output:Constructions 1": {"details_type_1": "Constructions"}},
+        "Output:Surfaces:List": {"Output:Surfaces:List 1": {"report_type": "Details"}},
         "OutputControl:Files": {
             "OutputControl:Files 1": {
                 "output_csv": "No",
