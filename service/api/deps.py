@@ -30,12 +30,13 @@ from service.domain.security import tokens_equal
 from service.storage.models import Building
 
 
-def get_settings(request: Request) -> Settings:
+# Trivial dependencies are async so FastAPI does not hop to the threadpool for them.
+async def get_settings(request: Request) -> Settings:
     """Return the app's settings."""
     return request.app.state.settings  # type: ignore[no-any-return]
 
 
-def get_metrics(request: Request) -> Metrics:
+async def get_metrics(request: Request) -> Metrics:
     """Return the app's metrics."""
     return request.app.state.metrics  # type: ignore[no-any-return]
 

@@ -63,10 +63,13 @@ def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:
 def begin_write(session: Session) -> None:
     """Start the session's transaction as a write transaction (``BEGIN IMMEDIATE`` on SQLite).
 
-    Call it first in a unit of work that reads and then writes. A read-only transaction
-    already in progress (say, the request's auth lookup) is committed first: loaded
-    objects stay usable (``expire_on_commit=False``).
+    Call it first in a unit of work that reads and then writes. On SQLite a read-only
+    transaction already in progress (say, the request's auth lookup) is committed
+    first: loaded objects stay usable (``expire_on_commit=False``). On Postgres it does
+    nothing.
     """
+    if session.get_bind().dialect.name != "sqlite":
+        return  # Postgres row locks and unique indexes do the job; no transaction mode to pick
     if session.in_transaction():
         if session.new or session.dirty or session.deleted:
             raise RuntimeError("begin_write() called with unflushed changes in the session")
