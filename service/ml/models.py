@@ -108,6 +108,12 @@ class ModNN(nn.Module):
         if cfg.envelope_nodes == 2:
             self.mass0 = nn.Linear(h, 1)  # initial mass temperature offset from the encoder state
             self.head_mass = nn.Linear(h, 1)  # heat flux into the mass (absorbed solar), from disturbances only
+        if cfg.nonnegative_gains:
+            # Start the softplus gains small (~0.05 degC per step in all): with softplus(0) the initial
+            # prediction drifts by ~3 degC per step and the first epochs are wasted (measured).
+            for head in (self.head_ext, self.head_int, getattr(self, "head_mass", None)):
+                if head is not None:
+                    nn.init.constant_(head.bias, -5.0)
 
     def hvac_w(self) -> torch.Tensor:
         return torch.exp(self.log_hvac_w) + _POS_FLOOR  # (L,) > 0

@@ -40,6 +40,9 @@ from service.ml.models import MODEL_KINDS, ModelConfig, build_model
 
 log = logging.getLogger(__name__)
 
+# ModNN's few positive parameters tolerate a larger step; the LSTM's cumulative sum over 96 steps
+# diverged at 1e-2 and trained well at 3e-3 (measured on the RC fake and the EnergyPlus summer).
+DEFAULT_LEARNING_RATE = {"modnn": 1e-2, "lstm": 3e-3}
 CHECKPOINT_FORMAT = "modnn-checkpoint"
 CHECKPOINT_VERSION = 1
 ProgressFn = Callable[[int, float, float], None]  # (epoch, train_loss degC^2, val_loss degC^2)
@@ -52,15 +55,17 @@ class TrainConfig:
     model: ModelConfig = field(default_factory=ModelConfig)  # architecture (history/horizon, sizes)
     max_epochs: int = 80  # hard cap on epochs
     batch_size: int = 128  # windows per optimiser step
-    learning_rate: float = 3e-3  # Adam step size
+    learning_rate: float | None = None  # Adam step size; None = per kind (DEFAULT_LEARNING_RATE)
     weight_decay: float = 0.0  # Adam L2 penalty
     grad_clip: float = 1.0  # max global gradient norm
     patience: int = 10  # epochs without validation improvement before stopping
     short_horizon_steps: int = 4  # first steps of the horizon that get the extra loss weight below
-    short_horizon_weight: float = 0.0  # extra MSE weight on the first steps (identifies the one-step u response)
+    # Extra MSE weight on the first steps: they identify the one-step response to u best (closed-loop
+    # data); 4 lowered ModNN's MMD from 0.087 to 0.050 at about the same MAE on the RC fake (measured).
+    short_horizon_weight: float = 4.0
     lr_decay_patience: int = 3  # epochs without improvement before the step size is halved
     min_delta: float = 1e-4  # relative improvement of validation loss that counts
-    max_train_seconds: float = 70.0  # wall-time budget of the epoch loop (evaluation comes on top)
+    max_train_seconds: float = 60.0  # wall-time budget of the epoch loop (evaluation comes on top)
     train_stride: int = 2  # step between training windows' decision points
     val_stride: int = 4  # step between validation windows
     test_stride: int = 1  # step between test windows (1 = every test window, as the paper)
@@ -237,14 +242,14 @@ def _batch_tensors(w: Windows) -> dict[str, torch.Tensor]:
 
 
 def fit(model: nn.Module, train_w: Windows, val_w: Windows, cfg: TrainConfig, temp_scale_c: float,
-        progress: ProgressFn | None = None) -> list[dict]:
+        progress: ProgressFn | None = None, learning_rate: float = 3e-3) -> list[dict]:
     """Train ``model`` in place; restores the best validation epoch. Returns the per-epoch history."""
     gen = torch.Generator().manual_seed(cfg.seed)
     tr = _batch_tensors(train_w)
     tr_y = torch.as_tensor(train_w.target, dtype=torch.float32)
     va = _batch_tensors(val_w)
     va_y = torch.as_tensor(val_w.target, dtype=torch.float32)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
+    opt = torch.optim.Adam(model.parameters(), lr=learning_rate, weight_decay=cfg.weight_decay)
     to_c2 = temp_scale_c**2  # report MSE in degC^2
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=cfg.lr_decay_patience)
     best, best_state, bad = math.inf, None, 0
@@ -356,7 +361,8 @@ def _train_and_evaluate(frame: ReadingsFrame, kind: str, cfg: TrainConfig, progr
     t0 = time.monotonic()
     history = fit(model, make_windows(prep.features, prep.train_t0, mc.history_steps, mc.horizon_steps),
                   make_windows(prep.features, prep.val_t0, mc.history_steps, mc.horizon_steps),
-                  cfg, prep.scalers.temp_scale_c, progress)
+                  cfg, prep.scalers.temp_scale_c, progress,
+                  learning_rate=cfg.learning_rate or DEFAULT_LEARNING_RATE[kind])
     fit_s = time.monotonic() - t0
     metrics = evaluate(model, frame, prep, cfg)
     metrics["fit_seconds"] = fit_s

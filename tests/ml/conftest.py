@@ -21,7 +21,7 @@ def rc_frame():
 def small_cfg(**kw) -> TrainConfig:
     """Default architecture (48-step history, 96-step horizon), few epochs."""
     base = dict(model=ModelConfig(), max_epochs=4, max_train_seconds=20.0, train_stride=4, val_stride=8,
-                test_stride=4, learning_rate=1e-2)
+                test_stride=4)
     base.update(kw)
     return TrainConfig(**base)
 
@@ -33,4 +33,4 @@ def trained_modnn(rc_frame):
 
 @pytest.fixture(scope="session")
 def trained_lstm(rc_frame):
-    return train_and_evaluate(rc_frame, "lstm", small_cfg(learning_rate=3e-3))
+    return train_and_evaluate(rc_frame, "lstm", small_cfg())

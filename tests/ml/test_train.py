@@ -1,0 +1,116 @@
+"""Trainer, metrics dict, checkpoint round trip and validation, predict, registry."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+import torch
+
+from service.ml.data import DataError
+from service.ml.models import ModelConfig, build_model
+from service.ml.train import CheckpointError, TrainConfig, load_checkpoint, train_and_evaluate
+from tests.ml.conftest import small_cfg
+from tests.ml.rc_fake import simulate
+
+METRIC_KEYS = {"mae_c", "rmse_c", "mape_pct", "trv_plus_ch", "trv_minus_ch", "mmd"}
+
+
+def test_metrics_and_history(trained_modnn, trained_lstm):
+    for tm in (trained_modnn, trained_lstm):
+        assert METRIC_KEYS <= tm.metrics.keys()
+        assert all(np.isfinite(tm.metrics[k]) for k in METRIC_KEYS)
+        assert 0 < len(tm.history) <= 4
+        assert {"epoch", "train_loss", "val_loss", "seconds"} <= tm.history[0].keys()
+        dw = tm.data_window
+        assert dw["start"] < dw["train"][1] < dw["validation"][0] < dw["test"][0] <= dw["end"]
+    assert trained_modnn.metrics["trv_plus_ch"] == 0.0 and trained_modnn.metrics["trv_minus_ch"] == 0.0
+
+
+def test_progress_and_loss_decreases(rc_frame):
+    seen = []
+    tm = train_and_evaluate(rc_frame, "modnn", small_cfg(max_epochs=6, patience=50),
+                            progress=lambda e, tr, va: seen.append((e, tr, va)))
+    assert [e for e, _, _ in seen] == list(range(1, 7))
+    assert seen[-1][1] < seen[0][1]
+    assert tm.metrics["mae_c"] < 3.0
+
+
+def test_early_stopping_restores_best(rc_frame):
+    tm = train_and_evaluate(rc_frame, "lstm", small_cfg(max_epochs=30, patience=1, learning_rate=3e-2))
+    vals = [h["val_loss"] for h in tm.history]
+    assert len(vals) < 30  # stopped early
+    best = min(vals)
+    # The restored weights are the best epoch's: re-computing the validation loss gives it back.
+    from service.ml import metrics as M
+    from service.ml.train import prepare
+    prep = prepare(rc_frame, tm.config)
+    mc = tm.model_config
+    from service.ml.data import make_windows
+    w = make_windows(prep.features, prep.val_t0, mc.history_steps, mc.horizon_steps)
+    with torch.no_grad():
+        pred = tm.model(**M._tensors(w, torch.float32)).double().numpy()
+    assert np.mean((pred - w.target) ** 2) * tm.scalers.temp_scale_c**2 == pytest.approx(best, rel=1e-3)
+
+
+def test_wall_time_budget(rc_frame):
+    tm = train_and_evaluate(rc_frame, "modnn", small_cfg(max_epochs=50, patience=50, max_train_seconds=0.0))
+    assert len(tm.history) == 1
+
+
+def test_checkpoint_roundtrip(trained_modnn, rc_frame):
+    tm = trained_modnn
+    back = load_checkpoint(tm.to_bytes())
+    assert back.kind == "modnn" and back.config == tm.config and back.scalers == tm.scalers
+    assert back.metrics == tm.metrics and back.data_window == tm.data_window and back.history == tm.history
+    w = tm.windows(rc_frame, np.array([100, 300]))
+    np.testing.assert_array_equal(back.predict_windows(w), tm.predict_windows(w))
+
+
+def test_checkpoint_rejects_corrupt_and_nonfinite(trained_lstm):
+    data = trained_lstm.to_bytes()
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load_checkpoint(data[: len(data) // 2])
+    with pytest.raises(CheckpointError):
+        load_checkpoint(b"garbage")
+    ck = torch.load(io.BytesIO(data), weights_only=True)
+    name = next(iter(ck["state_dict"]))
+    ck["state_dict"][name] = ck["state_dict"][name].clone().fill_(float("nan"))
+    buf = io.BytesIO()
+    torch.save(ck, buf)
+    with pytest.raises(CheckpointError, match="not finite"):
+        load_checkpoint(buf.getvalue())
+    ck["state_dict"][name].fill_(0.0)
+    ck["kind"] = "gpt"
+    buf = io.BytesIO()
+    torch.save(ck, buf)
+    with pytest.raises(CheckpointError, match="valid kinds: lstm, modnn"):
+        load_checkpoint(buf.getvalue())
+
+
+def test_predict_from_history_and_forecast(trained_modnn, rc_frame):
+    tm = trained_modnn
+    t0 = 400
+    hist = rc_frame.slice(0, t0 + 1)
+    fut = slice(t0 + 1, t0 + 97)
+    kw = dict(outdoor_temp_c=rc_frame.outdoor_temp_c[fut], solar_w_m2=rc_frame.solar_w_m2[fut],
+              occupancy=rc_frame.occupancy[fut])
+    p = tm.predict(hist, hvac_power_w=rc_frame.hvac_power_w[fut], **kw)
+    np.testing.assert_allclose(p, tm.predict_windows(tm.windows(rc_frame, np.array([t0])))[0], atol=1e-9)
+    two = tm.predict(hist, hvac_power_w=np.stack([np.zeros(96), np.full(96, -2000.0)]), **kw)
+    assert two.shape == (2, 96) and (two[1] < two[0]).all()  # more cooling, colder: every step
+    with pytest.raises(DataError, match="forecast"):
+        tm.predict(hist, hvac_power_w=np.zeros(96), **dict(kw, occupancy=np.zeros(5)))
+
+
+def test_unknown_kind_lists_valid_names(rc_frame):
+    with pytest.raises(ValueError, match="valid kinds: lstm, modnn"):
+        build_model("transformer", ModelConfig())
+    with pytest.raises(ValueError, match="valid kinds"):
+        train_and_evaluate(rc_frame, "transformer", TrainConfig())
+
+
+def test_too_little_data():
+    with pytest.raises(DataError, match="no complete"):
+        train_and_evaluate(simulate(days=3, seed=0), "modnn", small_cfg())
