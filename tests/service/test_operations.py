@@ -115,3 +115,18 @@ def test_openapi_has_tags_examples_and_error_model(client) -> None:  # type: ign
     assert schemas["ReadingCreate"]["examples"][0]["zone_temp_c"] == 24.3
     assert "examples" in schemas["BuildingCreate"]
     assert "HTTPBearer" in spec["components"]["securitySchemes"]
+
+
+def test_unexpected_error_is_a_logged_500_with_the_error_shape(app, caplog) -> None:  # type: ignore[no-untyped-def]
+    def boom() -> None:
+        raise RuntimeError("kaboom")
+
+    app.add_api_route("/boom", boom)
+    with TestClient(app, raise_server_exceptions=False) as client:
+        response = client.get("/boom")
+    assert response.status_code == 500
+    assert response.json() == {
+        "error": {"code": "internal_error", "message": "internal error; the failure was logged", "details": []}
+    }
+    assert "kaboom" not in response.text  # no internals leak to the caller
+    assert any("unhandled error during GET /boom" in r.getMessage() for r in caplog.records)
