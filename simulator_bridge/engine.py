@@ -42,19 +42,11 @@ from .building import (
 )
 from .controllers import BaselineController, Controller, Decision, StepContext, make_controller
 from .occupancy import OccupancySchedule
+from .outputs import READING_COLUMNS  # noqa: F401  (re-exported: the CSV columns)
 from .weather import WeatherFile, read_epw, resolve_weather
 
 logger = logging.getLogger(__name__)
 
-READING_COLUMNS = (
-    "timestamp",
-    "zone_temp_c",
-    "outdoor_temp_c",
-    "solar_w_m2",
-    "occupancy",
-    "hvac_power_w",
-    "supply_airflow_m3s",
-)
 STEP = timedelta(minutes=15)
 KIND_RUN_PERIOD_WEATHER = 3  # kind_of_sim(): 1 design day, 2 run period design, 3 weather-file run period
 

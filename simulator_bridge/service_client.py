@@ -24,6 +24,7 @@ never stops for the service.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import time
@@ -32,6 +33,7 @@ from collections.abc import Callable
 from dataclasses import replace
 from datetime import datetime, timedelta
 from typing import Any
+from urllib.parse import quote
 
 import httpx
 
@@ -63,7 +65,14 @@ class ServiceError(Exception):
 
 
 class ServiceClient:
-    """A keep-alive httpx client for one building's gateway endpoints."""
+    """Keep-alive httpx connection pool for one building's gateway endpoints.
+
+    Requests go straight to an `httpx.HTTPTransport` (the pool `httpx.Client` uses) with
+    prebuilt URLs and headers: the client layer's URL merging and cookie handling cost
+    about 0.25 ms per request here, which is two thirds of a loopback round trip and
+    adds up to seconds per simulated summer. Timeouts ride on the request as httpx
+    transports expect (`extensions["timeout"]`).
+    """
 
     def __init__(
         self,
@@ -74,17 +83,33 @@ class ServiceClient:
         timeout_s: float = 2.0,
         transport: httpx.BaseTransport | None = None,
     ) -> None:
-        self.building_path = f"/v1/buildings/{building_id}"
-        self._http = httpx.Client(
-            base_url=base_url.rstrip("/"),
-            headers={"Authorization": f"Bearer {token}"},
-            timeout=httpx.Timeout(timeout_s),
-            transport=transport,
-        )
+        self._base = f"{base_url.rstrip('/')}/v1/buildings/{quote(str(building_id), safe='')}"
+        self._transport = transport or httpx.HTTPTransport()  # keep-alive pool, no retries
+        self._auth = f"Bearer {token}"
+        self._timeout = httpx.Timeout(timeout_s).as_dict()
+        self._urls = {p: httpx.URL(self._base + p) for p in ("/readings", "/forecasts")}
 
-    def _request(self, method: str, path: str, **kwargs: Any) -> dict[str, Any]:
+    def _request(
+        self, method: str, path: str, body: Any = None, url: httpx.URL | None = None
+    ) -> dict[str, Any]:
+        headers = {"Authorization": self._auth, "Accept": "application/json"}
+        content = b""
+        if body is not None:
+            headers["Content-Type"] = "application/json"
+            content = json.dumps(body, separators=(",", ":"), allow_nan=False).encode()
+        request = httpx.Request(
+            method,
+            url or self._urls.get(path) or httpx.URL(self._base + path),
+            headers=headers,
+            content=content,
+            extensions={"timeout": self._timeout},
+        )
         try:
-            response = self._http.request(method, self.building_path + path, **kwargs)
+            response = self._transport.handle_request(request)
+            try:
+                response.read()
+            finally:
+                response.close()
         except httpx.TimeoutException as exc:
             raise ServiceError("timeout", f"{method} {path}: timed out ({type(exc).__name__})") from exc
         except httpx.TransportError as exc:
@@ -96,34 +121,33 @@ class ServiceClient:
                 status=response.status_code,
             )
         try:
-            body = response.json()
+            parsed = json.loads(response.content)
         except ValueError as exc:
             raise ServiceError("bad_response", f"{method} {path}: response is not JSON") from exc
-        if not isinstance(body, dict):
+        if not isinstance(parsed, dict):
             raise ServiceError("bad_response", f"{method} {path}: response is not a JSON object")
-        return body
+        return parsed
 
     def post_readings(self, readings: list[dict[str, Any]]) -> dict[str, Any]:
         """POST a batch of readings; return the response body."""
-        return self._request("POST", "/readings", json={"readings": readings})
+        return self._request("POST", "/readings", {"readings": readings})
 
     def post_forecast(self, issued_at: datetime, points: list[dict[str, Any]]) -> dict[str, Any]:
         """POST a weather forecast; return the response body."""
-        return self._request(
-            "POST", "/forecasts", json={"issued_at": issued_at.isoformat(), "points": points}
-        )
+        return self._request("POST", "/forecasts", {"issued_at": issued_at.isoformat(), "points": points})
 
     def get_decision(self, at: datetime) -> dict[str, Any]:
-        """GET the decision for the interval starting at `at`."""
-        return self._request("GET", "/decision", params={"at": at.isoformat()})
+        """GET the decision for the interval starting at `at` (ISO 8601 with offset, URL-encoded)."""
+        url = httpx.URL(f"{self._base}/decision?at={quote(at.isoformat(), safe='')}")
+        return self._request("GET", "/decision", url=url)
 
     def get_training_run(self, run_id: Any) -> dict[str, Any]:
         """GET one training run (for the training wait hook)."""
-        return self._request("GET", f"/training-runs/{run_id}")
+        return self._request("GET", f"/training-runs/{quote(str(run_id), safe='')}")
 
     def close(self) -> None:
         """Close the connection pool."""
-        self._http.close()
+        self._transport.close()
 
 
 def _number(body: dict[str, Any], key: str) -> float:

@@ -9,7 +9,7 @@ bridge writes every timestamp with the file's fixed UTC offset.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime, timedelta, timezone
 from functools import lru_cache
 from pathlib import Path
@@ -79,6 +79,7 @@ class WeatherFile:
     shallow_ground_temp_c: tuple[float, ...] | None  # (12,) monthly, the shallowest GROUND TEMPERATURES depth
     dry_bulb_c: tuple[float, ...]  # (8760,) instantaneous value at the end of each hour
     ghi_w_m2: tuple[float, ...]  # (8760,) mean over each hour (Wh/m2 over 1 h = W/m2)
+    _points: dict = field(default_factory=dict, repr=False, compare=False, hash=False)
 
     def _hourly_at(self, series: tuple[float, ...], t: datetime) -> float:
         """Linear interpolation of a series whose values sit at the ends of the hours."""
@@ -112,17 +113,22 @@ class WeatherFile:
 
         Each point describes the interval ENDING at its timestamp, like a reading.
         """
-        points = []
-        for k in range(1, horizon_steps + 1):
-            end = issued_at + k * STEP
-            points.append(
-                {
-                    "timestamp": end.isoformat(),
-                    "outdoor_temp_c": round(self.interval_outdoor_temp_c(end), 3),
-                    "solar_w_m2": round(self.interval_solar_w_m2(end), 2),
-                }
-            )
-        return points
+        return [self._point(issued_at + k * STEP) for k in range(1, horizon_steps + 1)]
+
+    def _point(self, end: datetime) -> dict:
+        # Hourly forecasts overlap by 92 of 96 points: compute each interval once per run.
+        key = (end, end.utcoffset())  # equal instants in other zones must keep their own offset
+        point = self._points.get(key)
+        if point is None:
+            point = {
+                "timestamp": end.isoformat(),
+                "outdoor_temp_c": round(self.interval_outdoor_temp_c(end), 3),
+                "solar_w_m2": round(self.interval_solar_w_m2(end), 2),
+            }
+            if len(self._points) > 20_000:
+                self._points.clear()
+            self._points[key] = point
+        return dict(point)
 
 
 _DAYS_IN_MONTH = (31, 28, 31, 30, 31, 30, 31, 31, 30, 31, 30, 31)
