@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from datetime import datetime, time
 
-from sqlalchemy import Double, ForeignKey, String, Time
+from sqlalchemy import Double, ForeignKey, Integer, String, Time
 from sqlalchemy.orm import Mapped, mapped_column
 
 from service.storage.base import Base, UTCDateTime, utcnow
@@ -74,3 +74,26 @@ class ForecastPoint(Base):
     outdoor_temp_c: Mapped[float] = mapped_column(Double)
     solar_w_m2: Mapped[float] = mapped_column(Double)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class Decision(Base):
+    """A decision served for the 15-minute interval that STARTS at ``ts`` (one row per interval).
+
+    ``source`` is "policy" (the champion's control law, ``model_version`` set) or
+    "fallback" (the on-off rule, ``reason`` says why). A repeated request for the
+    same interval replaces the row: the stored decision is the last one served.
+    """
+
+    __tablename__ = "decisions"
+
+    building_id: Mapped[str] = mapped_column(
+        String(36), ForeignKey("buildings.id", ondelete="CASCADE"), primary_key=True
+    )
+    ts: Mapped[datetime] = mapped_column(UTCDateTime, primary_key=True)
+    served_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    source: Mapped[str] = mapped_column(String(16))
+    model_version: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    supply_airflow_m3s: Mapped[float] = mapped_column(Double)
+    setpoint_c: Mapped[float] = mapped_column(Double)
+    hvac_power_w: Mapped[float] = mapped_column(Double)
+    reason: Mapped[str] = mapped_column(String(500))
