@@ -16,7 +16,9 @@ from service.storage.db import make_engine
 def test_migrations_package_is_found_by_importlib() -> None:
     location = Path(migrate.script_location())
     assert (location / "env.py").is_file() and (location / "script.py.mako").is_file()
-    assert migrate.head_revision() == "0001"
+    # one linear chain: the head is the newest numbered file in versions/
+    newest = max(p.name.split("_")[0] for p in (location / "versions").glob("[0-9]*_*.py"))
+    assert migrate.head_revision() == newest
 
 
 def test_upgrade_downgrade_upgrade_on_a_fresh_database(fresh_db_url: str) -> None:

@@ -12,7 +12,9 @@ def test_healthz(client) -> None:  # type: ignore[no-untyped-def]
 
 
 def test_readyz_when_migrated(client) -> None:  # type: ignore[no-untyped-def]
-    assert client.get("/readyz").json() == {"status": "ready", "revision": "0001"}
+    from service.storage import migrate
+
+    assert client.get("/readyz").json() == {"status": "ready", "revision": migrate.head_revision()}
 
 
 def test_readyz_when_not_migrated(settings_factory, fresh_db_url) -> None:  # type: ignore[no-untyped-def]
