@@ -19,6 +19,7 @@ def test_readyz_when_migrated(client) -> None:  # type: ignore[no-untyped-def]
 
 def test_readyz_when_not_migrated(settings_factory, fresh_db_url) -> None:  # type: ignore[no-untyped-def]
     from service.api.app import create_app
+    from service.storage import migrate
 
     app = create_app(settings_factory(database_url=fresh_db_url))
     with TestClient(app) as client:
@@ -27,7 +28,7 @@ def test_readyz_when_not_migrated(settings_factory, fresh_db_url) -> None:  # ty
     assert response.json() == {
         "error": {
             "code": "not_migrated",
-            "message": "database at revision None, code expects 0001: run 'modnn migrate'",
+            "message": f"database at revision None, code expects {migrate.head_revision()}: run 'modnn migrate'",
             "details": [],
         }
     }
