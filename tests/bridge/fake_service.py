@@ -9,8 +9,9 @@ window uses the latest time any request showed, the bridge's clock), stores
 readings only when it answers 200, and counts every stored
 timestamp, so a test can check that each reading arrived exactly once.
 
-Run it by hand for timing the bridge through HTTP:
-    python -m tests.bridge.fake_service --port 8765
+Run it by hand for timing the bridge through HTTP (any building id and token):
+    python -m tests.bridge.fake_service --port 8765            # this stdlib server
+    python -m tests.bridge.fake_service --port 8765 --uvicorn  # a bare ASGI app under uvicorn
 """
 
 from __future__ import annotations
@@ -241,13 +242,46 @@ class FakeService:
         self.server.server_close()
 
 
+async def trivial_asgi_app(scope: dict, receive: Any, send: Any) -> None:
+    """A bare ASGI app (no framework) answering readings, forecasts and decisions: for timing under uvicorn."""
+    if scope["type"] != "http":
+        return
+    more = True
+    while more:  # drain the request body
+        message = await receive()
+        more = message.get("more_body", False)
+    path = scope["path"]
+    if path.endswith("/decision"):
+        at = parse_qs(scope["query_string"].decode())["at"][0]
+        body = {
+            "timestamp": at,
+            "valid_until": (datetime.fromisoformat(at) + STEP).isoformat(),
+            "supply_airflow_m3s": airflow_for(datetime.fromisoformat(at)),
+            "setpoint_c": 24.0,
+            "source": "policy",
+            "reason": "trivial",
+        }
+    else:
+        body = {"inserted": 1, "updated": 0, "unchanged": 0, "training_run": None}
+    data = json.dumps(body).encode()
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(data)).encode())]
+    await send({"type": "http.response.start", "status": 200, "headers": headers})
+    await send({"type": "http.response.body", "body": data})
+
+
 def main() -> None:
     """Serve a well-behaved fake service until interrupted."""
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--port", type=int, default=8765)
     parser.add_argument("--token", default="gw-token")
     parser.add_argument("--building-id", default="b1")
+    parser.add_argument("--uvicorn", action="store_true", help="serve trivial_asgi_app with uvicorn instead")
     args = parser.parse_args()
+    if args.uvicorn:
+        import uvicorn
+
+        uvicorn.run(trivial_asgi_app, host="127.0.0.1", port=args.port, log_level="warning", access_log=False)
+        return
     fake = FakeService(token=args.token, building_id=args.building_id)
     fake.server.server_close()
     fake.server = ThreadingHTTPServer(("127.0.0.1", args.port), fake.server.RequestHandlerClass)
