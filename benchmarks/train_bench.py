@@ -57,9 +57,10 @@ def main(argv: list[str] | None = None) -> int:
         sub = first_days(frame, days)
         for kind in args.kinds:
             t0 = time.monotonic()
+            label = f"{days}d {kind}"
             tm = train_and_evaluate(sub, kind, TrainConfig(num_threads=args.threads),
-                                    progress=lambda e, tr, va: print(f"  {days}d {kind} epoch {e} val {va:.3f}",
-                                                                     file=sys.stderr, end="\r"))
+                                    progress=lambda e, tr, va, label=label: print(
+                                        f"  {label} epoch {e} val {va:.3f}", file=sys.stderr, end="\r"))
             secs = time.monotonic() - t0
             m = tm.metrics
             row = {"days": days, "kind": kind, "seconds": round(secs, 1), "epochs": int(m["epochs"]),

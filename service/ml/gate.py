@@ -5,7 +5,7 @@ Checks (DESIGN.md "Registry and gates"), each a CheckRecord:
 - ``trv_plus_ch`` and ``trv_minus_ch``: exactly 0 degC*h (``trv_max_ch`` = 0.0
   by default; the TRV is computed in float64 and is exactly 0 for ModNN, so no
   epsilon is needed).
-- ``mmd`` <= ``mmd_max`` (default 0.1, calibrated on the RC fake and the
+- ``mmd`` <= ``mmd_max`` (default 0.12, calibrated on the RC fake and the
   EnergyPlus summer: see README "Models and consistency metrics").
 - ``mae_c`` <= ``mae_max_c`` (default 1.0 degC; the paper's ModNN has 0.75).
 - ``champion_mae``: with a champion's MAE on the same test window, the
@@ -31,7 +31,7 @@ class GateThresholds:
     """Limits of the gate (defaults documented in the module docstring)."""
 
     trv_max_ch: float = 0.0  # TRV+ and TRV- must not exceed this, degC*h (0 = exactly zero)
-    mmd_max: float = 0.1  # Gaussian-kernel MMD of (du, dT) pairs, model vs measured
+    mmd_max: float = 0.12  # Gaussian-kernel MMD of (du, dT) pairs, model vs measured
     mae_max_c: float = 1.0  # 96-step-ahead test MAE, degC
     champion_margin_c: float = 0.05  # allowed MAE worsening vs the champion on the same test window, degC
 

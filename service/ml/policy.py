@@ -1,0 +1,456 @@
+"""Control-law network trained against the frozen ModNN (paper section 2.4, Eq. 7-8; issue 6).
+
+The policy maps what the service knows at a decision point to a 96-step plan
+of HVAC power; the served decision is the plan's first step.
+
+Inputs (scaled as the ModNN sees them): the measured history of zone
+temperature and HVAC power (history_steps each), forecasts over the horizon
+of outdoor temperature, solar and occupancy, the comfort band's upper bound
+per step, the price per step and the time of day of the decision point.
+
+Output: ``u_k = -u_max * sigmoid(z_k)``, so the actuator bound
+``-u_max <= u_k <= 0`` (cooling only) holds by construction (no penalty p1).
+
+Loss per window (Eq. 8, comfort and energy weighted, means over the horizon):
+
+    w_energy  * mean_k (price_k * u_k[kW] / COP)^2
+  + w_comfort * mean_k (max(0, T_k - upper_k)^2 + max(0, lower_k - T_k)^2)
+
+with T the frozen ModNN's prediction under the plan. Upper bound 24 degC when
+the occupancy forecast is > 0, 32 degC otherwise; price ``peak_price`` in the
+peak window (15:00-18:00 local, interval start) and 1 elsewhere.
+
+Because ModNN's prediction is affine in u with an input-independent Jacobian
+(service.ml.models), training uses T = T(u=0) + J u with T(u=0) precomputed
+per (augmented) window and J computed once; this is checked numerically on
+the training windows and otherwise the model is run in the loop.
+
+Evaluation (``evaluate_policy``): closed loop on the frozen model over the
+test days (each day from local midnight, 96 steps; the model is the plant,
+re-encoding its own simulated history every step), for the policy, the
+baseline on-off rule (24/32 degC, 0.5 degC deadband, full airflow) and
+doing nothing. Reported per controller: violation above the upper bound
+(degC*h, all and occupied), cooling energy (kWh thermal), mean and max
+cooling power in the peak window, mean cooling power in the 3 h before it.
+"""
+
+from __future__ import annotations
+
+import copy
+import io
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from service.ml import metrics as M
+from service.ml.data import (
+    STEP_HOURS,
+    ReadingsFrame,
+    Windows,
+    build_features,
+    make_windows,
+    time_split,
+    window_starts,
+)
+from service.ml.train import TrainedModel, load_checkpoint
+
+log = logging.getLogger(__name__)
+
+POLICY_FORMAT = "modnn-policy"
+POLICY_VERSION = 1
+RHO_CP_J_M3K = 1.2 * 1005.0  # air, for the baseline's supply-air cooling power (DESIGN.md)
+
+
+@dataclass
+class PolicyConfig:
+    """Control-law hyperparameters, comfort band, price signal and actuator."""
+
+    hidden_size: int = 128  # MLP width
+    occupied_upper_c: float = 24.0  # comfort upper bound when occupancy forecast > 0, degC
+    unoccupied_upper_c: float = 32.0  # upper bound otherwise, degC
+    lower_c: float | None = 20.0  # lower bound (over-cooling), degC; None = no lower bound
+    peak_start_h: float = 15.0  # local hour the peak price starts (interval start)
+    peak_end_h: float = 18.0  # local hour it ends
+    peak_price: float = 3.0  # price multiplier in the peak window (1 elsewhere)
+    cop: float = 3.0  # coefficient of performance turning thermal into electric power
+    u_max_w: float | None = None  # max cooling power, W; None = the model's max_cooling_w
+    w_energy: float = 1.0  # weight of the energy cost term (price * kW / COP)^2
+    w_comfort: float = 2.0  # weight of the squared comfort violation term (degC^2); see README for 10
+    epochs: int = 60  # max passes over the training windows
+    batch_size: int = 256  # windows per step
+    learning_rate: float = 1e-3  # Adam step size
+    # Penalty on the squared sigmoid logits: keeps the output off the flat ends of the sigmoid, where the
+    # gradient vanishes (without it the plan saturated at full cooling everywhere, measured).
+    logit_penalty: float = 1e-3
+    max_train_seconds: float = 45.0  # wall budget
+    stride: int = 2  # step between training windows
+    n_augment: int = 3  # augmented copies of the training windows (plus the original)
+    temp_shift_c: float = 1.0  # std of the shift of the initial (history) temperature, degC
+    outdoor_shift_c: float = 1.0  # std of the outdoor temperature offset per window, degC
+    solar_scale: float = 0.15  # solar multiplied by U(1 - s, 1 + s) per window
+    supply_temp_c: float = 13.0  # baseline rule: supply air temperature, degC
+    airflow_max_m3s: float = 0.16  # baseline rule: airflow when on, m3/s
+    deadband_c: float = 0.5  # baseline rule deadband, degC
+    seed: int = 0  # torch / numpy seed
+
+    @classmethod
+    def from_dict(cls, d: dict) -> PolicyConfig:
+        return cls(**d)
+
+
+class PolicyNet(nn.Module):
+    """MLP from (history, forecasts, band, price, time) to a bounded 96-step cooling plan (scaled units)."""
+
+    def __init__(self, n_in: int, horizon: int, hidden: int):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(n_in, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(),
+                                 nn.Linear(hidden, horizon))
+        nn.init.constant_(self.net[-1].bias, -2.0)  # start near "off" (sigmoid(-2) = 12 % of u_max)
+
+    def logits(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)  # (B, F)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.net(x))  # (B, F) in (0, 1): fraction of u_max of cooling
+
+
+def _future_hours(w: Windows) -> np.ndarray:
+    """Local hour of the START of each horizon interval, (B, F), from the sin/cos features (interval end)."""
+    end = np.mod(np.arctan2(w.fut_ext[..., 2], w.fut_ext[..., 3]) * 24 / (2 * np.pi), 24.0)
+    return np.mod(np.round(end * 4) / 4 - 0.25, 24.0)
+
+
+def comfort_and_price(w: Windows, cfg: PolicyConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Return (upper_c, price) per horizon step (B, F) from the occupancy forecast and the local hour."""
+    occupied = w.fut_int[..., 0] > 0
+    upper = np.where(occupied, cfg.occupied_upper_c, cfg.unoccupied_upper_c)
+    h = _future_hours(w)
+    peak = (h >= cfg.peak_start_h - 1e-6) & (h < cfg.peak_end_h - 1e-6)
+    return upper.astype(np.float64), np.where(peak, cfg.peak_price, 1.0)
+
+
+def policy_inputs(w: Windows, upper_c: np.ndarray, price: np.ndarray, cfg: PolicyConfig,
+                  temp_center_c: float, temp_scale_c: float) -> np.ndarray:
+    """Stack the policy's features, (B, 2H + 5F + 2)."""
+    parts = [
+        w.hist_temp, w.hist_u,  # measured history as the encoder sees it
+        w.fut_ext[..., 0], w.fut_ext[..., 1], w.fut_int[..., 0],  # forecasts: outdoor, solar, occupancy
+        (upper_c - temp_center_c) / temp_scale_c,  # comfort band
+        price / cfg.peak_price,  # price signal
+        w.hist_ext[:, -1, 2:4],  # time of day at the decision point
+    ]
+    return np.concatenate(parts, axis=1)
+
+
+@dataclass
+class TrainedPolicy:
+    """A policy with its frozen model; ``plan`` serves decisions, ``to_bytes`` carries both."""
+
+    net: PolicyNet
+    model: TrainedModel
+    config: PolicyConfig
+    history: list[dict]
+    evaluation: dict
+
+    @property
+    def u_max_w(self) -> float:
+        return self.config.u_max_w or self.model.scalers.max_cooling_w
+
+    def plan_windows(self, w: Windows, upper_c=None, price=None) -> tuple[np.ndarray, np.ndarray]:
+        """Plans (B, F) W and the model's predicted temperatures (B, F) degC for windows ``w``."""
+        up, pr = comfort_and_price(w, self.config)
+        up = up if upper_c is None else np.broadcast_to(np.asarray(upper_c, float), up.shape)
+        pr = pr if price is None else np.broadcast_to(np.asarray(price, float), pr.shape)
+        sc = self.model.scalers
+        x = torch.as_tensor(policy_inputs(w, up, pr, self.config, sc.temp_center_c, sc.temp_scale_c),
+                            dtype=torch.float32)
+        with torch.no_grad():
+            frac = self.net(x).double().numpy()
+        u_w = -self.u_max_w * frac
+        return u_w, self.model.predict_windows(w.with_u(sc.u(u_w)))
+
+    def plan(self, history: ReadingsFrame, *, outdoor_temp_c, solar_w_m2, occupancy, upper_c=None,
+             price=None) -> tuple[np.ndarray, np.ndarray]:
+        """Return (u_plan_w (F,), predicted_T_c (F,)) after the last row of ``history``.
+
+        ``upper_c`` / ``price``: optional (F,) overrides of the comfort upper bound and price.
+        """
+        w = self.model.future_windows(history, outdoor_temp_c=outdoor_temp_c, solar_w_m2=solar_w_m2,
+                                      occupancy=occupancy)
+        u, t = self.plan_windows(w, upper_c, price)
+        return u[0], t[0]
+
+    def to_bytes(self) -> bytes:
+        buf = io.BytesIO()
+        torch.save({"format": POLICY_FORMAT, "format_version": POLICY_VERSION, "config": asdict(self.config),
+                    "state_dict": self.net.state_dict(), "model": self.model.to_bytes(),
+                    "history": self.history, "evaluation": self.evaluation}, buf)
+        return buf.getvalue()
+
+
+class PolicyError(ValueError):
+    """Invalid policy bytes."""
+
+
+def load_policy(data: bytes) -> TrainedPolicy:
+    """Rebuild a TrainedPolicy (and its frozen model) from ``to_bytes`` output."""
+    try:
+        ck = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as err:
+        raise PolicyError(f"not a readable policy: {type(err).__name__}: {err}") from None
+    if not isinstance(ck, dict) or ck.get("format") != POLICY_FORMAT or ck.get("format_version") != POLICY_VERSION:
+        raise PolicyError("not a modnn policy of a supported format version")
+    try:
+        model = load_checkpoint(ck["model"])
+        cfg = PolicyConfig.from_dict(ck["config"])
+        for name, t in ck["state_dict"].items():
+            if not torch.isfinite(t).all():
+                raise PolicyError(f"policy weight {name!r} is not finite")
+        net = _build_net(model, cfg)
+        net.load_state_dict(ck["state_dict"])
+    except PolicyError:
+        raise
+    except Exception as err:
+        raise PolicyError(f"policy does not rebuild: {type(err).__name__}: {err}") from None
+    net.eval()
+    return TrainedPolicy(net=net, model=model, config=cfg, history=list(ck.get("history", [])),
+                         evaluation=dict(ck.get("evaluation", {})))
+
+
+def _build_net(model: TrainedModel, cfg: PolicyConfig) -> PolicyNet:
+    mc = model.model_config
+    return PolicyNet(2 * mc.history_steps + 5 * mc.horizon_steps + 2, mc.horizon_steps, cfg.hidden_size)
+
+
+# --------------------------------------------------------------------------- training
+
+
+def augment(w: Windows, cfg: PolicyConfig, temp_scale_c: float, solar_scale_w_m2: float,
+            rng: np.random.Generator) -> Windows:
+    """Shifted initial temperatures and perturbed weather (a copy; scaled units)."""
+    a = copy.deepcopy(w)
+    b = len(a)
+    a.hist_temp = a.hist_temp + rng.normal(0, cfg.temp_shift_c, (b, 1)) / temp_scale_c
+    dout = rng.normal(0, cfg.outdoor_shift_c, (b, 1)) / temp_scale_c
+    a.hist_ext[..., 0] += dout
+    a.fut_ext[..., 0] += dout
+    k = rng.uniform(1 - cfg.solar_scale, 1 + cfg.solar_scale, (b, 1))
+    a.hist_ext[..., 1] *= k
+    a.fut_ext[..., 1] *= k
+    return a
+
+
+class _Frozen:
+    """T(u) of the frozen model in degC for a set of windows; affine fast path when the model is affine."""
+
+    def __init__(self, tm: TrainedModel, w: Windows):
+        self.tm, self.w = tm, w
+        sc = tm.scalers
+        self.model32 = copy.deepcopy(tm.model).float().eval()
+        for p in self.model32.parameters():
+            p.requires_grad_(False)
+        self.base = torch.as_tensor(tm.predict_windows(w.with_u(np.zeros_like(w.fut_u))), dtype=torch.float32)
+        jac = M.jacobian_dT_du(tm.model, w, sc, index=0) / 1000.0  # (F, F) degC per W
+        self.jac = torch.as_tensor(jac, dtype=torch.float32)
+        # Check affinity on a few windows with random plans; otherwise run the model in the loop.
+        rng = np.random.default_rng(0)
+        idx = rng.choice(len(w), size=min(8, len(w)), replace=False)
+        u = -rng.uniform(0, sc.max_cooling_w, (len(idx), w.fut_u.shape[1]))
+        exact = tm.predict_windows(w.take(idx).with_u(sc.u(u)))
+        approx = self.base[idx].double().numpy() + u @ jac.T
+        self.affine = bool(np.max(np.abs(exact - approx)) < 1e-3)
+        if not self.affine:
+            log.warning("model is not affine in u; the policy trains through the model (slower)")
+        self._t = M._tensors(w, torch.float32)
+
+    def temps(self, idx: torch.Tensor, u_w: torch.Tensor) -> torch.Tensor:
+        """(B, F) degC for windows ``idx`` under plans ``u_w`` (B, F) W, differentiable in u_w."""
+        if self.affine:
+            return self.base[idx] + u_w @ self.jac.T
+        sc = self.tm.scalers
+        t = {k: v[idx] for k, v in self._t.items() if k != "fut_u"}
+        return self.model32(**t, fut_u=u_w / sc.u_scale_w) * sc.temp_scale_c + sc.temp_center_c
+
+
+def policy_loss(u_w: torch.Tensor, temp_c: torch.Tensor, upper_c: torch.Tensor, price: torch.Tensor,
+                cfg: PolicyConfig) -> torch.Tensor:
+    """Eq. 8: energy cost (price * kW / COP)^2 plus squared comfort violations, mean over batch and horizon."""
+    energy = ((price * u_w / 1000.0 / cfg.cop) ** 2).mean()
+    comfort = (torch.relu(temp_c - upper_c) ** 2).mean()
+    if cfg.lower_c is not None:
+        comfort = comfort + (torch.relu(cfg.lower_c - temp_c) ** 2).mean()
+    return cfg.w_energy * energy + cfg.w_comfort * comfort
+
+
+def train_policy(trained_model: TrainedModel, frame: ReadingsFrame, policy_cfg: PolicyConfig | None = None,
+                 progress: Callable[[int, float, float], None] | None = None) -> TrainedPolicy:
+    """Train the control law on the training (and validation) days of ``frame`` against the frozen model.
+
+    ``progress(epoch, train_loss, val_loss)``; the validation loss is on the validation days, unaugmented.
+    The returned policy carries ``evaluation`` = evaluate_policy on the test days.
+    """
+    cfg = policy_cfg or PolicyConfig()
+    tm = trained_model
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    mc, sc = tm.model_config, tm.scalers
+    split = time_split(frame, tm.config.test_fraction, tm.config.val_fraction)
+    feat = build_features(frame, sc)
+    h, f = mc.history_steps, mc.horizon_steps
+    tr_rows = window_starts(frame, h, f, 0, split.val_start, cfg.stride)
+    va_rows = window_starts(frame, h, f, split.val_start, split.test_start, cfg.stride * 2)
+    if len(tr_rows) == 0 or len(va_rows) == 0:
+        raise ValueError("no complete training/validation window for the policy")
+    base_w = make_windows(feat, tr_rows, h, f)
+    copies = [base_w] + [augment(base_w, cfg, sc.temp_scale_c, sc.solar_scale_w_m2, rng) for _ in range(cfg.n_augment)]
+    tr_w = _concat(copies)
+    va_w = make_windows(feat, va_rows, h, f)
+    net = _build_net(tm, cfg)
+    u_max = cfg.u_max_w or sc.max_cooling_w
+    data = {}
+    for name, w in (("train", tr_w), ("val", va_w)):
+        up, pr = comfort_and_price(w, cfg)
+        x = policy_inputs(w, up, pr, cfg, sc.temp_center_c, sc.temp_scale_c)
+        data[name] = (_Frozen(tm, w), torch.as_tensor(x, dtype=torch.float32),
+                      torch.as_tensor(up, dtype=torch.float32), torch.as_tensor(pr, dtype=torch.float32))
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    frozen, x, up, pr = data["train"]
+    n = x.shape[0]
+    best, best_state, history = math.inf, None, []
+    t0 = time.monotonic()
+    for epoch in range(1, cfg.epochs + 1):
+        net.train()
+        perm = torch.randperm(n, generator=gen)
+        tot = 0.0
+        for i in range(0, n, cfg.batch_size):
+            idx = perm[i : i + cfg.batch_size]
+            z = net.logits(x[idx])
+            u_w = -u_max * torch.sigmoid(z)
+            loss = policy_loss(u_w, frozen.temps(idx, u_w), up[idx], pr[idx], cfg)
+            loss = loss + cfg.logit_penalty * (z**2).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            tot += float(loss.detach()) * len(idx)
+        net.eval()
+        vf, vx, vup, vpr = data["val"]
+        with torch.no_grad():
+            vu = -u_max * net(vx)
+            val = float(policy_loss(vu, vf.temps(torch.arange(vx.shape[0]), vu), vup, vpr, cfg))
+        elapsed = time.monotonic() - t0
+        history.append({"epoch": epoch, "train_loss": tot / n, "val_loss": val, "seconds": elapsed})
+        if progress is not None:
+            progress(epoch, tot / n, val)
+        if val < best:
+            best, best_state = val, copy.deepcopy(net.state_dict())
+        if elapsed > cfg.max_train_seconds:
+            break
+    if best_state is not None:
+        net.load_state_dict(best_state)
+    net.eval()
+    tp = TrainedPolicy(net=net, model=tm, config=cfg, history=history, evaluation={})
+    tp.evaluation = evaluate_policy(tp, frame)
+    return tp
+
+
+def _concat(ws: list[Windows]) -> Windows:
+    return Windows(**{k: np.concatenate([getattr(w, k) for w in ws], axis=0) for k in ws[0].__dict__})
+
+
+# --------------------------------------------------------------------------- closed-loop evaluation
+
+
+def _day_starts(frame: ReadingsFrame, lo: int, h: int, f: int) -> np.ndarray:
+    """Decision rows at local midnight in [lo, N) with the history before and 2F rows after (no gap)."""
+    hours = frame.local_hour()
+    rows = window_starts(frame, h, 2 * f, lo, len(frame))
+    return rows[np.isclose(hours[rows], 0.0)]
+
+
+def simulate_closed_loop(tm: TrainedModel, frame: ReadingsFrame, starts: np.ndarray, controller: str,
+                         policy: TrainedPolicy | None = None, cfg: PolicyConfig | None = None) -> dict[str, np.ndarray]:
+    """Run ``controller`` ("policy", "baseline", "off") for F steps from each start on the frozen model.
+
+    Returns arrays (D, F): temp_c, u_w, upper_c, price, hour (interval start).
+    """
+    cfg = cfg or (policy.config if policy is not None else PolicyConfig())
+    mc, sc = tm.model_config, tm.scalers
+    h, f = mc.history_steps, mc.horizon_steps
+    feat = build_features(frame, sc)
+    m64 = M.as_float64(tm.model)
+    d = len(starts)
+    temp = np.zeros((d, h + f))
+    u = np.zeros((d, h + f))
+    w0 = make_windows(feat, starts, h, f)
+    temp[:, :h], u[:, :h] = w0.hist_temp, w0.hist_u
+    on = w0.hist_u[:, -1] < 0
+    out = {k: np.zeros((d, f)) for k in ("temp_c", "u_w", "upper_c", "price", "hour")}
+    for s in range(f):
+        w = make_windows(feat, starts + s, h, f)
+        w.hist_temp, w.hist_u = temp[:, s : s + h].copy(), u[:, s : s + h].copy()
+        upper, price = comfort_and_price(w, cfg)
+        t_now = sc.t_inv(w.hist_temp[:, -1])
+        if controller == "policy":
+            assert policy is not None
+            plan_w, _ = policy.plan_windows(w)
+            u_w = plan_w[:, 0]
+        elif controller == "baseline":
+            sp = upper[:, 0]
+            on = np.where(t_now > sp + cfg.deadband_c / 2, True, np.where(t_now < sp - cfg.deadband_c / 2, False, on))
+            u_w = np.where(on, -RHO_CP_J_M3K * cfg.airflow_max_m3s * np.maximum(t_now - cfg.supply_temp_c, 0.0), 0.0)
+        elif controller == "off":
+            u_w = np.zeros(d)
+        else:
+            raise ValueError(f"unknown controller {controller!r}; valid: baseline, off, policy")
+        fut_u = np.zeros((d, f))
+        fut_u[:, 0] = sc.u(u_w)
+        nxt = M.predict_scaled(m64, w.with_u(fut_u))[:, 0]
+        temp[:, h + s], u[:, h + s] = nxt, sc.u(u_w)
+        out["temp_c"][:, s] = sc.t_inv(nxt)
+        out["u_w"][:, s] = u_w
+        out["upper_c"][:, s] = upper[:, 0]
+        out["price"][:, s] = price[:, 0]
+        out["hour"][:, s] = _future_hours(w)[:, 0]
+    return out
+
+
+def kpis(sim: dict[str, np.ndarray], cfg: PolicyConfig) -> dict[str, float]:
+    """Comfort and power KPIs of a closed-loop run (BOPTEST-style units)."""
+    over = np.maximum(0.0, sim["temp_c"] - sim["upper_c"])
+    occupied = sim["upper_c"] <= cfg.occupied_upper_c
+    hour = sim["hour"]
+    peak = (hour >= cfg.peak_start_h) & (hour < cfg.peak_end_h)
+    pre = (hour >= cfg.peak_start_h - 3) & (hour < cfg.peak_start_h)
+    cool = -np.minimum(sim["u_w"], 0.0)
+    return {
+        "violation_ch": float(over.sum() * STEP_HOURS),
+        "violation_occupied_ch": float((over * occupied).sum() * STEP_HOURS),
+        "cooling_kwh": float(cool.sum() * STEP_HOURS / 1000.0),
+        "peak_mean_cooling_w": float(cool[peak].mean()) if peak.any() else 0.0,
+        "peak_max_cooling_w": float(cool[peak].max()) if peak.any() else 0.0,
+        "precool_mean_cooling_w": float(cool[pre].mean()) if pre.any() else 0.0,
+        "cost": float((sim["price"] * cool).sum() * STEP_HOURS / 1000.0 / cfg.cop),
+    }
+
+
+def evaluate_policy(tp: TrainedPolicy, frame: ReadingsFrame) -> dict:
+    """Closed-loop KPIs on the frozen model over the test days: policy vs baseline on-off vs HVAC off."""
+    tm = tp.model
+    mc = tm.model_config
+    split = time_split(frame, tm.config.test_fraction, tm.config.val_fraction)
+    starts = _day_starts(frame, split.test_start, mc.history_steps, mc.horizon_steps)
+    if len(starts) == 0:
+        return {"days": 0, "note": "no complete test day with a horizon of forecasts after it"}
+    res: dict = {"days": int(len(starts)), "first_day": frame.iso(int(starts[0]))}
+    for name in ("policy", "baseline", "off"):
+        res[name] = kpis(simulate_closed_loop(tm, frame, starts, name, tp, tp.config), tp.config)
+    b, p = res["baseline"]["peak_mean_cooling_w"], res["policy"]["peak_mean_cooling_w"]
+    res["peak_reduction_pct"] = float(100.0 * (1 - p / b)) if b > 0 else 0.0
+    return res

@@ -1,0 +1,80 @@
+"""Control law against the frozen ModNN: bounds by construction, loss decreases, beats doing nothing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from service.ml.data import build_features, make_windows, window_starts
+from service.ml.policy import (
+    PolicyConfig,
+    PolicyError,
+    comfort_and_price,
+    load_policy,
+    policy_inputs,
+    train_policy,
+)
+
+
+@pytest.fixture(scope="module")
+def policy(trained_modnn, rc_frame):
+    return train_policy(trained_modnn, rc_frame, PolicyConfig(epochs=12, max_train_seconds=15.0, n_augment=1))
+
+
+def test_loss_decreases_and_history(policy):
+    h = policy.history
+    assert len(h) >= 2 and h[-1]["train_loss"] < h[0]["train_loss"]
+
+
+def test_bounds_hold_for_any_input(policy, rc_frame):
+    u_max = policy.u_max_w
+    tm = policy.model
+    rows = window_starts(rc_frame, 48, 96, stride=7)
+    w = make_windows(build_features(rc_frame, tm.scalers), rows, 48, 96)
+    u, t = policy.plan_windows(w)
+    assert u.shape == (len(rows), 96) and t.shape == u.shape
+    assert (u <= 0).all() and (u >= -u_max).all()
+    # Adversarial inputs: huge, random, extreme bands and prices.
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(64, policy.net.net[0].in_features, generator=gen) * 1e3
+    frac = policy.net(x).detach().numpy()
+    assert (frac >= 0).all() and (frac <= 1).all()
+    u2, _ = policy.plan_windows(w.take(slice(0, 3)), upper_c=np.full(96, 15.0), price=np.full(96, 100.0))
+    assert (u2 <= 0).all() and (u2 >= -u_max).all()
+
+
+def test_beats_doing_nothing_on_violation(policy):
+    ev = policy.evaluation
+    assert ev["days"] >= 1
+    assert ev["policy"]["violation_ch"] < ev["off"]["violation_ch"]
+    assert {"violation_ch", "peak_mean_cooling_w", "cooling_kwh"} <= ev["baseline"].keys()
+
+
+def test_plan_roundtrip_and_prediction(policy, rc_frame):
+    t0 = 500
+    fut = slice(t0 + 1, t0 + 97)
+    kw = dict(outdoor_temp_c=rc_frame.outdoor_temp_c[fut], solar_w_m2=rc_frame.solar_w_m2[fut],
+              occupancy=rc_frame.occupancy[fut])
+    u, t = policy.plan(rc_frame.slice(0, t0 + 1), **kw)
+    assert u.shape == (96,) and t.shape == (96,)
+    np.testing.assert_allclose(t, policy.model.predict(rc_frame.slice(0, t0 + 1), hvac_power_w=u, **kw), atol=1e-9)
+    back = load_policy(policy.to_bytes())
+    u2, t2 = back.plan(rc_frame.slice(0, t0 + 1), **kw)
+    np.testing.assert_allclose(u2, u, rtol=1e-6)
+    assert back.evaluation == policy.evaluation
+    with pytest.raises(PolicyError):
+        load_policy(b"not a policy")
+
+
+def test_comfort_band_and_peak_price(rc_frame, trained_modnn):
+    cfg = PolicyConfig()
+    w = trained_modnn.windows(rc_frame, np.array([47]))  # decision at 12:00 local
+    assert rc_frame.local_hour()[47] == 12.0
+    up, pr = comfort_and_price(w, cfg)
+    starts = (12.0 + 0.25 * np.arange(96)) % 24  # interval start hours of the horizon
+    np.testing.assert_array_equal(pr[0], np.where((starts >= 15) & (starts < 18), 3.0, 1.0))
+    occ = w.fut_int[0, :, 0] > 0
+    np.testing.assert_array_equal(up[0], np.where(occ, 24.0, 32.0))
+    x = policy_inputs(w, up, pr, cfg, 20.0, 10.0)
+    assert x.shape == (1, 2 * 48 + 5 * 96 + 2)
