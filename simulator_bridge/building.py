@@ -113,7 +113,7 @@ def _walls_and_windows(house: HouseConfig) -> tuple[dict, dict]:
     """Return (BuildingSurface:Detailed walls/roof/floor, FenestrationSurface:Detailed windows)."""
     L, W, H = house.length_m, house.depth_m, house.ceiling_height_m
     # Vertices counter-clockwise from the upper-left corner, seen from outside.
-    walls = {
+    walls: dict[str, list[tuple[float, float, float]]] = {
         "South": [(0, 0, H), (0, 0, 0), (L, 0, 0), (L, 0, H)],
         "East": [(L, 0, H), (L, 0, 0), (L, W, 0), (L, W, H)],
         "North": [(L, W, H), (L, W, 0), (0, W, 0), (0, W, H)],
@@ -139,7 +139,11 @@ def _walls_and_windows(house: HouseConfig) -> tuple[dict, dict]:
             continue
         (x1, y1, _), (x2, y2, _) = pts[1], pts[2]  # lower-left, lower-right
         wall_len = math.hypot(x2 - x1, y2 - y1)
-        win_w = min(wwr * wall_len * H / win_h, wall_len - 0.2)
+        win_w = wwr * wall_len * H / win_h  # one band window of height win_h per facade
+        if win_w > wall_len - 0.2:
+            raise ValueError(
+                f"window_area_m2={house.window_area_m2} does not fit in 1.2 m high bands on the walls"
+            )
         a = (wall_len - win_w) / 2 / wall_len  # window spans [a, 1 - a] along the wall
         ll = (x1 + (x2 - x1) * a, y1 + (y2 - y1) * a)
         lr = (x1 + (x2 - x1) * (1 - a), y1 + (y2 - y1) * (1 - a))

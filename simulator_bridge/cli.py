@@ -92,6 +92,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="pause the simulation while a training run reported by the readings response is queued/running",
     )
     run.add_argument(
+        "--training-wait-max",
+        type=float,
+        default=3600.0,
+        help="with --wait-for-training: give up waiting for one training run after this many s (default 3600)",
+    )
+    run.add_argument(
         "--plot-day", type=_date, help="day of the one-day plot (default: the middle of the period)"
     )
     run.add_argument(
@@ -165,6 +171,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             timeout_s=args.timeout,
             batch_size=args.batch_size,
             wait_for_training=args.wait_for_training,
+            training_wait_max_s=args.training_wait_max,
             plot_day=args.plot_day,
             design_day=args.design_day,
             progress=progress.day,

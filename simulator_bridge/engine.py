@@ -97,6 +97,7 @@ class SimulationConfig:
     timeout_s: float = 2.0  # per HTTP request; past it the step falls back to the local baseline
     batch_size: int = 1000  # readings per POST
     wait_for_training: bool = False  # pause while a training run the service reports is queued/running
+    training_wait_max_s: float = 3600.0  # give up waiting for one training run after this long
     plot_day: date | None = None  # day of the Figure-11-style plot; None = the middle day of the run
     design_day: bool = False  # also simulate the EPW cooling design day before the run (never recorded)
     progress: Callable[[dict[str, Any]], None] | None = None  # called once per simulated day
@@ -123,6 +124,8 @@ class SimulationConfig:
                 if missing:
                     flags = ", ".join("--" + n.replace("_", "-") for n in missing)
                     raise ValueError(f"the service controller needs {flags}")
+        if not 1 <= self.batch_size <= 1000:
+            raise ValueError("batch size must be within 1..1000")
         if self.timeout_s <= 0:
             raise ValueError("timeout must be positive")
         if not 0.0 <= self.airflow_m3s <= MAX_AIRFLOW_M3S:

@@ -340,6 +340,7 @@ def _make_service_controller(cfg: Any) -> ServiceController:
         baseline=BaselineController(cfg.deadband_c),
         batch_size=cfg.batch_size,
         wait_for_training=cfg.wait_for_training,
+        training_wait_max_s=cfg.training_wait_max_s,
         progress=cfg.progress_message,
     )
 

@@ -115,3 +115,21 @@ def test_out_is_required_and_list_weather() -> None:
     assert proc.returncode == 2 and "--out DIR is required" in proc.stderr
     proc = run_cli("run", "--list-weather")
     assert proc.returncode == 0 and "usa_co_denver" in proc.stdout.split()
+
+
+def test_the_bridge_never_imports_the_service() -> None:
+    """simulator_bridge talks to the service over HTTP only (STYLE.md, layers)."""
+    import ast
+    from pathlib import Path
+
+    import simulator_bridge
+
+    for path in Path(simulator_bridge.__file__).parent.glob("*.py"):
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                names = [node.module or ""]
+            assert not any(n == "service" or n.startswith("service.") for n in names), (path.name, names)
