@@ -13,8 +13,9 @@ from sqlalchemy import Engine
 from service import __version__
 from service.api.errors import install_error_handlers
 from service.api.middleware import BodySizeLimitMiddleware, RequestMetricsMiddleware
-from service.api.routes import buildings, forecasts, health, readings
+from service.api.routes import buildings, decisions, forecasts, health, readings
 from service.config import Settings
+from service.domain import decisions as decisions_domain
 from service.domain.metrics import Metrics
 from service.storage import migrate
 from service.storage.db import make_engine, make_sessionmaker
@@ -31,6 +32,10 @@ OPENAPI_TAGS = [
         "description": "15-minute sensor readings; a reading describes the interval ENDING at its timestamp.",
     },
     {"name": "forecasts", "description": "Weather forecast issues; the latest issue wins per timestamp."},
+    {
+        "name": "decisions",
+        "description": "15-minute airflow/setpoint decisions (control law or on-off fallback) and their record.",
+    },
     {"name": "operations", "description": "Liveness, readiness and Prometheus metrics."},
 ]
 
@@ -66,6 +71,8 @@ def create_app(settings: Settings, *, engine: Engine | None = None) -> FastAPI:
     app.state.sessionmaker = make_sessionmaker(engine)
     app.state.metrics = metrics
     app.state.head_revision = migrate.head_revision()
+    app.state.champions = decisions_domain.make_champion_cache()  # loaded control laws, by model version
+    app.state.typical_days = decisions_domain.TypicalDayCache()
 
     install_error_handlers(app)
     app.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)
@@ -82,4 +89,5 @@ def create_app(settings: Settings, *, engine: Engine | None = None) -> FastAPI:
     app.include_router(buildings.router)
     app.include_router(readings.router)
     app.include_router(forecasts.router)
+    app.include_router(decisions.router)
     return app

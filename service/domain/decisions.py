@@ -1,0 +1,494 @@
+"""The 15-minute decision: the champion's control law, or the safe on-off fallback.
+
+``decide`` never raises for a problem of the model or the data: no champion, a
+stale or missing reading, missing inputs, an inference error, a non-finite or
+out-of-bounds plan, or a policy slower than the budget all give the baseline
+on-off rule (0.5 degC band, paper Table 1) with ``source="fallback"`` and the
+reason. Only a database failure (503, mapped by the API layer) or bad request
+input (422) escape.
+
+Time convention: the decision for ``at`` controls the interval that STARTS at
+``at``; the reading that ends at ``at`` is the latest measurement (DESIGN.md).
+Every decision served is stored (one row per building and interval; a repeated
+request for the same interval replaces it), so "which model controlled this
+building at time T" has an answer.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import datetime as dt
+import logging
+import math
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from zoneinfo import ZoneInfo
+
+import numpy as np
+from sqlalchemy import delete, select
+from sqlalchemy.orm import Session
+
+from service.control import forecast as fc
+from service.control.rules import airflow_for_power_m3s, baseline_on, power_for_airflow_w
+from service.domain import buildings as buildings_domain
+from service.domain import forecasts as forecasts_domain
+from service.domain.errors import ErrorDetail, InvalidInputError
+from service.domain.frames import frame_for_building
+from service.storage.base import utcnow
+from service.storage.models import Building, Decision, Reading
+
+logger = logging.getLogger(__name__)
+
+STEP = dt.timedelta(minutes=15)
+OCCUPANCY_LOOKBACK = dt.timedelta(days=14)  # the learned typical day uses the last two weeks
+RECENT = dt.timedelta(days=1)  # rows read per decision: the history window and yesterday for persistence
+
+
+class FallbackReason:
+    """Why the fallback decided (the ``reason`` field starts with one of these codes)."""
+
+    NO_READINGS = "no_readings"
+    STALE_READING = "stale_reading"
+    NO_CHAMPION = "no_champion"
+    MODEL_UNAVAILABLE = "model_unavailable"
+    MISSING_INPUTS = "missing_inputs"
+    INFERENCE_ERROR = "inference_error"
+    INFERENCE_TIMEOUT = "inference_timeout"
+    INVALID_OUTPUT = "invalid_output"
+
+
+@dataclass(frozen=True)
+class PlanStep:
+    """One step of the plan: the interval ending at ``timestamp``."""
+
+    timestamp: dt.datetime
+    supply_airflow_m3s: float
+    hvac_power_w: float
+    predicted_zone_temp_c: float | None
+
+
+@dataclass(frozen=True)
+class DecisionResult:
+    """What the building receives for the interval starting at ``timestamp``."""
+
+    building_id: str
+    timestamp: dt.datetime
+    valid_until: dt.datetime
+    supply_airflow_m3s: float
+    setpoint_c: float
+    hvac_power_w: float
+    source: str  # "policy" | "fallback"
+    model_version: int | None
+    reason: str
+    plan: list[PlanStep] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class HorizonInputs:
+    """Everything the control law sees for one decision (horizon arrays are (K,))."""
+
+    history: object  # ReadingsFrame of the measured history ending at ``at``
+    outdoor_temp_c: np.ndarray
+    solar_w_m2: np.ndarray
+    occupancy: np.ndarray  # expected occupancy fraction per step (0..1)
+    comfort_upper_c: np.ndarray  # active upper bound per step, degC
+    price: np.ndarray  # relative energy price per step
+    forecast_source: str  # "forecast" | "persistence" | "mixed"
+
+
+class Controller:
+    """A loaded champion: its version and a ``plan(inputs) -> (hvac_power_w (K,), zone_temp_c (K,))``."""
+
+    def __init__(
+        self,
+        *,
+        version: int,
+        history_steps: int,
+        horizon_steps: int,
+        plan: Callable[[HorizonInputs], tuple[np.ndarray, np.ndarray]],
+    ) -> None:
+        self.version = version
+        self.history_steps = history_steps
+        self.horizon_steps = horizon_steps
+        self.plan = plan
+
+
+class ChampionCache:
+    """Per-process cache of loaded champions, keyed by (building, model version).
+
+    Each decision asks the database for the champion's version (one indexed row);
+    the artifact is loaded only when that version is new to this process, so a
+    promotion made by another replica is served from the next decision on. A
+    version that fails to load is remembered as failed for ``retry_s`` so a corrupt
+    artifact costs one load attempt, not one per request.
+    """
+
+    def __init__(
+        self,
+        *,
+        lookup: Callable[[Session, str], tuple[int, int] | None],
+        loader: Callable[[Session, int], Controller],
+        max_entries: int = 64,
+        retry_s: float = 60.0,
+    ) -> None:
+        self._lookup = lookup  # (session, building_id) -> (model_version_id, version) | None
+        self._loader = loader  # (session, model_version_id) -> Controller
+        self._entries: OrderedDict[int, Controller] = OrderedDict()
+        self._failed: dict[int, tuple[float, str]] = {}
+        self._lock = threading.Lock()
+        self._max = max_entries
+        self._retry_s = retry_s
+
+    def champion(self, session: Session, building_id: str) -> tuple[Controller | None, str | None]:
+        """Return (controller, None), or (None, fallback reason) when there is none usable."""
+        found = self._lookup(session, building_id)
+        if found is None:
+            return None, f"{FallbackReason.NO_CHAMPION}: no model has passed the gate for this building yet"
+        mv_id, version = found
+        with self._lock:
+            if mv_id in self._entries:
+                self._entries.move_to_end(mv_id)
+                return self._entries[mv_id], None
+            failed = self._failed.get(mv_id)
+            if failed is not None and time.monotonic() - failed[0] < self._retry_s:
+                return None, failed[1]
+        try:
+            controller = self._loader(session, mv_id)
+        except Exception as exc:  # a corrupt or incompatible artifact must not take the endpoint down
+            reason = f"{FallbackReason.MODEL_UNAVAILABLE}: champion v{version} could not be loaded ({exc})"
+            logger.exception("champion v%s of building %s failed to load", version, building_id)
+            with self._lock:
+                self._failed[mv_id] = (time.monotonic(), reason)
+            return None, reason
+        with self._lock:
+            self._entries[mv_id] = controller
+            while len(self._entries) > self._max:
+                self._entries.popitem(last=False)
+        return controller, None
+
+
+class TypicalDayCache:
+    """The learned typical day of occupancy per building, recomputed once per local day.
+
+    It reads two weeks of (ts, occupancy) once a day instead of on every decision.
+    """
+
+    def __init__(self, max_entries: int = 1024) -> None:
+        self._entries: OrderedDict[tuple[str, dt.date], np.ndarray] = OrderedDict()
+        self._lock = threading.Lock()
+        self._max = max_entries
+
+    def get(self, session: Session, *, building_id: str, tz: ZoneInfo, at: dt.datetime) -> np.ndarray:
+        """Return the (96,) probability of occupancy per local slot, from the readings before ``at``."""
+        key = (building_id, at.astimezone(tz).date())
+        with self._lock:
+            if key in self._entries:
+                return self._entries[key]
+        rows = session.execute(
+            select(Reading.ts, Reading.occupancy).where(
+                Reading.building_id == building_id, Reading.ts > at - OCCUPANCY_LOOKBACK, Reading.ts <= at
+            )
+        ).all()
+        slots = np.array([fc.slot_of_interval_end(ts, tz) for ts, _ in rows], dtype=int)
+        prob = fc.typical_day_occupancy(slots, np.array([occ for _, occ in rows], dtype=float))
+        with self._lock:
+            self._entries[key] = prob
+            while len(self._entries) > self._max:
+                self._entries.popitem(last=False)
+        return prob
+
+
+# One small pool for all inference: a request waits at most the budget, then falls back.
+_INFERENCE_POOL = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="modnn-infer")
+
+
+def check_decision_time(at: dt.datetime) -> dt.datetime:
+    """Validate ``at``: timezone-aware and on the 15-minute grid; return it in UTC."""
+    if at.tzinfo is None or at.utcoffset() is None:
+        raise InvalidInputError(
+            "at must be timezone-aware", [ErrorDetail(field="at", reason="timestamp has no UTC offset")]
+        )
+    if at.timestamp() % STEP.total_seconds() != 0:
+        raise InvalidInputError(
+            "at must be on the 15-minute grid",
+            [ErrorDetail(field="at", reason=f"{at.isoformat()} is not a multiple of 15 minutes")],
+        )
+    return at.astimezone(dt.UTC)
+
+
+def _fallback(
+    *, building: Building, at: dt.datetime, latest: Reading | None, setpoint_c: float, reason: str
+) -> DecisionResult:
+    """Apply the baseline on-off rule to the latest reading (hold the state inside the band)."""
+    hvac = buildings_domain.hvac_of(building)
+    if latest is None:
+        # Nothing measured: cooling at full flow is the safe side for comfort in a cooling season,
+        # but with no temperature at all we cannot know; hold the minimum and say so.
+        on = False
+        zone = math.nan
+    else:
+        zone = latest.zone_temp_c
+        on = baseline_on(zone_temp_c=zone, setpoint_c=setpoint_c, was_on=latest.supply_airflow_m3s > 1e-6)
+    airflow = hvac.airflow_max_m3s if on else hvac.airflow_min_m3s
+    power = power_for_airflow_w(airflow_m3s=airflow, zone_temp_c=zone, supply_temp_c=hvac.supply_air_temp_c)
+    if not math.isfinite(power):
+        power = 0.0
+    return DecisionResult(
+        building_id=building.id,
+        timestamp=at,
+        valid_until=at + STEP,
+        supply_airflow_m3s=airflow,
+        setpoint_c=setpoint_c,
+        hvac_power_w=power,
+        source="fallback",
+        model_version=None,
+        reason=reason,
+        plan=[PlanStep(timestamp=at + STEP, supply_airflow_m3s=airflow, hvac_power_w=power, predicted_zone_temp_c=None)],
+    )
+
+
+def _active_setpoint(building: Building, latest: Reading | None) -> float:
+    comfort = buildings_domain.comfort_of(building)
+    occupied = latest is None or latest.occupancy > 0.0  # unknown: assume someone is home
+    return comfort.occupied_upper_c if occupied else comfort.unoccupied_upper_c
+
+
+def _horizon_inputs(
+    session: Session,
+    *,
+    building: Building,
+    at: dt.datetime,
+    rows: list[Reading],
+    occupancy_prob: np.ndarray,
+    history_steps: int,
+    horizon_steps: int,
+) -> HorizonInputs | str:
+    """Assemble the control law's inputs, or return a fallback reason if something is missing."""
+    tz = ZoneInfo(building.timezone)
+    hist_rows = rows[-history_steps:]
+    if len(hist_rows) < history_steps or (hist_rows[-1].ts - hist_rows[0].ts) != STEP * (history_steps - 1):
+        return (
+            f"{FallbackReason.MISSING_INPUTS}: the model needs {history_steps} contiguous readings "
+            f"ending at {at.isoformat()}"
+        )
+    history = frame_for_building(hist_rows, tz)
+    ends = fc.horizon_timestamps(at, horizon_steps)
+
+    # Weather: the latest forecast issue per step, else the documented persistence forecast.
+    points = {
+        p.ts: (p.outdoor_temp_c, p.solar_w_m2)
+        for p in forecasts_domain.get_forecast(session, building_id=building.id, start=ends[0], end=ends[-1] + STEP)
+    }
+    persistence = {r.ts: (r.outdoor_temp_c, r.solar_w_m2) for r in rows}
+    temp_p, solar_p = fc.persistence_weather(ends, persistence)
+    temp = np.array([points[e][0] if e in points else temp_p[i] for i, e in enumerate(ends)])
+    solar = np.array([points[e][1] if e in points else solar_p[i] for i, e in enumerate(ends)])
+    covered = sum(e in points for e in ends)
+    source = "forecast" if covered == len(ends) else ("persistence" if covered == 0 else "mixed")
+
+    # Occupancy: a learned typical day over the lookback, conservative about arrivals.
+    prob = occupancy_prob
+    horizon_slots = np.array([fc.slot_of_interval_end(e, tz) for e in ends])
+    mask = fc.occupied_mask(prob, horizon_slots)
+    comfort = buildings_domain.comfort_of(building)
+    upper = fc.comfort_upper_c(mask, occupied_upper_c=comfort.occupied_upper_c, unoccupied_upper_c=comfort.unoccupied_upper_c)
+    occupancy = np.nan_to_num(prob[horizon_slots], nan=1.0)  # expected occupancy, for the internal gains
+    peak = buildings_domain.peak_of(building)
+    price = fc.price_signal(ends, tz, peak_start=peak.start, peak_end=peak.end)
+    return HorizonInputs(
+        history=history,
+        outdoor_temp_c=temp,
+        solar_w_m2=solar,
+        occupancy=np.clip(occupancy, 0.0, 1.0),
+        comfort_upper_c=upper,
+        price=price,
+        forecast_source=source,
+    )
+
+
+def decide(
+    session: Session,
+    *,
+    building: Building,
+    at: dt.datetime,
+    cache: ChampionCache,
+    typical_days: TypicalDayCache,
+    max_reading_age: dt.timedelta,
+    budget_s: float,
+) -> DecisionResult:
+    """Decide the interval starting at ``at`` (UTC), falling back to the on-off rule when needed."""
+    since = at - RECENT
+    rows = list(
+        session.scalars(
+            select(Reading)
+            .where(Reading.building_id == building.id, Reading.ts > since, Reading.ts <= at)
+            .order_by(Reading.ts)
+        )
+    )
+    latest = rows[-1] if rows else None
+    setpoint = _active_setpoint(building, latest)
+
+    def fallback(reason: str) -> DecisionResult:
+        return _fallback(building=building, at=at, latest=latest, setpoint_c=setpoint, reason=reason)
+
+    if latest is None:
+        return fallback(f"{FallbackReason.NO_READINGS}: no reading in the day before {at.isoformat()}")
+    age = at - latest.ts
+    if age > max_reading_age:
+        return fallback(
+            f"{FallbackReason.STALE_READING}: the latest reading ({latest.ts.isoformat()}) is "
+            f"{age.total_seconds() / 60:.0f} min old (limit {max_reading_age.total_seconds() / 60:.0f} min)"
+        )
+    controller, why = cache.champion(session, building.id)
+    if controller is None:
+        return fallback(why or FallbackReason.NO_CHAMPION)
+    if latest.ts != at:
+        # The policy is trained on contiguous history ending at the decision point.
+        return fallback(f"{FallbackReason.MISSING_INPUTS}: the reading ending at {at.isoformat()} has not arrived")
+    inputs = _horizon_inputs(
+        session,
+        building=building,
+        at=at,
+        rows=rows,
+        occupancy_prob=typical_days.get(session, building_id=building.id, tz=ZoneInfo(building.timezone), at=at),
+        history_steps=controller.history_steps,
+        horizon_steps=controller.horizon_steps,
+    )
+    if isinstance(inputs, str):
+        return fallback(inputs)
+
+    future = _INFERENCE_POOL.submit(controller.plan, inputs)
+    try:
+        power_w, temp_c = future.result(timeout=budget_s)
+    except concurrent.futures.TimeoutError:
+        return fallback(f"{FallbackReason.INFERENCE_TIMEOUT}: the control law took longer than {budget_s * 1000:.0f} ms")
+    except Exception as exc:
+        logger.exception("inference failed for building %s", building.id)
+        return fallback(f"{FallbackReason.INFERENCE_ERROR}: {type(exc).__name__}: {exc}")
+
+    hvac = buildings_domain.hvac_of(building)
+    power_w = np.asarray(power_w, dtype=float)
+    temp_c = np.asarray(temp_c, dtype=float)
+    k = controller.horizon_steps
+    if power_w.shape != (k,) or temp_c.shape != (k,) or not (np.isfinite(power_w).all() and np.isfinite(temp_c).all()):
+        return fallback(f"{FallbackReason.INVALID_OUTPUT}: the plan is not {k} finite steps")
+    max_cooling_w = -power_for_airflow_w(
+        airflow_m3s=hvac.airflow_max_m3s, zone_temp_c=max(latest.zone_temp_c, hvac.supply_air_temp_c + 15.0),
+        supply_temp_c=hvac.supply_air_temp_c,
+    )
+    if (power_w > 1e-6).any() or (power_w < -max_cooling_w * 1.5).any():
+        return fallback(f"{FallbackReason.INVALID_OUTPUT}: planned power outside the actuator's range")
+
+    ends = fc.horizon_timestamps(at, k)
+    zone_before = np.concatenate([[latest.zone_temp_c], temp_c[:-1]])  # zone temp at each step's start
+    plan = []
+    for i, end in enumerate(ends):
+        airflow = airflow_for_power_m3s(
+            hvac_power_w=float(power_w[i]),
+            zone_temp_c=float(zone_before[i]),
+            supply_temp_c=hvac.supply_air_temp_c,
+            airflow_min_m3s=hvac.airflow_min_m3s,
+            airflow_max_m3s=hvac.airflow_max_m3s,
+        )
+        plan.append(
+            PlanStep(
+                timestamp=end,
+                supply_airflow_m3s=airflow,
+                hvac_power_w=float(power_w[i]),
+                predicted_zone_temp_c=float(temp_c[i]),
+            )
+        )
+    first = plan[0]
+    return DecisionResult(
+        building_id=building.id,
+        timestamp=at,
+        valid_until=at + STEP,
+        supply_airflow_m3s=first.supply_airflow_m3s,
+        setpoint_c=float(inputs.comfort_upper_c[0]),
+        hvac_power_w=power_for_airflow_w(
+            airflow_m3s=first.supply_airflow_m3s, zone_temp_c=latest.zone_temp_c, supply_temp_c=hvac.supply_air_temp_c
+        ),
+        source="policy",
+        model_version=controller.version,
+        reason=f"champion v{controller.version} control law (weather: {inputs.forecast_source})",
+        plan=plan,
+    )
+
+
+def record(session: Session, *, decision: DecisionResult) -> None:
+    """Store the decision served (replacing an earlier answer for the same interval) and commit."""
+    session.execute(
+        delete(Decision).where(Decision.building_id == decision.building_id, Decision.ts == decision.timestamp)
+    )
+    session.add(
+        Decision(
+            building_id=decision.building_id,
+            ts=decision.timestamp,
+            served_at=utcnow(),
+            source=decision.source,
+            model_version=decision.model_version,
+            supply_airflow_m3s=decision.supply_airflow_m3s,
+            setpoint_c=decision.setpoint_c,
+            hvac_power_w=decision.hvac_power_w,
+            reason=decision.reason[:500],
+        )
+    )
+    session.commit()
+
+
+def get_all(
+    session: Session, *, building_id: str, start: dt.datetime | None = None, end: dt.datetime | None = None, limit: int = 1000
+) -> list[Decision]:
+    """Return stored decisions with ``start <= ts < end``, ordered by time."""
+    q = select(Decision).where(Decision.building_id == building_id)
+    if start is not None:
+        q = q.where(Decision.ts >= start)
+    if end is not None:
+        q = q.where(Decision.ts < end)
+    return list(session.scalars(q.order_by(Decision.ts).limit(limit)))
+
+
+def champion_ref(session: Session, building_id: str) -> tuple[int, int] | None:
+    """Return (model_version id, version number) of the building's champion, or None (one indexed row)."""
+    from service.storage.models import ModelVersion  # the registry's table
+
+    row = session.execute(
+        select(ModelVersion.id, ModelVersion.version).where(
+            ModelVersion.building_id == building_id, ModelVersion.status == "champion"
+        )
+    ).first()
+    return None if row is None else (int(row[0]), int(row[1]))
+
+
+def load_controller(session: Session, model_version_id: int) -> Controller:
+    """Rebuild the champion's control law (with its frozen model) from the policy artifact in the database."""
+    from service.ml.policy import load_policy
+    from service.storage.models import ModelVersion
+
+    mv = session.get(ModelVersion, model_version_id)
+    if mv is None:
+        raise LookupError(f"model version {model_version_id} vanished")
+    if mv.policy_artifact is None:
+        raise ValueError(f"v{mv.version} has no control law")
+    policy = load_policy(mv.policy_artifact)
+    mc = policy.model.model_config
+
+    def plan(inputs: HorizonInputs) -> tuple[np.ndarray, np.ndarray]:
+        return policy.plan(
+            inputs.history,  # type: ignore[arg-type]
+            outdoor_temp_c=inputs.outdoor_temp_c,
+            solar_w_m2=inputs.solar_w_m2,
+            occupancy=inputs.occupancy,
+            upper_c=inputs.comfort_upper_c,
+            price=inputs.price,
+        )
+
+    return Controller(version=mv.version, history_steps=mc.history_steps, horizon_steps=mc.horizon_steps, plan=plan)
+
+
+def make_champion_cache() -> ChampionCache:
+    """Create the process's champion cache backed by the registry's tables."""
+    return ChampionCache(lookup=champion_ref, loader=load_controller)

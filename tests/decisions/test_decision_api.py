@@ -1,0 +1,207 @@
+"""The decision endpoint over HTTP: every fallback cause, bounds, the record of decisions.
+
+The champion is injected here as a fake Controller (pure serving logic: timeouts,
+invalid plans, bounds); the real champion trained by the registry is exercised in
+tests/decisions/test_decision_champion.py.
+"""
+
+from __future__ import annotations
+
+import time
+from datetime import timedelta
+
+import numpy as np
+import pytest
+
+from service.domain.decisions import ChampionCache, Controller
+from tests.conftest import T0, readings_series
+
+AT = T0 + timedelta(days=1)  # decisions after one day of readings
+
+
+def _cache(plan=None, *, fail: Exception | None = None, version: int = 3) -> ChampionCache:
+    def loader(_session, _mv_id):
+        if fail is not None:
+            raise fail
+        return Controller(version=version, history_steps=48, horizon_steps=96, plan=plan)
+
+    return ChampionCache(lookup=lambda _s, _b: (42, version), loader=loader)
+
+
+def _post_day(client, building, **overrides):
+    rows = readings_series(96, start=T0 + timedelta(minutes=15), **overrides)  # ends exactly at AT
+    r = client.post(building.url("/readings"), json={"readings": rows}, headers=building.headers)
+    assert r.status_code == 200, r.text
+    return rows
+
+
+def _decide(client, building, at=AT):
+    return client.get(building.url("/decision"), params={"at": at.isoformat()}, headers=building.headers)
+
+
+def test_no_readings_falls_back(client, make_building, app) -> None:
+    app.state.champions = _cache(lambda i: (np.zeros(96), np.zeros(96)))
+    b = make_building()
+    r = _decide(client, b)
+    assert r.status_code == 200
+    body = r.json()
+    assert body["source"] == "fallback" and body["reason"].startswith("no_readings")
+    assert body["supply_airflow_m3s"] == 0.0 and body["model_version"] is None
+
+
+def test_no_champion_falls_back_with_on_off_rule(client, make_building, app) -> None:
+    app.state.champions = ChampionCache(lookup=lambda _s, _b: None, loader=lambda *_: None)
+    b = make_building()
+    # zone at 26 C, occupied -> above 24 + 0.25: the rule switches cooling on at full airflow
+    _post_day(client, b, zone_temp_c=26.0, occupancy=1.0, supply_airflow_m3s=0.0)
+    body = _decide(client, b).json()
+    assert body["source"] == "fallback" and body["reason"].startswith("no_champion")
+    assert body["supply_airflow_m3s"] == pytest.approx(0.16)
+    assert body["setpoint_c"] == 24.0
+    assert body["hvac_power_w"] == pytest.approx(-1.2 * 1005 * 0.16 * (26.0 - 13.0))
+    assert body["valid_until"] == (AT + timedelta(minutes=15)).isoformat().replace("+00:00", "Z")
+
+
+def test_fallback_holds_state_inside_the_band_and_uses_unoccupied_setpoint(client, make_building, app) -> None:
+    app.state.champions = ChampionCache(lookup=lambda _s, _b: None, loader=lambda *_: None)
+    b = make_building()
+    _post_day(client, b, zone_temp_c=24.1, occupancy=1.0, supply_airflow_m3s=0.16)  # inside band, was on
+    assert _decide(client, b).json()["supply_airflow_m3s"] == pytest.approx(0.16)
+    b2 = make_building(name="empty")
+    _post_day(client, b2, zone_temp_c=30.0, occupancy=0.0, supply_airflow_m3s=0.0)  # unoccupied: 32 C
+    body = _decide(client, b2).json()
+    assert body["setpoint_c"] == 32.0 and body["supply_airflow_m3s"] == 0.0
+
+
+def test_stale_reading_falls_back(client, make_building, app) -> None:
+    app.state.champions = _cache(lambda i: (np.zeros(96), np.zeros(96)))
+    b = make_building()
+    _post_day(client, b)
+    body = _decide(client, b, at=AT + timedelta(minutes=45)).json()  # last reading 45 min old > 30
+    assert body["source"] == "fallback" and body["reason"].startswith("stale_reading")
+
+
+def test_missing_latest_reading_inside_age_limit_falls_back(client, make_building, app) -> None:
+    app.state.champions = _cache(lambda i: (np.zeros(96), np.zeros(96)))
+    b = make_building()
+    _post_day(client, b)
+    body = _decide(client, b, at=AT + timedelta(minutes=15)).json()
+    assert body["source"] == "fallback" and body["reason"].startswith("missing_inputs")
+
+
+def test_gap_in_history_falls_back(client, make_building, app) -> None:
+    app.state.champions = _cache(lambda i: (np.zeros(96), np.zeros(96)))
+    b = make_building()
+    rows = readings_series(96, start=T0 + timedelta(minutes=15))
+    del rows[80]  # a hole inside the 48-step history window
+    client.post(b.url("/readings"), json={"readings": rows}, headers=b.headers)
+    body = _decide(client, b).json()
+    assert body["source"] == "fallback" and body["reason"].startswith("missing_inputs")
+
+
+@pytest.mark.parametrize(
+    ("plan", "reason"),
+    [
+        (lambda i: (np.full(96, np.nan), np.full(96, 24.0)), "invalid_output"),
+        (lambda i: (np.full(95, -100.0), np.full(95, 24.0)), "invalid_output"),
+        (lambda i: (np.full(96, +500.0), np.full(96, 24.0)), "invalid_output"),  # heating from a cooling coil
+        (lambda i: (np.full(96, -1e7), np.full(96, 24.0)), "invalid_output"),
+        (lambda i: 1 / 0, "inference_error"),
+        (lambda i: time.sleep(0.3) or (np.zeros(96), np.zeros(96)), "inference_timeout"),
+    ],
+)
+def test_bad_policy_outputs_fall_back(client, make_building, app, settings, plan, reason) -> None:
+    settings.decision_budget_ms = 100.0
+    app.state.champions = _cache(plan)
+    b = make_building()
+    _post_day(client, b)
+    body = _decide(client, b).json()
+    assert body["source"] == "fallback"
+    assert body["reason"].startswith(reason), body["reason"]
+    assert 0.0 <= body["supply_airflow_m3s"] <= 0.16
+
+
+def test_corrupt_champion_falls_back_and_is_not_reloaded_every_request(client, make_building, app) -> None:
+    calls = []
+
+    def loader(_s, _id):
+        calls.append(1)
+        raise ValueError("checkpoint digest mismatch")
+
+    app.state.champions = ChampionCache(lookup=lambda _s, _b: (7, 2), loader=loader)
+    b = make_building()
+    _post_day(client, b)
+    for _ in range(3):
+        body = _decide(client, b).json()
+        assert body["source"] == "fallback" and body["reason"].startswith("model_unavailable")
+    assert len(calls) == 1
+
+
+def test_policy_decision_is_bounded_and_explained(client, make_building, app) -> None:
+    seen = {}
+
+    def plan(inputs):
+        seen["inputs"] = inputs
+        return np.full(96, -1000.0), np.linspace(24.0, 23.0, 96)
+
+    app.state.champions = _cache(plan, version=5)
+    b = make_building()
+    _post_day(client, b, zone_temp_c=25.0, occupancy=1.0)
+    body = _decide(client, b).json()
+    assert body["source"] == "policy" and body["model_version"] == 5
+    assert len(body["plan"]) == 96
+    assert body["plan"][0]["predicted_zone_temp_c"] == pytest.approx(24.0)
+    # 1 kW of cooling at 25 C zone, 13 C supply -> 1000 / (1.2 * 1005 * 12) m3/s
+    assert body["supply_airflow_m3s"] == pytest.approx(1000 / (1.2 * 1005 * 12))
+    assert all(0.0 <= s["supply_airflow_m3s"] <= 0.16 for s in body["plan"])
+    inputs = seen["inputs"]
+    assert len(inputs.history) == 48 and inputs.forecast_source == "persistence"
+    assert inputs.price.max() == 3.0 and set(np.unique(inputs.comfort_upper_c)) <= {24.0, 32.0}
+
+
+def test_forecasts_are_used_when_posted(client, make_building, app) -> None:
+    seen = {}
+
+    def plan(inputs):
+        seen["temp"] = inputs.outdoor_temp_c
+        return np.zeros(96), np.full(96, 24.0)
+
+    app.state.champions = _cache(plan)
+    b = make_building()
+    _post_day(client, b)
+    points = [
+        {"timestamp": (AT + timedelta(minutes=15 * (k + 1))).isoformat(), "outdoor_temp_c": 30.0 + k / 10, "solar_w_m2": 0.0}
+        for k in range(96)
+    ]
+    r = client.post(b.url("/forecasts"), json={"issued_at": AT.isoformat(), "points": points}, headers=b.headers)
+    assert r.status_code in (200, 201), r.text
+    _decide(client, b)
+    assert seen["temp"][0] == pytest.approx(30.0) and seen["temp"][95] == pytest.approx(39.5)
+
+
+def test_decisions_are_recorded_once_per_interval(client, make_building, app) -> None:
+    app.state.champions = ChampionCache(lookup=lambda _s, _b: None, loader=lambda *_: None)
+    b = make_building()
+    _post_day(client, b)
+    _decide(client, b)
+    _decide(client, b)  # a retry replaces, not duplicates
+    r = client.get(b.url("/decisions"), headers=b.headers)
+    assert r.status_code == 200
+    rows = r.json()["decisions"]
+    assert len(rows) == 1 and rows[0]["source"] == "fallback"
+    metrics = client.get("/metrics").text
+    assert 'modnn_decisions_total{source="fallback"} 2' in metrics
+
+
+@pytest.mark.parametrize("at", ["2024-06-02T00:07:00+00:00", "2024-06-02T00:00:00"])
+def test_bad_at_is_422(client, make_building, at) -> None:
+    b = make_building()
+    r = client.get(b.url("/decision"), params={"at": at}, headers=b.headers)
+    assert r.status_code == 422
+    assert r.json()["error"]["code"] == "validation_error"
+
+
+def test_other_buildings_token_is_403(client, make_building) -> None:
+    a, b = make_building(name="a"), make_building(name="b")
+    r = client.get(b.url("/decision"), params={"at": AT.isoformat()}, headers=a.headers)
+    assert r.status_code == 403
