@@ -296,7 +296,17 @@ def train_policy(trained_model: TrainedModel, frame: ReadingsFrame, policy_cfg: 
     The returned policy carries ``evaluation`` = evaluate_policy on the test days.
     """
     cfg = policy_cfg or PolicyConfig()
-    tm = trained_model
+    threads = torch.get_num_threads()
+    if trained_model.config.num_threads:
+        torch.set_num_threads(trained_model.config.num_threads)  # same reason as TrainConfig.num_threads
+    try:
+        return _train_policy(trained_model, frame, cfg, progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train_policy(tm: TrainedModel, frame: ReadingsFrame, cfg: PolicyConfig,
+                  progress: Callable[[int, float, float], None] | None) -> TrainedPolicy:
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     mc, sc = tm.model_config, tm.scalers

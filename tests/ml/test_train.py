@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from service.ml.data import DataError
+from service.ml import metrics as M
+from service.ml.data import DataError, make_windows
 from service.ml.models import ModelConfig, build_model
-from service.ml.train import CheckpointError, TrainConfig, load_checkpoint, train_and_evaluate
+from service.ml.train import CheckpointError, TrainConfig, load_checkpoint, prepare, train_and_evaluate
 from tests.ml.conftest import small_cfg
 from tests.ml.rc_fake import simulate
 
@@ -43,11 +44,8 @@ def test_early_stopping_restores_best(rc_frame):
     assert len(vals) < 30  # stopped early
     best = min(vals)
     # The restored weights are the best epoch's: re-computing the validation loss gives it back.
-    from service.ml import metrics as M
-    from service.ml.train import prepare
     prep = prepare(rc_frame, tm.config)
     mc = tm.model_config
-    from service.ml.data import make_windows
     w = make_windows(prep.features, prep.val_t0, mc.history_steps, mc.horizon_steps)
     with torch.no_grad():
         pred = tm.model(**M._tensors(w, torch.float32)).double().numpy()
