@@ -13,7 +13,7 @@ from sqlalchemy import Engine
 from service import __version__
 from service.api.errors import install_error_handlers
 from service.api.middleware import BodySizeLimitMiddleware, RequestMetricsMiddleware
-from service.api.routes import buildings, decisions, forecasts, health, readings
+from service.api.routes import buildings, dashboard, decisions, forecasts, health, readings
 from service.config import Settings
 from service.domain import decisions as decisions_domain
 from service.domain.metrics import Metrics
@@ -90,4 +90,5 @@ def create_app(settings: Settings, *, engine: Engine | None = None) -> FastAPI:
     app.include_router(readings.router)
     app.include_router(forecasts.router)
     app.include_router(decisions.router)
+    app.include_router(dashboard.router)
     return app
