@@ -114,6 +114,8 @@ class ServiceClient:
             raise ServiceError("timeout", f"{method} {path}: timed out ({type(exc).__name__})") from exc
         except httpx.TransportError as exc:
             raise ServiceError("connect", f"{method} {path}: {type(exc).__name__}: {exc}") from exc
+        except httpx.HTTPError as exc:  # e.g. a body that cannot be decoded: still the service's fault
+            raise ServiceError("bad_response", f"{method} {path}: {type(exc).__name__}: {exc}") from exc
         if response.status_code >= 400:
             raise ServiceError(
                 f"http_{response.status_code}",

@@ -1,0 +1,190 @@
+"""Service controller logic without EnergyPlus: httpx.MockTransport answers, one decide() at a time."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from datetime import datetime, timedelta, timezone
+
+import httpx
+import pytest
+
+from simulator_bridge.controllers import BaselineController, StepContext
+from simulator_bridge.service_client import ServiceClient, ServiceController
+from simulator_bridge.weather import read_epw, resolve_weather
+
+TZ = timezone(timedelta(hours=-7))
+T0 = datetime(2017, 7, 1, 12, 0, tzinfo=TZ)
+
+
+def reading(ts: datetime) -> dict:
+    return {
+        "timestamp": ts.isoformat(),
+        "zone_temp_c": 25.0,
+        "outdoor_temp_c": 30.0,
+        "solar_w_m2": 500.0,
+        "occupancy": 1.0,
+        "hvac_power_w": -1000.0,
+        "supply_airflow_m3s": 0.08,
+    }
+
+
+def decision(at: str, **overrides: object) -> dict:
+    body = {
+        "timestamp": at,
+        "valid_until": (datetime.fromisoformat(at) + timedelta(minutes=15)).isoformat(),
+        "supply_airflow_m3s": 0.05,
+        "setpoint_c": 24.0,
+        "source": "policy",
+        "reason": "champion v1",
+    }
+    body.update(overrides)
+    return body
+
+
+def controller(handler: Callable[[httpx.Request], httpx.Response]) -> tuple[ServiceController, list]:
+    seen: list[httpx.Request] = []
+
+    def record(request: httpx.Request) -> httpx.Response:
+        seen.append(request)
+        return handler(request)
+
+    client = ServiceClient("http://svc", "b 1", "tok", transport=httpx.MockTransport(record))
+    ctl = ServiceController(
+        client, weather=read_epw(resolve_weather("usa_co_denver")), baseline=BaselineController()
+    )
+    return ctl, seen
+
+
+def ctx(zone_temp_c: float = 25.0) -> StepContext:
+    return StepContext(T0, zone_temp_c, 24.0, True, 0.0)
+
+
+def ok_handler(**decision_overrides: object) -> Callable[[httpx.Request], httpx.Response]:
+    def handler(request: httpx.Request) -> httpx.Response:
+        if request.url.path.endswith("/decision"):
+            return httpx.Response(200, json=decision(request.url.params["at"], **decision_overrides))
+        return httpx.Response(200, json={"inserted": 1, "updated": 0, "unchanged": 0})
+
+    return handler
+
+
+def test_one_step_posts_readings_then_forecast_then_asks_for_the_interval_starting_at_t() -> None:
+    ctl, seen = controller(ok_handler())
+    ctl.on_reading(reading(T0))  # the interval that ended at t
+    d = ctl.decide(ctx())
+    assert (d.source, d.supply_airflow_m3s, d.reason) == ("service-policy", 0.05, "champion v1")
+    assert [(r.method, r.url.raw_path.split(b"?")[0]) for r in seen] == [
+        ("POST", b"/v1/buildings/b%201/readings"),  # the building id is URL-encoded
+        ("POST", b"/v1/buildings/b%201/forecasts"),
+        ("GET", b"/v1/buildings/b%201/decision"),
+    ]
+    assert b"at=2017-07-01T12%3A00%3A00-07%3A00" in seen[2].url.raw_path
+    assert seen[2].url.params["at"] == "2017-07-01T12:00:00-07:00"
+    assert all(r.headers["Authorization"] == "Bearer tok" for r in seen)
+    assert json.loads(seen[0].content) == {"readings": [reading(T0)]}
+    forecast = json.loads(seen[1].content)
+    assert forecast["issued_at"] == T0.isoformat() and len(forecast["points"]) == 96
+    assert ctl.buffer == type(ctl.buffer)()
+
+
+@pytest.mark.parametrize(("value", "applied"), [(0.5, 0.16), (-0.2, 0.0), (0.1, 0.1)])
+def test_airflow_is_clipped(value: float, applied: float) -> None:
+    ctl, _ = controller(ok_handler(supply_airflow_m3s=value))
+    assert ctl.decide(ctx()).supply_airflow_m3s == applied
+
+
+@pytest.mark.parametrize(
+    ("handler", "kind"),
+    [
+        (lambda r: httpx.Response(200, content=b"<html>"), "bad_response"),
+        (lambda r: httpx.Response(200, json=[1, 2]), "bad_response"),
+        (lambda r: httpx.Response(502, text="bad gateway"), "http_502"),
+        (lambda r: (_ for _ in ()).throw(httpx.ReadTimeout("slow")), "timeout"),
+        (lambda r: (_ for _ in ()).throw(httpx.ConnectError("refused")), "connect"),
+        (lambda r: (_ for _ in ()).throw(httpx.DecodingError("gzip")), "bad_response"),
+    ],
+)
+def test_failures_fall_back_to_the_local_baseline_and_keep_the_reading(handler, kind: str) -> None:
+    ctl, _ = controller(handler)
+    ctl.on_reading(reading(T0))
+    d = ctl.decide(ctx(zone_temp_c=25.0))
+    assert d.source == "local-baseline" and d.supply_airflow_m3s == 0.16  # 25 > 24.25: on
+    assert d.reason == f"service unavailable: {kind}"
+    assert ctl.errors == {kind: 1} and len(ctl.buffer) == 1
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {"supply_airflow_m3s": None},
+        {"supply_airflow_m3s": "fast"},
+        {"supply_airflow_m3s": True},
+        {"valid_until": "2017-07-01T11:00:00-07:00"},  # stale: ended before the step
+        {"valid_until": "yesterday"},
+    ],
+)
+def test_unusable_decisions_fall_back(overrides: dict) -> None:
+    ctl, _ = controller(ok_handler(**overrides))
+    d = ctl.decide(ctx())
+    assert d.source == "local-baseline"
+
+
+def test_fallback_source_and_utc_valid_until() -> None:
+    ctl, _ = controller(
+        ok_handler(source="fallback", valid_until="2017-07-01T19:15:00Z", reason="no_champion")
+    )
+    d = ctl.decide(ctx())
+    assert (d.source, d.reason) == ("service-fallback", "no_champion")
+
+
+def test_rejected_readings_are_dropped_and_counted_not_resent_forever() -> None:
+    def handler(request: httpx.Request) -> httpx.Response:
+        if request.url.path.endswith("/readings"):
+            return httpx.Response(
+                422, json={"error": {"code": "validation_error", "message": "x", "details": []}}
+            )
+        return ok_handler()(request)
+
+    ctl, _ = controller(handler)
+    ctl.on_reading(reading(T0))
+    d = ctl.decide(ctx())
+    assert d.source == "service-policy"
+    assert ctl.readings_rejected == 1 and not ctl.buffer
+
+
+def test_413_halves_the_batch_size() -> None:
+    sizes: list[int] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        if request.url.path.endswith("/readings"):
+            n = len(json.loads(request.content)["readings"])
+            sizes.append(n)
+            if n > 300:
+                return httpx.Response(
+                    413, json={"error": {"code": "too_large", "message": "", "details": []}}
+                )
+            return httpx.Response(200, json={"inserted": n})
+        return ok_handler()(request)
+
+    ctl, _ = controller(handler)
+    for k in range(1000):
+        ctl.on_reading(reading(T0 - timedelta(minutes=15 * (1000 - k))))
+    assert ctl.decide(ctx()).source == "local-baseline"  # 1000 -> 413
+    assert ctl.decide(ctx()).source == "local-baseline"  # probe 1, then 500 -> 413
+    assert ctl.decide(ctx()).source == "service-policy"  # probe 1, then 250 + 250 + 250 + 248
+    assert ctl.batch_size == 250 and not ctl.buffer and ctl.readings_sent == 1000
+    assert sizes == [1000, 1, 500, 1, 250, 250, 250, 248]
+
+
+def test_training_run_is_ignored_without_the_wait_option() -> None:
+    def handler(request: httpx.Request) -> httpx.Response:
+        if request.url.path.endswith("/readings"):
+            return httpx.Response(200, json={"inserted": 1, "training_run": {"id": 3, "status": "running"}})
+        assert "training-runs" not in request.url.path
+        return ok_handler()(request)
+
+    ctl, _ = controller(handler)
+    ctl.on_reading(reading(T0))
+    assert ctl.decide(ctx()).source == "service-policy"
+    assert ctl.training_waits == 0
