@@ -1,0 +1,308 @@
+"""The model registry: model versions per building, the champion, promotion, rollback, the audit log.
+
+Invariants (DESIGN.md "Registry and gates"; MLflow aliases, TFX blessing, SageMaker approval):
+
+- Exactly one champion per building, held by the database too: a partial unique index on
+  ``model_versions(building_id) WHERE status = 'champion'``. A change of champion retires the
+  old one and crowns the new one in ONE transaction, in that order (the index is checked per
+  statement), with the building row locked (``SELECT ... FOR UPDATE`` on Postgres,
+  ``BEGIN IMMEDIATE`` on SQLite) so two concurrent promotions queue instead of racing.
+- Every change of champion, and every version the gate rejects, appends one row to the audit
+  log (who, when, action, from, to, why). Rollback goes back along that log.
+- A version that failed its gate, or has no control law (``policy_artifact``), is only
+  promoted with ``force=True`` and a reason. The first version gets no free pass: the gate's
+  absolute checks apply to it like to any other.
+
+The functions that choose (:func:`choose_promotion`, :func:`rollback_target`) are pure and
+tested on their own; the rest take an explicit session and commit their unit of work.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Any, Protocol
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session, undefer
+
+from service.domain.errors import ConflictError, ErrorDetail, InvalidInputError, NotFoundError
+from service.storage.base import utcnow
+from service.storage.db import begin_write
+from service.storage.models import Building, ModelAuditEntry, ModelVersion
+
+logger = logging.getLogger(__name__)
+
+# Audit actions that change the champion (``reject`` does not).
+PROMOTING_ACTIONS = ("promote", "force_promote", "auto_promote")
+CHAMPION_CHANGES = (*PROMOTING_ACTIONS, "rollback")
+
+
+# --- pure decisions ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A freshly trained version as the promotion choice sees it."""
+
+    key: int  # caller's handle (index in the run, or version number)
+    kind: str  # "modnn" | "lstm"
+    gate_passed: bool
+    mae_c: float | None  # test MAE, degC
+
+
+def choose_promotion(candidates: Sequence[Candidate]) -> Candidate | None:
+    """Return the candidate to promote: the lowest MAE among those that passed the gate, or None.
+
+    A tie goes to ModNN (physically consistent by construction), then to the earlier candidate.
+    """
+    passed = [c for c in candidates if c.gate_passed and c.mae_c is not None]
+    if not passed:
+        return None
+    order = {c.key: i for i, c in enumerate(candidates)}
+    return min(passed, key=lambda c: (c.mae_c, c.kind != "modnn", order[c.key]))
+
+
+class AuditLike(Protocol):
+    """What :func:`rollback_target` reads of an audit entry."""
+
+    action: str
+    from_version: int | None
+    to_version: int | None
+
+
+def rollback_target(entries: Iterable[AuditLike]) -> int | None:
+    """Return the version a rollback goes back to, replaying the audit log in order (or None).
+
+    The log is read as a stack: each promotion pushes the champion it replaced, each rollback
+    pops one. So after v1 -> v2 -> v3, rollbacks go to v2, then v1, then nowhere (not back to v3).
+    """
+    stack: list[int] = []
+    for entry in entries:
+        if entry.action in PROMOTING_ACTIONS:
+            if entry.from_version is not None:
+                stack.append(entry.from_version)
+        elif entry.action == "rollback" and stack:
+            stack.pop()
+    return stack[-1] if stack else None
+
+
+def failing_checks(gate: dict[str, Any] | None) -> list[dict[str, Any]]:
+    """Return the gate report's failed checks (all of them if the report is missing or malformed)."""
+    checks = (gate or {}).get("checks")
+    if not isinstance(checks, list):
+        return [{"name": "gate", "reason": "no gate report"}]
+    return [c for c in checks if isinstance(c, dict) and not c.get("passed")]
+
+
+# --- queries ---------------------------------------------------------------------------------------
+
+
+def get_all(session: Session, *, building_id: str) -> Sequence[ModelVersion]:
+    """Return the building's versions, newest first (artifacts not loaded)."""
+    stmt = (
+        select(ModelVersion).where(ModelVersion.building_id == building_id).order_by(ModelVersion.version.desc())
+    )
+    return session.scalars(stmt).all()
+
+
+def get(session: Session, *, building_id: str, version: int, with_artifacts: bool = False) -> ModelVersion:
+    """Return version ``version`` of the building, or raise NotFoundError."""
+    stmt = select(ModelVersion).where(ModelVersion.building_id == building_id, ModelVersion.version == version)
+    if with_artifacts:
+        stmt = stmt.options(undefer(ModelVersion.artifact), undefer(ModelVersion.policy_artifact))
+    found = session.scalars(stmt).first()
+    if found is None:
+        raise NotFoundError(f"model version {version} of building {building_id!r} not found")
+    return found
+
+
+def get_champion(session: Session, *, building_id: str, with_artifacts: bool = True) -> ModelVersion | None:
+    """Return the building's champion (with ``artifact`` and ``policy_artifact`` loaded), or None."""
+    stmt = select(ModelVersion).where(ModelVersion.building_id == building_id, ModelVersion.status == "champion")
+    if with_artifacts:
+        stmt = stmt.options(undefer(ModelVersion.artifact), undefer(ModelVersion.policy_artifact))
+    return session.scalars(stmt).first()
+
+
+def get_champion_version(session: Session, *, building_id: str) -> int | None:
+    """Return the champion's version number, or None: one row of the partial unique index, no artifacts."""
+    stmt = select(ModelVersion.version).where(
+        ModelVersion.building_id == building_id, ModelVersion.status == "champion"
+    )
+    return session.scalars(stmt).first()
+
+
+def get_audit(session: Session, *, building_id: str, limit: int = 1000) -> Sequence[ModelAuditEntry]:
+    """Return the building's audit log in the order it was written."""
+    stmt = (
+        select(ModelAuditEntry)
+        .where(ModelAuditEntry.building_id == building_id)
+        .order_by(ModelAuditEntry.id)
+        .limit(limit)
+    )
+    return session.scalars(stmt).all()
+
+
+def next_version(session: Session, *, building_id: str) -> int:
+    """Return the next version number of the building (call inside the write transaction)."""
+    current = session.scalar(select(func.max(ModelVersion.version)).where(ModelVersion.building_id == building_id))
+    return int(current or 0) + 1
+
+
+# --- changes ------------------------------------------------------------------------------------------
+
+
+def lock_building(session: Session, *, building_id: str) -> Building:
+    """Start a write transaction that serialises registry changes of this building; return it.
+
+    SQLite: ``BEGIN IMMEDIATE`` (one writer at a time). Postgres: the building row
+    ``FOR UPDATE``, so concurrent promotions, rollbacks and run outcomes of one building queue.
+    """
+    begin_write(session)
+    building = session.scalars(select(Building).where(Building.id == building_id).with_for_update()).first()
+    if building is None:
+        raise NotFoundError(f"building {building_id!r} not found")
+    return building
+
+
+def audit(
+    session: Session,
+    *,
+    building_id: str,
+    actor: str,
+    action: str,
+    from_version: int | None,
+    to_version: int | None,
+    reason: str,
+    at: datetime | None = None,
+) -> ModelAuditEntry:
+    """Append one entry to the audit log (flushed, not committed)."""
+    entry = ModelAuditEntry(
+        building_id=building_id,
+        at=at or utcnow(),
+        actor=actor,
+        action=action,
+        from_version=from_version,
+        to_version=to_version,
+        reason=reason,
+    )
+    session.add(entry)
+    session.flush()
+    return entry
+
+
+def set_champion(
+    session: Session,
+    *,
+    new: ModelVersion,
+    current: ModelVersion | None,
+    actor: str,
+    action: str,
+    reason: str,
+    now: datetime | None = None,
+) -> None:
+    """Retire ``current`` and crown ``new`` (flushed in that order), and audit it; no commit.
+
+    The caller holds :func:`lock_building` and commits: the swap and its audit row are one
+    transaction, so no reader ever sees two champions or none in between.
+    """
+    now = now or utcnow()
+    if current is not None and current.id != new.id:
+        current.status = "retired"
+        current.status_reason = f"replaced by v{new.version} ({action} by {actor})"
+        session.flush()  # the old champion leaves the partial unique index first
+    new.status = "champion"
+    new.status_reason = reason
+    new.promoted_at = now
+    session.flush()
+    audit(
+        session,
+        building_id=new.building_id,
+        actor=actor,
+        action=action,
+        from_version=current.version if current is not None else None,
+        to_version=new.version,
+        reason=reason,
+        at=now,
+    )
+    logger.info(
+        "building %s: champion v%s -> v%s (%s by %s)",
+        new.building_id,
+        current.version if current is not None else None,
+        new.version,
+        action,
+        actor,
+    )
+
+
+def promote(
+    session: Session, *, building_id: str, version: int, actor: str, reason: str = "", force: bool = False
+) -> ModelVersion:
+    """Make ``version`` the champion (admin action); refuse a failed gate or a missing control law unless forced."""
+    reason = reason.strip()
+    if force and not reason:
+        raise InvalidInputError(
+            "a forced promotion needs a reason", [ErrorDetail(field="reason", reason="must not be empty when force=true")]
+        )
+    lock_building(session, building_id=building_id)
+    target = get(session, building_id=building_id, version=version)
+    current = get_champion(session, building_id=building_id, with_artifacts=False)
+    if current is not None and current.id == target.id:
+        raise ConflictError(f"v{version} is already the champion of building {building_id!r}")
+    refusals = [
+        ErrorDetail(field=c.get("name"), reason=str(c.get("reason", "failed")))
+        for c in failing_checks(target.gate)
+    ]
+    if target.policy_artifact is None:
+        refusals.append(ErrorDetail(field="policy_artifact", reason="no control law was trained on this model"))
+    if refusals and not force:
+        session.rollback()
+        what = "failed the gate" if failing_checks(target.gate) else "has no control law"
+        raise ConflictError(
+            f"v{version} {what}; promote it with force=true and a reason to override", refusals
+        )
+    action = "force_promote" if refusals else "promote"
+    set_champion(
+        session,
+        new=target,
+        current=current,
+        actor=actor,
+        action=action,
+        reason=reason or "promoted by an admin",
+    )
+    session.commit()
+    return target
+
+
+def rollback(session: Session, *, building_id: str, actor: str, reason: str = "") -> ModelVersion:
+    """Make the previous champion (per the audit log) the champion again; return it."""
+    lock_building(session, building_id=building_id)
+    current = get_champion(session, building_id=building_id, with_artifacts=False)
+    if current is None:
+        session.rollback()
+        raise ConflictError(f"building {building_id!r} has no champion to roll back from")
+    target_version = rollback_target(get_audit(session, building_id=building_id, limit=1_000_000))
+    if target_version is None:
+        session.rollback()
+        raise ConflictError(f"building {building_id!r} has no previous champion to roll back to")
+    if target_version == current.version:
+        session.rollback()
+        raise ConflictError(f"the previous champion v{target_version} is the current champion")
+    try:
+        target = get(session, building_id=building_id, version=target_version)
+    except NotFoundError:
+        session.rollback()
+        raise ConflictError(f"the previous champion v{target_version} no longer exists") from None
+    set_champion(
+        session,
+        new=target,
+        current=current,
+        actor=actor,
+        action="rollback",
+        reason=reason.strip() or f"rolled back from v{current.version}",
+    )
+    session.commit()
+    return target
