@@ -7,7 +7,7 @@
  *
  * The admin token is typed into the sign-in form, kept in sessionStorage (this tab only) and
  * sent as an Authorization header. Every text that comes from the API is inserted with
- * textContent (no innerHTML of data). Charts are plotly.js, served by the service itself.
+ * textContent, never parsed as HTML. Charts are plotly.js, served by the service itself.
  */
 'use strict';
 
@@ -607,7 +607,7 @@
 
   function setCrumbs(items) {
     crumbs.replaceChildren(...items.flatMap(([label, href], i) => [
-      i ? el('span', { class: 'sep', text: '›' }) : null,
+      ...(i ? [el('span', { class: 'sep', text: '›' })] : []),
       href ? el('a', { href, text: label }) : el('span', { text: label }),
     ]));
   }
