@@ -127,4 +127,7 @@ def test_migrate_command(fresh_db_url: str) -> None:
         timeout=60,
     )
     assert result.returncode == 0, result.stderr
-    assert "database migrated to revision 0001 (head 0001)" in result.stdout
+    from service.storage import migrate
+
+    head = migrate.head_revision()
+    assert f"database migrated to revision {head} (head {head})" in result.stdout
