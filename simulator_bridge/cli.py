@@ -4,6 +4,10 @@
     modnn-bridge run --controller service --out out/svc --service-url http://127.0.0.1:8000 \\
         --building-id 1 --token GATEWAY_TOKEN [--timeout 2.0] [--wait-for-training]
     modnn-bridge run --controller constant --airflow 0.08 --out out/const --start 2017-07-01 --end 2017-07-07
+    modnn-bridge provision --service-url http://127.0.0.1:8000 --admin-token-env MODNN_ADMIN_TOKEN \\
+        --name "house A" --timezone Etc/GMT+7 --credentials data/credentials.json
+    modnn-bridge run --controller service --service-url http://127.0.0.1:8000 \\
+        --credentials data/credentials.json --out out/svc
 
 Exit codes: 0 done, 1 the run failed (a controller raised, EnergyPlus failed), 2 bad arguments.
 """
@@ -78,6 +82,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--building-id", help="building id in the service (service controller)")
     run.add_argument("--token", help="gateway bearer token (service controller)")
     run.add_argument(
+        "--credentials",
+        type=Path,
+        metavar="FILE",
+        help="building id and gateway token from this file (written by 'provision'); "
+        "replaces --building-id/--token, and gives the --service-url default",
+    )
+    run.add_argument(
         "--timeout",
         type=float,
         default=2.0,
@@ -106,6 +117,37 @@ def build_parser() -> argparse.ArgumentParser:
         help="also simulate the EPW cooling design day first (never recorded)",
     )
     run.add_argument("--quiet", action="store_true", help="no progress display")
+
+    prov = sub.add_parser(
+        "provision",
+        help="create the building in the service once and write its credentials file (reused if present)",
+    )
+    prov.add_argument("--service-url", required=True, help="service base URL")
+    prov.add_argument(
+        "--admin-token-env",
+        default="MODNN_ADMIN_TOKEN",
+        metavar="VAR",
+        help="environment variable holding the admin token (default MODNN_ADMIN_TOKEN; "
+        "never on the command line, where a process list would show it)",
+    )
+    prov.add_argument("--name", required=True, help="building name")
+    prov.add_argument(
+        "--timezone",
+        help="IANA time zone of the building (default: the fixed standard-time zone of --weather, "
+        "e.g. Etc/GMT+7 for Denver, as the simulation's timestamps use)",
+    )
+    prov.add_argument(
+        "--weather",
+        default="usa_co_denver",
+        help="climate whose time zone is the default (default usa_co_denver)",
+    )
+    prov.add_argument(
+        "--credentials", type=Path, required=True, metavar="FILE", help="credentials file (JSON)"
+    )
+    prov.add_argument(
+        "--wait", type=float, default=120.0, help="wait this many s for the service to be ready (default 120)"
+    )
+    prov.add_argument("--timeout", type=float, default=10.0, help="per-request timeout in s (default 10)")
     return parser
 
 
@@ -148,11 +190,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if args.command == "provision":
+        return _provision(parser, args)
     if args.list_weather:
         print("\n".join(bundled_weather_names()))
         return 0
     if args.out is None:
         parser.error("--out DIR is required")
+    if args.credentials is not None:
+        _apply_credentials(parser, args)
     progress = _Progress(not args.quiet)
     try:
         house = HouseConfig().with_overrides(dict(args.house))
@@ -209,6 +255,76 @@ def main(argv: Sequence[str] | None = None) -> int:
         summary["service"] = k["service"]
     print(json.dumps(summary, indent=2))
     print(f"wrote {', '.join(sorted(result.files.values()))}", file=sys.stderr)
+    return 0
+
+
+def _apply_credentials(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Fill --building-id/--token (and a missing --service-url) from the credentials file."""
+    from .provision import ProvisionError, load_credentials
+
+    if args.controller != "service":
+        parser.error("--credentials goes with --controller service")
+    if args.building_id or args.token:
+        parser.error("--credentials replaces --building-id and --token: give one or the other")
+    try:
+        credentials = load_credentials(args.credentials)
+    except ProvisionError as exc:
+        parser.error(str(exc))
+    args.building_id, args.token = credentials.building_id, credentials.gateway_token
+    args.service_url = args.service_url or credentials.service_url or None
+
+
+def _provision(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    """`modnn-bridge provision`: create the building once, write (or reuse) the credentials file."""
+    import os
+
+    from .provision import ProvisionError, etc_zone, provision
+    from .weather import read_epw, resolve_weather
+
+    admin_token = os.environ.get(args.admin_token_env, "")
+    if not admin_token.strip():
+        parser.error(f"the admin token variable {args.admin_token_env} is not set")
+    if args.wait < 0 or args.timeout <= 0:
+        parser.error("--wait must be >= 0 and --timeout > 0")
+    timezone = args.timezone
+    if timezone is None:
+        try:
+            timezone = etc_zone(read_epw(resolve_weather(args.weather)).location.utc_offset_h)
+        except ValueError as exc:
+            parser.error(str(exc))
+
+    def say(text: str) -> None:
+        print(f"modnn-bridge provision: {text}", file=sys.stderr, flush=True)
+
+    try:
+        result = provision(
+            service_url=args.service_url,
+            admin_token=admin_token,
+            name=args.name,
+            timezone=timezone,
+            credentials_path=args.credentials,
+            wait_s=args.wait,
+            timeout_s=args.timeout,
+            progress=say,
+        )
+    except ProvisionError as exc:
+        say(str(exc))
+        return 1
+    creds = result.credentials
+    say(
+        f"{'created' if result.created else 'reusing'} building {creds.building_id} "
+        f"({creds.name!r}, {creds.timezone}); credentials in {args.credentials}"
+    )
+    # The token stays in the file: never printed.
+    print(
+        json.dumps(
+            {
+                "building_id": creds.building_id,
+                "created": result.created,
+                "credentials": str(args.credentials),
+            }
+        )
+    )
     return 0
 
 
