@@ -1,0 +1,219 @@
+"""The training worker: claims queued runs and supervises each one's child process.
+
+One worker executes one run at a time. Each iteration it first re-queues (or fails) runs
+whose lease expired anywhere (a worker that died), then claims the oldest queued run, starts
+``python -m service.domain.training_worker <run_id>`` (settings as JSON on stdin) and, while
+the child runs, renews the lease every ``lease_s / 3`` and enforces ``training_timeout_s``:
+
+- the child exits having recorded the outcome itself (succeeded, or failed with its error);
+- the child dies (crash, OOM kill, ``os._exit``) without recording it: the run is failed with
+  the exit code or signal and the last line of its stderr;
+- the timeout passes: the child is killed and the run failed "timed out after N s";
+- the worker is asked to stop: the child is terminated and the run goes back to the queue
+  (the attempt is not counted), so another worker takes it up;
+- the lease is lost (another worker re-queued the run): the child is killed, nothing recorded.
+
+The champion and its decisions are untouched by any of these: only a successful run's final
+transaction changes the registry.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from collections.abc import Sequence
+from pathlib import Path
+
+from sqlalchemy.orm import Session, sessionmaker
+
+import service
+from service.config import Settings
+from service.domain import training
+from service.storage.models import TrainingRun
+
+logger = logging.getLogger(__name__)
+
+KILL_GRACE_S = 5.0  # SIGTERM, then SIGKILL after this
+STDERR_TAIL_CHARS = 2000
+
+
+def settings_to_json(settings: Settings) -> str:
+    """Serialise settings for the child (secrets included: this goes through a pipe, never argv or env)."""
+    data = settings.model_dump(mode="json")
+    data["admin_token"] = settings.admin_token.get_secret_value()
+    return json.dumps(data)
+
+
+def new_owner_id() -> str:
+    """Return a lease owner id unique to this worker (host, pid, random)."""
+    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+
+
+def child_command(run_id: str, owner: str) -> list[str]:
+    """Return the command line of the child process that executes a run."""
+    return [sys.executable, "-m", "service.domain.training_worker", run_id, "--owner", owner,
+            "--parent-pid", str(os.getpid())]
+
+
+class TrainingWorker:
+    """Claims and executes queued runs, one at a time; ``run_forever`` until ``stop`` is set."""
+
+    def __init__(
+        self,
+        settings: Settings,
+        sm: sessionmaker[Session],
+        *,
+        owner: str | None = None,
+        command: Sequence[str] | None = None,
+    ) -> None:
+        self.settings = settings
+        self.sm = sm
+        self.owner = owner or new_owner_id()
+        # A fixed command replaces the training child (tests: a child that crashes or hangs).
+        self.command = list(command) if command is not None else None
+        self.stop_event = threading.Event()
+        self.executed: list[str] = []  # run ids this worker executed, in order
+
+    # --- the loop ------------------------------------------------------------------------------------
+
+    def run_forever(self) -> None:
+        """Poll for work until ``stop_event`` is set; one bad iteration never ends the loop."""
+        logger.info("training worker %s started (poll %.1f s)", self.owner, self.settings.worker_poll_s)
+        while not self.stop_event.is_set():
+            try:
+                worked = self.run_once()
+            except Exception:
+                logger.exception("training worker %s: iteration failed; continuing", self.owner)
+                worked = False
+            if not worked:
+                self.stop_event.wait(self.settings.worker_poll_s)
+        logger.info("training worker %s stopped", self.owner)
+
+    def run_once(self) -> bool:
+        """Reap expired leases, claim one queued run and execute it; return whether a run was executed."""
+        with self.sm() as session:
+            training.reap_expired(session, max_attempts=self.settings.training_max_attempts)
+        with self.sm() as session:
+            run = training.claim_next(session, owner=self.owner, lease_s=self.settings.lease_s)
+        if run is None:
+            return False
+        self.executed.append(run.id)
+        logger.info("training worker %s executing run %s of building %s", self.owner, run.id, run.building_id)
+        self.supervise(run)
+        return True
+
+    # --- one run ------------------------------------------------------------------------------------------
+
+    def supervise(self, run: TrainingRun) -> str:
+        """Run the child for a claimed run to its end; return what happened (for logs and tests)."""
+        s = self.settings
+        command = self.command or child_command(run.id, self.owner)
+        env = dict(os.environ)
+        package_root = str(Path(service.__file__).resolve().parents[1])
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH", "")) if p)
+        with tempfile.TemporaryFile(mode="w+b") as err:
+            started = time.monotonic()
+            proc = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=err, env=env)
+            try:
+                assert proc.stdin is not None
+                proc.stdin.write(settings_to_json(s).encode())
+                proc.stdin.close()
+            except BrokenPipeError:
+                pass  # the child died at once; its exit code tells
+            outcome = self._watch(proc, run.id, started)
+            err.seek(0)
+            tail = err.read().decode(errors="replace")[-STDERR_TAIL_CHARS:]
+        if outcome == "exited":
+            outcome = self._after_exit(run.id, proc.returncode, tail)
+        if outcome not in ("succeeded", "recorded"):
+            logger.info("training run %s child output (tail):\n%s", run.id, tail)
+        return outcome
+
+    def _watch(self, proc: subprocess.Popen[bytes], run_id: str, started: float) -> str:
+        s = self.settings
+        renew_every = max(0.2, s.lease_s / 3)
+        next_renew = time.monotonic() + renew_every
+        while True:
+            try:
+                proc.wait(timeout=0.2)
+                return "exited"
+            except subprocess.TimeoutExpired:
+                pass
+            now = time.monotonic()
+            if self.stop_event.is_set():
+                _kill(proc)
+                with self.sm() as session:
+                    training.release(session, run_id=run_id, owner=self.owner, note="worker shut down; re-queued")
+                logger.info("training run %s re-queued: worker %s shutting down", run_id, self.owner)
+                return "released"
+            if now - started > s.training_timeout_s:
+                _kill(proc)
+                with self.sm() as session:
+                    training.fail(session, run_id=run_id, owner=self.owner,
+                                  error=f"timed out after {s.training_timeout_s:g} s")
+                return "timed_out"
+            if now >= next_renew:
+                next_renew = now + renew_every
+                try:
+                    with self.sm() as session:
+                        held = training.renew_lease(session, run_id=run_id, owner=self.owner, lease_s=s.lease_s)
+                except Exception:
+                    logger.exception("training run %s: lease renewal failed; retrying", run_id)
+                    continue
+                if not held:
+                    _kill(proc)
+                    logger.warning("training run %s: lease lost by %s; child killed", run_id, self.owner)
+                    return "lease_lost"
+
+    def _after_exit(self, run_id: str, returncode: int, stderr_tail: str) -> str:
+        with self.sm() as session:
+            run = session.get(TrainingRun, run_id)
+            if run is None:
+                return "vanished"
+            if run.status == "succeeded":
+                return "succeeded"
+            if run.status != "running" or run.lease_owner != self.owner:
+                return "recorded"  # the child failed it itself (or someone else owns it now)
+            error = f"training process {_exit_description(returncode)}"
+            last = _last_line(stderr_tail)
+            if last:
+                error += f": {last}"
+            training.fail(session, run_id=run_id, owner=self.owner, error=error)
+            return "crashed"
+
+
+def _exit_description(returncode: int) -> str:
+    if returncode < 0:
+        try:
+            name = signal.Signals(-returncode).name
+        except ValueError:
+            name = f"signal {-returncode}"
+        hint = " (out of memory?)" if -returncode == signal.SIGKILL else ""
+        return f"was killed by {name}{hint}"
+    return f"exited with code {returncode} without recording an outcome"
+
+
+def _last_line(text: str) -> str:
+    lines = [line.strip() for line in text.strip().splitlines() if line.strip()]
+    return lines[-1][:500] if lines else ""
+
+
+def _kill(proc: subprocess.Popen[bytes]) -> None:
+    """Terminate the child, then kill it if it does not exit within KILL_GRACE_S."""
+    if proc.poll() is not None:
+        return
+    proc.terminate()
+    try:
+        proc.wait(timeout=KILL_GRACE_S)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()

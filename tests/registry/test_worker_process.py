@@ -1,0 +1,165 @@
+"""The worker with real child processes: success, a child that raises, crashes, is killed, hangs; shutdown; lost lease.
+
+Whatever happens to a run, the champion and the decisions already served stay as they were.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from collections.abc import Callable
+
+import pytest
+from sqlalchemy import Engine, select, update
+from sqlalchemy.orm import Session
+
+from service.config import Settings
+from service.domain import registry, training
+from service.domain.worker import TrainingWorker
+from service.storage.base import utcnow
+from service.storage.db import make_sessionmaker
+from service.storage.models import Decision, TrainingRun
+from tests.registry.conftest import ingest, new_building
+from tests.registry.test_execution import LOOSE_GATE, run_in_process
+
+
+def child(code: str) -> list[str]:
+    """A stand-in for the training child: a Python one-liner."""
+    return [sys.executable, "-c", code]
+
+
+@pytest.fixture
+def with_champion(session: Session, engine: Engine, rc_records, tiny_settings: Callable[..., Settings]):
+    """A building with a champion (trained in-process) and one served decision; returns (building id, snapshot)."""
+    b = new_building(session)
+    ingest(session, b.id, rc_records)
+    assert run_in_process(engine, tiny_settings(**LOOSE_GATE), b.id, ["modnn"]).status == "succeeded"
+    session.add(Decision(building_id=b.id, ts=utcnow().replace(microsecond=0), source="policy", model_version=1,
+                         supply_airflow_m3s=0.1, setpoint_c=24.0, hvac_power_w=-1500.0, reason="champion v1"))
+    session.commit()
+
+    def snapshot() -> tuple[object, ...]:
+        session.rollback()
+        champ = registry.get_champion(session, building_id=b.id)
+        assert champ is not None
+        decisions = [(d.ts, d.source, d.model_version, d.supply_airflow_m3s, d.reason)
+                     for d in session.scalars(select(Decision).where(Decision.building_id == b.id))]
+        return champ.id, champ.version, champ.status, champ.artifact, champ.policy_artifact, decisions
+
+    return b.id, snapshot
+
+
+def queue(session: Session, building_id: str, kinds: list[str] | None = None) -> str:
+    run = training.create(session, building_id=building_id, trigger="manual", requested_by="admin",
+                          kinds=kinds or ["modnn"])
+    return run.id
+
+
+def finished(engine: Engine, run_id: str) -> TrainingRun:
+    with make_sessionmaker(engine)() as s:
+        run = s.get(TrainingRun, run_id)
+        assert run is not None
+        return run
+
+
+def test_a_real_child_executes_the_run(session: Session, engine: Engine, rc_records,
+                                       tiny_settings: Callable[..., Settings]) -> None:
+    b = new_building(session)
+    ingest(session, b.id, rc_records)
+    run_id = queue(session, b.id)
+    worker = TrainingWorker(tiny_settings(**LOOSE_GATE), make_sessionmaker(engine))
+    assert worker.run_once() is True and worker.executed == [run_id]
+    run = finished(engine, run_id)
+    assert run.status == "succeeded", run.error
+    assert run.result is not None and run.result["promoted_version"] == 1 and run.attempt == 1
+    assert worker.run_once() is False  # nothing left
+
+
+def test_a_child_that_raises_fails_the_run_readably(session: Session, engine: Engine, with_champion,
+                                                    tiny_settings: Callable[..., Settings]) -> None:
+    building_id, snapshot = with_champion
+    before = snapshot()
+    run_id = queue(session, building_id)
+    settings = tiny_settings(**LOOSE_GATE, training_config={"no_such_field": 1})
+    assert TrainingWorker(settings, make_sessionmaker(engine)).run_once()
+    run = finished(engine, run_id)
+    assert run.status == "failed" and run.finished_at is not None
+    assert run.error is not None and run.error.startswith("TypeError:") and "no_such_field" in run.error
+    assert snapshot() == before
+
+
+@pytest.mark.parametrize(
+    ("code", "expected"),
+    [
+        ("import os; os._exit(3)", "training process exited with code 3 without recording an outcome"),
+        ("import os, signal; os.kill(os.getpid(), signal.SIGKILL)", "training process was killed by SIGKILL (out of memory?)"),
+        ("raise MemoryError('torch wanted 40 GB')", "training process exited with code 1 without recording an outcome: MemoryError: torch wanted 40 GB"),
+    ],
+)
+def test_a_crashed_child_fails_the_run_with_its_exit(session: Session, engine: Engine, with_champion,
+                                                     tiny_settings: Callable[..., Settings], code: str, expected: str) -> None:
+    building_id, snapshot = with_champion
+    before = snapshot()
+    run_id = queue(session, building_id)
+    worker = TrainingWorker(tiny_settings(), make_sessionmaker(engine), command=child(code))
+    assert worker.run_once()
+    run = finished(engine, run_id)
+    assert (run.status, run.error) == ("failed", expected)
+    assert snapshot() == before
+    assert training.get_active(session, building_id=building_id) is None  # never left running
+
+
+def test_a_hanging_child_is_killed_at_the_timeout(session: Session, engine: Engine, with_champion,
+                                                  tiny_settings: Callable[..., Settings]) -> None:
+    building_id, snapshot = with_champion
+    before = snapshot()
+    run_id = queue(session, building_id)
+    worker = TrainingWorker(tiny_settings(training_timeout_s=1.0), make_sessionmaker(engine),
+                            command=child("import time; time.sleep(120)"))
+    t0 = time.monotonic()
+    assert worker.run_once()
+    assert time.monotonic() - t0 < 15
+    run = finished(engine, run_id)
+    assert (run.status, run.error) == ("failed", "timed out after 1 s")
+    assert snapshot() == before
+
+
+def test_shutdown_gives_the_run_back_to_the_queue(session: Session, engine: Engine,
+                                                  tiny_settings: Callable[..., Settings]) -> None:
+    b = new_building(session)
+    run_id = queue(session, b.id)
+    worker = TrainingWorker(tiny_settings(), make_sessionmaker(engine), command=child("import time; time.sleep(120)"))
+    thread = threading.Thread(target=worker.run_forever)
+    thread.start()
+    deadline = time.monotonic() + 10
+    while finished(engine, run_id).status != "running" and time.monotonic() < deadline:
+        time.sleep(0.05)
+    worker.stop_event.set()
+    thread.join(15)
+    assert not thread.is_alive()
+    run = finished(engine, run_id)
+    assert (run.status, run.attempt, run.lease_owner) == ("queued", 0, None)
+    assert run.progress == {"stage": "queued", "note": "worker shut down; re-queued"}
+
+
+def test_a_lost_lease_kills_the_child_and_records_nothing(session: Session, engine: Engine,
+                                                          tiny_settings: Callable[..., Settings]) -> None:
+    b = new_building(session)
+    run_id = queue(session, b.id)
+    sm = make_sessionmaker(engine)
+    worker = TrainingWorker(tiny_settings(lease_s=0.6), sm, command=child("import time; time.sleep(120)"))
+    with sm() as s:
+        claimed = training.claim_next(s, owner=worker.owner, lease_s=60)
+        assert claimed is not None
+    result: list[str] = []
+    thread = threading.Thread(target=lambda: result.append(worker.supervise(claimed)))
+    thread.start()
+    time.sleep(0.5)
+    with sm() as s:  # another worker took the run over (as after an expiry)
+        s.execute(update(TrainingRun).where(TrainingRun.id == run_id).values(lease_owner="someone-else"))
+        s.commit()
+    thread.join(15)
+    assert result == ["lease_lost"]
+    run = finished(engine, run_id)
+    assert (run.status, run.lease_owner) == ("running", "someone-else")
