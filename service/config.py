@@ -43,6 +43,12 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(default=8 * 1024 * 1024, gt=0)  # request body limit -> 413
     max_batch_rows: int = Field(default=10_000, gt=0)  # rows per readings/forecast batch -> 413
     max_future_hours: float = Field(default=24.0, ge=0)  # how far ahead of the server clock a reading may lie
+    # Ingestion rate limit per bearer token (POST readings/forecasts): a token bucket refilled at
+    # rate_limit_per_s requests a second holding at most rate_limit_burst; past it 429 + Retry-After.
+    # Generous defaults, so the simulated closed loop (faster than real time) and the benchmarks are
+    # never limited; a real gateway posts once per 15 minutes. rate_limit_per_s = 0 turns it off.
+    rate_limit_per_s: float = Field(default=500.0, ge=0)
+    rate_limit_burst: int = Field(default=1000, gt=0)
 
     # --- gate (used by the training/promotion issue) --------------------------------------
     # MMD (Gaussian kernel) upper bound. 0.12 as service.ml.gate calibrated it: a ModNN trained on the

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -12,11 +13,17 @@ from sqlalchemy import Engine
 
 from service import __version__
 from service.api.errors import install_error_handlers
-from service.api.middleware import BodySizeLimitMiddleware, RequestMetricsMiddleware
-from service.api.routes import buildings, dashboard, decisions, forecasts, health, readings
+from service.api.middleware import (
+    BodySizeLimitMiddleware,
+    RateLimitMiddleware,
+    RequestMetricsMiddleware,
+    TokenBucketLimiter,
+)
+from service.api.routes import buildings, dashboard, decisions, forecasts, health, models, readings, training
 from service.config import Settings
 from service.domain import decisions as decisions_domain
 from service.domain.metrics import Metrics
+from service.domain.model_views import ModelCache
 from service.storage import migrate
 from service.storage.db import make_engine, make_sessionmaker
 
@@ -36,6 +43,14 @@ OPENAPI_TAGS = [
         "name": "decisions",
         "description": "15-minute airflow/setpoint decisions (control law or on-off fallback) and their record.",
     },
+    {
+        "name": "training",
+        "description": "Training runs: queued, claimed by one worker, progress, outcome (admin; the gateway may poll its own).",
+    },
+    {
+        "name": "models",
+        "description": "The model registry: versions, gate reports, dashboard views, promotion, rollback, audit log (admin).",
+    },
     {"name": "operations", "description": "Liveness, readiness and Prometheus metrics."},
 ]
 
@@ -54,9 +69,22 @@ def create_app(settings: Settings, *, engine: Engine | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
-        yield
-        if owns_engine:
-            engine.dispose()
+        scheduler = None
+        if settings.scheduler_in_process:
+            # The retraining triggers and a training worker in this process (the SQLite default);
+            # imported here so an app without it never loads APScheduler.
+            from service.domain.scheduler import Scheduler
+
+            scheduler = Scheduler(settings, app.state.sessionmaker)
+            scheduler.start()
+        app.state.scheduler = scheduler
+        try:
+            yield
+        finally:
+            if scheduler is not None:
+                await asyncio.to_thread(scheduler.shutdown)  # a run in progress goes back to the queue
+            if owns_engine:
+                engine.dispose()
 
     app = FastAPI(
         title="ModNN building-control service",
@@ -73,6 +101,7 @@ def create_app(settings: Settings, *, engine: Engine | None = None) -> FastAPI:
     app.state.head_revision = migrate.head_revision()
     app.state.champions = decisions_domain.make_champion_cache()  # loaded control laws, by model version
     app.state.typical_days = decisions_domain.TypicalDayCache()
+    app.state.model_cache = ModelCache()  # dashboard views: loaded model versions, by (building, version)
 
     install_error_handlers(app)
     app.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)
@@ -83,6 +112,9 @@ def create_app(settings: Settings, *, engine: Engine | None = None) -> FastAPI:
             allow_methods=["GET", "POST", "PUT", "PATCH", "DELETE"],
             allow_headers=["Authorization", "Content-Type"],
         )
+    if settings.rate_limit_per_s > 0:  # before auth and the body: a limited request costs nothing
+        limiter = TokenBucketLimiter(rate_per_s=settings.rate_limit_per_s, burst=settings.rate_limit_burst)
+        app.add_middleware(RateLimitMiddleware, limiter=limiter)
     app.add_middleware(RequestMetricsMiddleware, metrics=metrics)  # outermost: sees every answer
 
     app.include_router(health.router)
@@ -90,5 +122,7 @@ def create_app(settings: Settings, *, engine: Engine | None = None) -> FastAPI:
     app.include_router(readings.router)
     app.include_router(forecasts.router)
     app.include_router(decisions.router)
+    app.include_router(training.router)
+    app.include_router(models.router)
     app.include_router(dashboard.router)
     return app
