@@ -108,6 +108,14 @@ def get_all(session: Session, *, building_id: str) -> Sequence[ModelVersion]:
     return session.scalars(stmt).all()
 
 
+def policy_flags(session: Session, *, building_id: str) -> dict[int, bool]:
+    """Return, per version, whether it carries a control law (without loading any artifact)."""
+    stmt = select(ModelVersion.version, ModelVersion.policy_artifact.is_not(None)).where(
+        ModelVersion.building_id == building_id
+    )
+    return {int(v): bool(flag) for v, flag in session.execute(stmt)}
+
+
 def get(session: Session, *, building_id: str, version: int, with_artifacts: bool = False) -> ModelVersion:
     """Return version ``version`` of the building, or raise NotFoundError."""
     stmt = select(ModelVersion).where(ModelVersion.building_id == building_id, ModelVersion.version == version)

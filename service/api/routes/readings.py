@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import logging
 from datetime import timedelta
 from typing import Annotated
 
 from fastapi import APIRouter, Query
+from sqlalchemy.exc import SQLAlchemyError
 
 from service.api.deps import BuildingAccessDep, MetricsDep, ReadingsRowLimitDep, SessionDep, SettingsDep
 from service.api.schemas.common import Timestamp
@@ -15,9 +17,12 @@ from service.api.schemas.readings import (
     ReadingIngestPublic,
     ReadingPublic,
     ReadingsPublic,
+    TrainingRunRef,
 )
-from service.domain import readings
+from service.domain import readings, training
 from service.domain.errors import ErrorDetail, InvalidInputError
+
+logger = logging.getLogger(__name__)
 
 router = APIRouter(prefix="/v1/buildings/{building_id}/readings", tags=["readings"])
 
@@ -43,8 +48,19 @@ def post_readings(
     )
     for outcome in ("inserted", "updated", "unchanged"):
         metrics.readings_ingested.inc(getattr(result, outcome), result=outcome)
+    # After the commit: queue a data-triggered run if this batch completed the span, and report the
+    # building's active run (the bridge pauses the simulation while it is queued or running).
+    try:
+        run = training.check_data_trigger(session, building_id=building.id, settings=settings)
+    except SQLAlchemyError:
+        logger.exception("data trigger check of building %s failed; the readings are stored", building.id)
+        session.rollback()
+        run = None
     return ReadingIngestPublic(
-        inserted=result.inserted, updated=result.updated, unchanged=result.unchanged, training_run=None
+        inserted=result.inserted,
+        updated=result.updated,
+        unchanged=result.unchanged,
+        training_run=None if run is None else TrainingRunRef(id=run.id, status=run.status),
     )
 
 
