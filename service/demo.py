@@ -150,8 +150,6 @@ def run(args: argparse.Namespace) -> int:
             "MODNN_RETRAIN_EVERY_DAYS": str(args.retrain_every_days),
             "MODNN_TRAINING_KINDS": args.kinds,
             "MODNN_SCHEDULER_IN_PROCESS": "true",
-            # Simulated time is 2017: the wall-clock cron must not add runs the data trigger did not ask for.
-            "MODNN_RETRAIN_CRON": "",
         }
     )
     if args.max_epochs is not None:
@@ -269,13 +267,12 @@ def _figures(api: httpx.Client, bid: str, admin_h: dict[str, str], state: dict[s
             continue
         base = f"/v1/buildings/{bid}/models/{m['version']}"
         try:
-            pred = _check(api.get(f"{base}/predictions", headers=admin_h))
             jac = _check(api.get(f"{base}/jacobian", headers=admin_h))
             cons = _check(api.get(f"{base}/consistency", headers=admin_h))
         except (RuntimeError, httpx.HTTPError) as exc:
             logger.warning("figures for %s v%s skipped: %s", kind, m["version"], exc)
             continue
-        traj = pred["windows"][0] if "windows" in pred else pred
+        traj = cons["trajectories"]  # recorded u, max cooling and no cooling from the same decision point
         hours = np.arange(1, len(traj["measured_c"]) + 1) * 0.25
         fig, ax = plt.subplots(figsize=(8, 3.5))
         ax.plot(hours, traj["measured_c"], color="green", label="measured (EnergyPlus)")
@@ -305,7 +302,7 @@ def _figures(api: httpx.Client, bid: str, admin_h: dict[str, str], state: dict[s
         fig.savefig(out / name, dpi=110)
         plt.close(fig)
         figs[f"jacobian_{kind}"] = name
-        scatter[kind] = cons.get("mmd_scatter", cons)
+        scatter[kind] = cons["mmd"]
 
     if scatter:
         fig, ax = plt.subplots(figsize=(6, 4))
