@@ -210,11 +210,10 @@
 
   // --- charts ----------------------------------------------------------------------------------
 
-  function baseLayout(title, ytitle, extra = {}) {
+  function baseLayout(ytitle, extra = {}) {
     const narrow = window.innerWidth < 760;
     return {
-      title: { text: title, font: { size: 14 }, x: 0.01, xanchor: 'left' },
-      margin: { l: 52, r: extra.yaxis2 ? 52 : 12, t: 34, b: narrow ? 30 : 36 },
+      margin: { l: 52, r: extra.yaxis2 ? 52 : 12, t: 10, b: narrow ? 30 : 36 },
       height: narrow ? 260 : 300,
       xaxis: { type: 'date', automargin: true },
       yaxis: { title: { text: ytitle, font: { size: 12 } }, automargin: true, zeroline: false },
@@ -255,10 +254,14 @@
     }
   }
 
-  function chartCard(id, { wide = false, tall = false } = {}) {
+  /** A card with an HTML title (wraps on a phone, unlike a plotly title), a caption and the chart div. */
+  function chartCard(id, title, { wide = false, tall = false } = {}) {
     const div = el('div', { id, class: `chart${tall ? ' tall' : ''}` });
-    return [el('section', { class: `card chart-card${wide ? ' wide' : ''}` }, div), div];
+    const section = el('section', { class: `card chart-card${wide ? ' wide' : ''}` },
+      el('h3', { class: 'chart-title', text: title }), el('p', { class: 'caption muted', id: `${id}-caption` }), div);
+    return [section, div];
   }
+  const caption = (div, text) => { document.getElementById(`${div.id}-caption`).textContent = text; };
 
   // --- page: buildings -------------------------------------------------------------------------
 
@@ -271,9 +274,8 @@
       el('td', { title: b.status_reason }, badge(b.status), b.training ? [' ', badge(b.training)] : null),
       el('td', { class: 'num', text: b.champion_version === null ? '–' : `v${b.champion_version}` }),
       el('td', { class: 'num', title: b.last_reading_at || '', text: fmtAge(b.last_reading_age_s) }),
-      el('td', { class: 'num' },
-        el('span', { class: 'source-policy', title: 'policy', text: b.decisions_last_day.policy }), ' / ',
-        el('span', { class: 'source-fallback', title: 'fallback', text: b.decisions_last_day.fallback })),
+      el('td', { class: 'num source-policy', text: b.decisions_last_day.policy.toLocaleString('en') }),
+      el('td', { class: 'num source-fallback', text: b.decisions_last_day.fallback.toLocaleString('en') }),
       el('td', { class: 'hide-narrow muted', text: b.timezone }),
     ));
     main.replaceChildren(card(
@@ -283,7 +285,8 @@
         el('thead', {}, el('tr', {},
           el('th', { text: 'Building' }), el('th', { text: 'Status' }), el('th', { class: 'num', text: 'Champion' }),
           el('th', { class: 'num', text: 'Last reading' }),
-          el('th', { class: 'num', title: 'decisions served in the last 24 h: policy / fallback', text: 'Decisions 24 h (policy / fallback)' }),
+          el('th', { class: 'num', title: 'decisions served by the champion\'s control law in the last 24 h', text: 'Policy 24 h' }),
+          el('th', { class: 'num', title: 'decisions served by the on-off fallback in the last 24 h', text: 'Fallback 24 h' }),
           el('th', { class: 'hide-narrow', text: 'Time zone' }))),
         el('tbody', {}, rows))),
     ));
@@ -320,13 +323,13 @@
         el('li', {}, 'Airflow ', el('b', { text: `${building.hvac.airflow_min_m3s}–${building.hvac.airflow_max_m3s} m³/s` }))),
     );
     const periodCard = periodControls(building, series, params);
-    const [tempCard, tempDiv] = chartCard('chart-temp', { wide: true });
-    const [airCard, airDiv] = chartCard('chart-airflow');
-    const [powerCard, powerDiv] = chartCard('chart-power');
-    const [outCard, outDiv] = chartCard('chart-outdoor', { wide: true });
+    const [tempCard, tempDiv] = chartCard('chart-temp', 'Zone temperature and comfort band', { wide: true });
+    const [airCard, airDiv] = chartCard('chart-airflow', 'Supply airflow');
+    const [powerCard, powerDiv] = chartCard('chart-power', 'HVAC power (− = cooling)');
+    const [outCard, outDiv] = chartCard('chart-outdoor', 'Outdoor temperature and solar', { wide: true });
     const charts = el('div', { class: 'charts' }, tempCard, airCard, powerCard, outCard);
     main.replaceChildren(header, periodCard, charts,
-      modelsCard(building, models), auditCard(audit));
+      modelsCard(building, models), auditCard(building, audit));
     drawBuildingCharts(series, tz, { tempDiv, airDiv, powerDiv, outDiv });
   }
 
@@ -368,27 +371,34 @@
       ] : []),
       { x: rt, y: r.zone_temp_c, name: 'zone temperature', mode: 'lines', line: { color: COLORS.measured, width: 1.6 } },
       { x: dt, y: d.setpoint_c, name: 'decided setpoint', mode: 'lines', line: { color: COLORS.decision, width: 1, dash: 'dot' } },
-    ], baseLayout('Zone temperature and comfort band', '°C'));
+    ], baseLayout('°C'));
+    caption(tempDiv, bucketed
+      ? 'Bucket means, with the min–max of each bucket; the band is the occupied one if any interval in the bucket was occupied.'
+      : 'Zone air temperature at each reading; the band follows occupancy.');
     plot(airDiv, [
       { x: rt, y: r.supply_airflow_m3s, name: 'measured', mode: 'lines', line: { color: COLORS.measured, width: 1.4 } },
       { x: dt, y: d.supply_airflow_m3s, name: 'decided', mode: 'lines', line: { color: COLORS.decision, width: 1.2, dash: 'dot' } },
-    ], baseLayout('Supply airflow', 'm³/s'));
+    ], baseLayout('m³/s'));
+    caption(airDiv, 'Measured (readings) and decided (stored decisions, policy or fallback).');
     plot(powerDiv, [
       { x: rt, y: r.hvac_power_w.map((w) => w / 1000), name: 'measured', mode: 'lines', line: { color: COLORS.predicted, width: 1.4 } },
       { x: dt, y: d.hvac_power_w.map((w) => w / 1000), name: 'decided', mode: 'lines', line: { color: COLORS.decision, width: 1.2, dash: 'dot' } },
-    ], baseLayout('HVAC power (− cooling)', 'kW'));
+    ], baseLayout('kW'));
+    caption(powerDiv, 'Thermal power delivered to the zone air.');
     plot(outDiv, [
       { x: rt, y: r.outdoor_temp_c, name: 'outdoor temperature', mode: 'lines', line: { color: COLORS.outdoor, width: 1.4 } },
       { x: rt, y: r.solar_w_m2, name: 'solar', mode: 'lines', yaxis: 'y2', line: { color: COLORS.solar, width: 1 } },
-    ], baseLayout('Outdoor temperature and solar', '°C', {
+    ], baseLayout('°C', {
       yaxis2: { title: { text: 'W/m²', font: { size: 12 } }, overlaying: 'y', side: 'right', showgrid: false, rangemode: 'tozero' },
     }));
+    caption(outDiv, 'Outdoor dry bulb (left axis) and global horizontal solar (right axis). Zoom one chart and the others follow.');
     linkZoom([tempDiv, airDiv, powerDiv, outDiv]);
   }
 
+  // [key, label, digits, shown on a phone too]
   const METRICS = [
-    ['mae_c', 'MAE °C', 3], ['mape_pct', 'MAPE %', 2], ['trv_plus_ch', 'TRV+ °C·h', 3],
-    ['trv_minus_ch', 'TRV− °C·h', 3], ['mmd', 'MMD', 3],
+    ['mae_c', 'MAE °C', 3, true], ['mape_pct', 'MAPE %', 2, false], ['trv_plus_ch', 'TRV+ °C·h', 3, false],
+    ['trv_minus_ch', 'TRV− °C·h', 3, false], ['mmd', 'MMD', 3, true],
   ];
 
   function gateChips(gate) {
@@ -410,8 +420,8 @@
       el('td', { text: m.kind }),
       el('td', { title: m.status_reason || '' }, badge(m.status)),
       el('td', { class: 'hide-narrow', text: m.created_at ? localizer(building.timezone)(m.created_at).slice(0, 16) : '–' }),
-      METRICS.map(([k, , digits]) => el('td', { class: 'num', text: fmt((m.metrics || {})[k], digits) })),
-      el('td', {}, gateChips(m.gate)),
+      METRICS.map(([k, , digits, narrow]) => el('td', { class: `num${narrow ? '' : ' hide-narrow'}`, text: fmt((m.metrics || {})[k], digits) })),
+      el('td', { class: 'gate-cell' }, gateChips(m.gate)),
       el('td', {}, m.status === 'champion' ? null : el('button', {
         type: 'button', class: 'small promote', 'data-version': m.version,
         onclick: () => doPromote(building, m),
@@ -421,23 +431,24 @@
       el('h2', { text: 'Model versions' }),
       list.length === 0 ? el('p', { class: 'muted', text: 'No model versions yet.' }) : tableWrap(el('table', { id: 'models' },
         el('thead', {}, el('tr', {}, el('th', { text: 'Version' }), el('th', { text: 'Kind' }), el('th', { text: 'Status' }),
-          el('th', { class: 'hide-narrow', text: 'Created' }), METRICS.map(([, label]) => el('th', { class: 'num', text: label })),
+          el('th', { class: 'hide-narrow', text: 'Created' }), METRICS.map(([, label, , narrow]) => el('th', { class: `num${narrow ? '' : ' hide-narrow'}`, text: label })),
           el('th', { text: 'Gate' }), el('th', { text: '' }))),
         el('tbody', {}, rows))));
   }
 
-  function auditCard(audit) {
+  function auditCard(building, audit) {
+    const wall = localizer(building.timezone);
     const list = audit && (audit.entries || audit.audit || (Array.isArray(audit) ? audit : null));
     if (!list) return card(el('h2', { text: 'Audit log' }), el('p', { class: 'notice', text: 'The audit log is not available on this service.' }));
     const rows = list.map((a) => el('tr', {},
-      el('td', { text: a.at ? new Date(a.at).toLocaleString() : '–' }),
+      el('td', { class: 'nowrap', text: a.at ? wall(a.at).slice(0, 16) : '–' }),
       el('td', { text: a.action }), el('td', { text: a.actor }),
       el('td', { class: 'num', text: a.from_version === null || a.from_version === undefined ? '–' : `v${a.from_version}` }),
       el('td', { class: 'num', text: a.to_version === null || a.to_version === undefined ? '–' : `v${a.to_version}` }),
       el('td', { class: 'reason', text: a.reason || '' })));
     return card(el('h2', { text: 'Audit log' }),
       list.length === 0 ? el('p', { class: 'muted', text: 'No entries yet.' }) : tableWrap(el('table', { id: 'audit' },
-        el('thead', {}, el('tr', {}, el('th', { text: 'When' }), el('th', { text: 'Action' }), el('th', { text: 'Who' }),
+        el('thead', {}, el('tr', {}, el('th', { text: `When (${building.timezone})` }), el('th', { text: 'Action' }), el('th', { text: 'Who' }),
           el('th', { class: 'num', text: 'From' }), el('th', { class: 'num', text: 'To' }), el('th', { text: 'Reason' }))),
         el('tbody', {}, rows))));
   }
@@ -474,28 +485,35 @@
     const enc = encodeURIComponent(buildingId);
     const base = `/v1/buildings/${enc}/models/${encodeURIComponent(version)}`;
     const win = params.get('window');
-    const wq = win === null ? '' : `?window=${encodeURIComponent(win)}`;
+    const wq = win === null || win === '' ? '' : `window=${encodeURIComponent(win)}`;
     const [building, model] = await Promise.all([api(`/v1/buildings/${enc}`), api(base)]);
     if (seq !== renderSeq) return;
     setCrumbs([['Buildings', '#/'], [building.name, `#/buildings/${enc}`], [`v${model.version}`, null]]);
-    const tz = building.timezone;
-    const loading = el('p', { class: 'loading', text: 'Evaluating the model…' });
-    const [predCard, predDiv] = chartCard('chart-predictions', { wide: true, tall: true });
-    const [jacCard, jacDiv] = chartCard('chart-jacobian', { tall: true });
-    const [mmdCard, mmdDiv] = chartCard('chart-mmd', { tall: true });
-    const [curveCard, curveDiv] = chartCard('chart-training', { wide: true });
+    const wall = localizer(building.timezone);
+    const loading = el('p', { class: 'loading', text: 'Evaluating the model on its test windows…' });
+    const [trajCard, trajDiv] = chartCard('chart-trajectories', 'Predictions vs measured, with maximum cooling and no cooling', { wide: true, tall: true });
+    const [predCard, predDiv] = chartCard('chart-predictions', 'Predictions vs measured across the test days', { wide: true });
+    const [jacCard, jacDiv] = chartCard('chart-jacobian', 'Jacobian dT/du over the horizon', { tall: true });
+    const [mmdCard, mmdDiv] = chartCard('chart-mmd', 'MMD: model pairs vs data pairs', { tall: true });
+    const [curveCard, curveDiv] = chartCard('chart-training', 'Training curves', { wide: true });
     main.replaceChildren(modelSummary(building, model), loading,
-      el('div', { class: 'charts' }, predCard, jacCard, mmdCard, curveCard));
+      el('div', { class: 'charts' }, trajCard, jacCard, mmdCard, predCard, curveCard));
     drawTrainingCurves(curveDiv, model.history || []);
 
-    const [pred, jac, cons] = await Promise.all([
-      api(`${base}/predictions${wq}`), api(`${base}/jacobian${wq}`), api(`${base}/consistency`),
+    // The first view rebuilds the model on the server (then cached): ask for it alone, then the rest.
+    const cons = await api(`${base}/consistency${wq ? `?${wq}` : ''}`);
+    if (seq !== renderSeq) return;
+    loading.replaceWith(windowControls(building, model, cons));
+    drawTrajectories(trajDiv, cons.trajectories, wall);
+    drawMmd(mmdDiv, cons.mmd);
+    const [jac, pred] = await Promise.all([
+      api(`${base}/jacobian${wq ? `?${wq}` : ''}`),
+      // About one window per test day, so the 24-h predictions tile the test period.
+      api(`${base}/predictions?samples=${Math.min(48, Math.max(1, Math.ceil(cons.n_windows / 96)))}`),
     ]);
     if (seq !== renderSeq) return;
-    loading.replaceWith(windowControls(building, model, pred, params));
-    drawPredictions(predDiv, pred, localizer(tz));
-    drawJacobian(jacDiv, jac);
-    drawMmd(mmdDiv, cons);
+    drawJacobian(jacDiv, jac, wall);
+    drawSamplePredictions(predDiv, pred, wall);
   }
 
   function modelSummary(building, m) {
@@ -518,24 +536,30 @@
         el('tbody', {}, checks.map((ch) => el('tr', { class: ch.passed ? 'check-pass' : 'check-fail' },
           el('td', { text: ch.name }), el('td', { class: 'num', text: fmt(ch.value, 4) }),
           el('td', { class: 'num', text: fmt(ch.threshold, 4) }),
-          el('td', { class: 'verdict', text: ch.passed ? 'pass' : 'fail' }), el('td', { text: ch.reason || '' })))))) : null,
+          el('td', { class: 'verdict', text: ch.passed ? 'pass' : 'fail' }), el('td', { class: 'reason', text: ch.reason || '' })))))) : null,
     );
   }
 
-  function windowControls(building, model, pred, params) {
-    const input = el('input', { id: 'window-input', type: 'text', size: 8, value: params.get('window') || '', placeholder: 'latest' });
-    const go = () => {
-      const p = new URLSearchParams();
-      if (input.value.trim()) p.set('window', input.value.trim());
-      location.hash = `#/buildings/${encodeURIComponent(building.id)}/models/${model.version}${p.toString() ? `?${p}` : ''}`;
+  function windowControls(building, model, view) {
+    const n = view.n_windows;
+    const input = el('input', { id: 'window-input', type: 'number', min: 0, max: Math.max(0, n - 1), step: 1, value: view.window });
+    const go = (w) => {
+      const clamped = Math.min(Math.max(0, w), n - 1);
+      location.hash = `#/buildings/${encodeURIComponent(building.id)}/models/${model.version}?window=${clamped}`;
     };
+    const day = 96; // test windows are one per 15-minute step
     return card(el('div', { class: 'controls' },
-      el('label', {}, 'Test window', input),
-      el('button', { type: 'button', onclick: go }, 'Show'),
-      el('span', { class: 'muted', text: `decision point ${localizer(building.timezone)(pred.decision_timestamp).slice(0, 16)} (${building.timezone})` })));
+      el('label', {}, `Test window (0–${n - 1})`, input),
+      el('button', { type: 'button', id: 'window-show', onclick: () => go(Number(input.value)) }, 'Show'),
+      el('span', { class: 'presets' },
+        el('button', { type: 'button', class: 'ghost small', onclick: () => go(view.window - day) }, '− 1 day'),
+        el('button', { type: 'button', class: 'ghost small', onclick: () => go(view.window + day) }, '+ 1 day')),
+      el('span', { class: 'muted', id: 'window-info',
+        text: `decision point ${localizer(building.timezone)(view.decision_timestamp).slice(0, 16)} (${building.timezone})`
+          + (view.data_digest_matches ? '' : ' · the stored readings changed since training') })));
   }
 
-  function drawPredictions(div, p, wall) {
+  function drawTrajectories(div, p, wall) {
     const t = p.timestamps.map(wall);
     const ht = (p.history_timestamps || []).map(wall);
     const kw = (a) => (a || []).map((w) => (w === null ? null : w / 1000));
@@ -549,8 +573,12 @@
       { x: t, y: kw(p.max_cooling_power_w), name: 'u max cooling', mode: 'lines', yaxis: 'y2', line: { color: COLORS.maxCooling, width: 1, dash: 'dash', shape: 'hv' }, showlegend: false },
       { x: t, y: kw(p.no_cooling_power_w), name: 'u off', mode: 'lines', yaxis: 'y2', line: { color: COLORS.noCooling, width: 1, dash: 'dash', shape: 'hv' }, showlegend: false },
     ];
-    const layout = baseLayout('Predictions vs measured (24 h horizon) with max-cooling and no-cooling what-ifs', '°C', {
+    caption(div, 'One test window: 12 h of measured history, then the 24-h prediction with the recorded HVAC power, '
+      + 'with maximum cooling and with the HVAC off from the decision point on (lower panel: the power sequences). '
+      + 'A physically consistent model keeps max cooling below and no cooling above the prediction (TRV = 0).');
+    const layout = baseLayout('°C', {
       height: window.innerWidth < 760 ? 380 : 440,
+      xaxis: { type: 'date', anchor: 'y2', automargin: true },
       yaxis: { title: { text: 'zone °C', font: { size: 12 } }, domain: [0.34, 1], zeroline: false },
       yaxis2: { title: { text: 'u kW', font: { size: 12 } }, domain: [0, 0.26], zeroline: true },
       shapes: [{ type: 'line', xref: 'x', yref: 'paper', x0: wall(p.decision_timestamp), x1: wall(p.decision_timestamp), y0: 0, y1: 1, line: { color: '#8b96a8', width: 1, dash: 'dot' } }],
@@ -558,7 +586,21 @@
     plot(div, traces, layout);
   }
 
-  function drawJacobian(div, j) {
+  /** Predictions vs measured over evenly spaced test windows (the paper's Fig. 4/5 over the test period). */
+  function drawSamplePredictions(div, pred, wall) {
+    const traces = [];
+    pred.windows.forEach((w, i) => {
+      const t = w.timestamps.map(wall);
+      traces.push({ x: t, y: w.measured_c, name: 'measured', legendgroup: 'm', showlegend: i === 0, mode: 'lines', line: { color: COLORS.measured, width: 1.6 } });
+      traces.push({ x: t, y: w.predicted_c, name: 'predicted (24 h ahead)', legendgroup: 'p', showlegend: i === 0, mode: 'lines', line: { color: COLORS.predicted, width: 1.6 } });
+    });
+    caption(div, `${pred.windows.length} of the ${pred.n_windows} test windows, each predicted 24 h ahead from its decision point.`);
+    plot(div, traces, baseLayout('°C'));
+  }
+
+  function drawJacobian(div, j, wall) {
+    caption(div, `Window ${j.window} (${wall(j.decision_timestamp).slice(0, 16)}), ${j.units}: `
+      + `smallest causal entry ${fmt(j.min_causal, 4)} (must be ≥ 0), largest |non-causal| ${fmt(j.max_abs_noncausal, 4)} (must be 0).`);
     const n = j.matrix.length;
     const steps = Array.from({ length: n }, (_, i) => i + 1);
     plot(div, [{
@@ -566,7 +608,7 @@
       colorbar: { title: { text: j.units || '', side: 'right' }, thickness: 12 },
       hovertemplate: 'output k=%{y}<br>input j=%{x}<br>dT/du=%{z:.4f}<extra></extra>',
     }], {
-      ...baseLayout(`Jacobian dT/du (min causal ${fmt(j.min_causal, 4)}, max |non-causal| ${fmt(j.max_abs_noncausal, 4)})`, ''),
+      ...baseLayout(''),
       height: window.innerWidth < 760 ? 360 : 420,
       xaxis: { title: { text: 'input step j', font: { size: 12 } }, constrain: 'domain' },
       yaxis: { title: { text: 'output step k', font: { size: 12 } }, autorange: 'reversed', scaleanchor: 'x', constrain: 'domain' },
@@ -574,32 +616,33 @@
     });
   }
 
-  function drawMmd(div, c) {
-    const s = (c && (c.mmd_scatter || c.scatter)) || c;
-    const mp = s.model_pairs || [];
-    const dp = s.data_pairs || [];
-    const mmd = s.mmd !== undefined ? s.mmd : c.mmd;
-    const u = (s.units && s.units.delta_u) || 'W';
+  function drawMmd(div, m) {
+    caption(div, `(Δu, ΔT) one-step pairs: the model under a random HVAC sequence (P) and the measured data (Q) of the test split; MMD ${fmt(m.mmd, 3)}.`);
+    const mp = m.model_pairs || [];
+    const dp = m.data_pairs || [];
+    const units = m.units || { delta_u: 'W', delta_t: 'degC' };
     plot(div, [
-      { x: dp.map((p) => p[0]), y: dp.map((p) => p[1]), name: 'data pairs (Q)', mode: 'markers', type: 'scatter', marker: { color: COLORS.dataPairs, size: 5 } },
-      { x: mp.map((p) => p[0]), y: mp.map((p) => p[1]), name: 'model pairs (P)', mode: 'markers', type: 'scatter', marker: { color: COLORS.modelPairs, size: 5, symbol: 'x' } },
+      { x: dp.map((p) => p[0] / 1000), y: dp.map((p) => p[1]), name: 'data pairs (Q)', mode: 'markers', type: 'scatter', marker: { color: COLORS.dataPairs, size: 5 } },
+      { x: mp.map((p) => p[0] / 1000), y: mp.map((p) => p[1]), name: 'model pairs (P)', mode: 'markers', type: 'scatter', marker: { color: COLORS.modelPairs, size: 5, symbol: 'x' } },
     ], {
-      ...baseLayout(`MMD scatter: model vs data (MMD ${fmt(mmd, 3)})`, 'ΔT (standardised)'),
+      ...baseLayout(`one-step ΔT (${units.delta_t === 'degC' ? '°C' : units.delta_t})`),
       height: window.innerWidth < 760 ? 360 : 420,
-      xaxis: { title: { text: `Δu (standardised; ${u})`, font: { size: 12 } }, zeroline: true },
+      xaxis: { title: { text: `one-step Δu (k${units.delta_u})`, font: { size: 12 } }, zeroline: true },
       hovermode: 'closest',
     });
   }
 
   function drawTrainingCurves(div, history) {
+    caption(div, `Mean squared error per epoch on the training and validation windows (${history.length} epochs).`);
     const ep = history.map((h) => h.epoch);
     plot(div, [
       { x: ep, y: history.map((h) => h.train_loss), name: 'train loss', mode: 'lines+markers', line: { color: COLORS.train } },
       { x: ep, y: history.map((h) => h.val_loss), name: 'validation loss', mode: 'lines+markers', line: { color: COLORS.val } },
     ], {
-      ...baseLayout('Training curves', 'loss', { hovermode: 'x unified' }),
+      ...baseLayout('loss', { hovermode: 'x unified' }),
       xaxis: { title: { text: 'epoch', font: { size: 12 } } },
-      yaxis: { title: { text: 'loss', font: { size: 12 } }, type: 'log' },
+      yaxis: { title: { text: 'loss (°C²)', font: { size: 12 } }, rangemode: 'tozero' },
+      legend: { x: 1, xanchor: 'right', y: 1, bgcolor: 'rgba(255,255,255,0.75)', font: { size: 11 } },
     });
   }
 
