@@ -16,6 +16,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -24,8 +25,6 @@ from collections.abc import Callable
 from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
-
-import os
 
 import pytest
 from sqlalchemy import Engine, func, select
@@ -37,7 +36,15 @@ from service.storage.models import Decision, ModelAuditEntry, ModelVersion, Read
 from tests.conftest import ADMIN_TOKEN
 from tests.registry.conftest import TINY_TRAINING, ingest
 from tests.registry.test_execution import LOOSE_GATE, run_in_process
-from tests.reliability.netfault import REPO, FaultProxy, free_port, serve_env, start_serve, stop_process, wait_ready
+from tests.reliability.netfault import (
+    REPO,
+    FaultProxy,
+    free_port,
+    serve_env,
+    start_serve,
+    stop_process,
+    wait_ready,
+)
 
 START, END = "2017-07-01", "2017-07-02"  # two simulated days: 192 steps
 RUN_FIRST = datetime.fromisoformat("2017-07-01T00:15:00-07:00")  # the first interval's end
