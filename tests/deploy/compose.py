@@ -219,3 +219,24 @@ def topological_order(services: Mapping[str, Mapping[str, Any]]) -> list[str]:
     for name in services:
         visit(name, ())
     return order
+
+
+DOCKERFILE = ROOT / "Dockerfile"
+
+
+def image_env() -> dict[str, str]:
+    """Return the ENV of the Dockerfile's final stage (what every container starts with), PATH aside."""
+    import shlex
+
+    text = re.sub(r"\\\n", " ", DOCKERFILE.read_text(encoding="utf-8"))
+    env: dict[str, str] = {}
+    for line in text.splitlines():
+        word, _, rest = line.strip().partition(" ")
+        if word.upper() == "FROM":
+            env = {}  # a new stage starts empty
+        elif word.upper() == "ENV":
+            for item in shlex.split(rest):
+                key, _, value = item.partition("=")
+                if key != "PATH":
+                    env[key] = value
+    return env
