@@ -44,26 +44,28 @@ SCHEDULER_ACTOR = "scheduler"  # requested_by / audit actor of what the schedule
 # --- pure rules ---------------------------------------------------------------------------------------
 
 
-def data_trigger_due(
+def data_trigger_end(
     *,
     first_ts: datetime | None,
     latest_ts: datetime | None,
     last_run_end: datetime | None,
     every_days: float,
     first_days: float,
-) -> bool:
-    """Tell whether the data trigger fires.
+) -> datetime | None:
+    """Return the timestamp of the reading that completes the data trigger's span, if it has arrived.
 
-    Without a previous run: once the readings cover ``first_days`` (the first reading covers the
-    15 minutes before its timestamp, so 14 days of readings from 00:15 complete at 00:00 14 days
-    later). After a run that trained up to ``last_run_end``: once the readings after it cover
-    ``every_days``. Either way it fires exactly at the reading that completes the span.
+    Without a previous run the span is the first ``first_days`` (the first reading covers the 15
+    minutes before its timestamp, so 14 days from 00:15 complete at 00:00 14 days later); after a
+    run that trained up to ``last_run_end``, the next ``every_days``. The run trains up to exactly
+    that reading, however the readings were batched, so the same data gives the same run.
     """
     if first_ts is None or latest_ts is None:
-        return False
+        return None
     if last_run_end is None:
-        return latest_ts - first_ts + STEP >= timedelta(days=first_days)
-    return latest_ts - last_run_end >= timedelta(days=every_days)
+        end = first_ts + timedelta(days=first_days) - STEP
+    else:
+        end = last_run_end + timedelta(days=every_days)
+    return end if latest_ts >= end else None
 
 
 def check_kinds(kinds: Sequence[str]) -> list[str]:
@@ -210,16 +212,16 @@ def check_data_trigger(session: Session, *, building_id: str, settings: Settings
         return active
     first, latest = readings_span(session, building_id=building_id)
     last = get_last(session, building_id=building_id)
-    due = data_trigger_due(
+    end = data_trigger_end(
         first_ts=first,
         latest_ts=latest,
         last_run_end=last.data_end if last is not None else None,
         every_days=settings.retrain_every_days,
         first_days=settings.first_training_days,
     )
-    if not due:
+    if end is None:
         return None
-    return _enqueue_quietly(session, building_id=building_id, trigger="data", settings=settings, data_end=latest)
+    return _enqueue_quietly(session, building_id=building_id, trigger="data", settings=settings, data_end=end)
 
 
 def check_schedule(session: Session, *, building_id: str, settings: Settings) -> TrainingRun | None:
@@ -234,9 +236,9 @@ def check_schedule(session: Session, *, building_id: str, settings: Settings) ->
         return None
     last = get_last(session, building_id=building_id)
     if last is None or last.data_end is None:
-        if not data_trigger_due(
+        if data_trigger_end(
             first_ts=first, latest_ts=latest, last_run_end=None, every_days=0, first_days=settings.first_training_days
-        ):
+        ) is None:
             return None
     elif latest <= last.data_end:
         return None

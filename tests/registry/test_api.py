@@ -43,7 +43,7 @@ def drain(engine: Engine, settings: Settings) -> list[str]:
 
 @pytest.fixture
 def settings(tiny_settings: Callable[..., Settings]) -> Settings:
-    return tiny_settings(**LOOSE_GATE, first_training_days=2)
+    return tiny_settings(**LOOSE_GATE, first_training_days=10)  # the RC fake has 10 days
 
 
 @pytest.fixture
@@ -68,9 +68,9 @@ def post_readings(api: TestClient, b: dict[str, Any], records: list[dict[str, An
 
 def test_readings_response_reports_the_run_the_data_trigger_queued(api: TestClient, rc_records) -> None:
     b = building(api)
-    first = post_readings(api, b, rc_records[: 2 * 96 - 1])
+    first = post_readings(api, b, rc_records[:-1])
     assert first["training_run"] is None
-    second = post_readings(api, b, rc_records[2 * 96 - 1 : 2 * 96])
+    second = post_readings(api, b, rc_records[-1:])
     run = second["training_run"]
     assert run is not None and run["status"] == "queued"
     # The gateway polls it on its own building's path, as the bridge does.
@@ -78,11 +78,11 @@ def test_readings_response_reports_the_run_the_data_trigger_queued(api: TestClie
     assert polled.status_code == 200
     body = polled.json()
     assert (body["trigger"], body["requested_by"], body["status"], body["kinds"]) == ("data", "scheduler", "queued", ["modnn", "lstm"])
-    assert body["data_end"] == "2017-06-03T07:00:00Z" and body["progress"] == {"stage": "queued", "kind": None, "epoch": None,
+    assert body["data_end"] == "2017-06-11T07:00:00Z" and body["progress"] == {"stage": "queued", "kind": None, "epoch": None,
                                                                                "max_epochs": None, "train_loss": None,
                                                                                "val_loss": None, "updated_at": None}
     # Still active: every later batch reports the same run.
-    assert post_readings(api, b, rc_records[2 * 96 : 2 * 96 + 1])["training_run"] == run
+    assert post_readings(api, b, rc_records[:1])["training_run"] == run
 
 
 def test_manual_run_conflict_validation_and_auth(api: TestClient, rc_records) -> None:

@@ -9,7 +9,7 @@ import pytest
 
 from service.config import MODEL_KINDS, Settings
 from service.domain.registry import Candidate, choose_promotion, failing_checks, rollback_target
-from service.domain.training import STEP, data_trigger_due
+from service.domain.training import STEP, data_trigger_end
 
 
 def test_choose_promotion_takes_the_lowest_mae_that_passed() -> None:
@@ -64,16 +64,18 @@ T0 = datetime(2017, 6, 1, 7, 15, tzinfo=UTC)  # 00:15 local (UTC-7): the first r
 def test_first_training_fires_at_the_reading_that_completes_the_days() -> None:
     complete = T0 + timedelta(days=14) - STEP  # the 14 * 96-th reading
     kw = dict(first_ts=T0, last_run_end=None, every_days=7, first_days=14)
-    assert not data_trigger_due(latest_ts=complete - STEP, **kw)  # type: ignore[arg-type]
-    assert data_trigger_due(latest_ts=complete, **kw)  # type: ignore[arg-type]
-    assert not data_trigger_due(first_ts=None, latest_ts=None, last_run_end=None, every_days=7, first_days=14)
+    assert data_trigger_end(latest_ts=complete - STEP, **kw) is None  # type: ignore[arg-type]
+    assert data_trigger_end(latest_ts=complete, **kw) == complete  # type: ignore[arg-type]
+    # A batch that went past it: the run still ends at the completing reading.
+    assert data_trigger_end(latest_ts=complete + timedelta(days=2), **kw) == complete  # type: ignore[arg-type]
+    assert data_trigger_end(first_ts=None, latest_ts=None, last_run_end=None, every_days=7, first_days=14) is None
 
 
 def test_retraining_fires_after_n_new_days_since_the_last_run_end() -> None:
     end = T0 + timedelta(days=14) - STEP
     kw = dict(first_ts=T0, last_run_end=end, every_days=7, first_days=14)
-    assert not data_trigger_due(latest_ts=end + timedelta(days=7) - STEP, **kw)  # type: ignore[arg-type]
-    assert data_trigger_due(latest_ts=end + timedelta(days=7), **kw)  # type: ignore[arg-type]
+    assert data_trigger_end(latest_ts=end + timedelta(days=7) - STEP, **kw) is None  # type: ignore[arg-type]
+    assert data_trigger_end(latest_ts=end + timedelta(days=9), **kw) == end + timedelta(days=7)  # type: ignore[arg-type]
 
 
 def test_settings_model_kinds_match_the_ml_package() -> None:

@@ -45,7 +45,7 @@ def test_sync_buildings_adds_one_cron_job_per_building_and_the_job_queues_a_sche
 def test_in_process_scheduler_queues_on_data_and_its_worker_executes(
     session: Session, engine: Engine, rc_records, tiny_settings: Callable[..., Settings]
 ) -> None:
-    settings = tiny_settings(**LOOSE_GATE, first_training_days=2, training_kinds="modnn", trigger_poll_s=0.3)
+    settings = tiny_settings(**LOOSE_GATE, first_training_days=10, training_kinds="modnn", trigger_poll_s=0.3)
     b = new_building(session)
     scheduler = Scheduler(settings, make_sessionmaker(engine))
     scheduler.start()

@@ -30,7 +30,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 def scheduler_env(db_url: str) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("MODNN_")}
-    settings = {**TINY_TRAINING, **LOOSE_GATE, "first_training_days": 2, "training_kinds": "modnn",
+    settings = {**TINY_TRAINING, **LOOSE_GATE, "first_training_days": 10, "training_kinds": "modnn",
                 "trigger_poll_s": 0.3, "worker_poll_s": 0.1, "lease_s": 5.0}
     for key, value in settings.items():
         env[f"MODNN_{key.upper()}"] = json.dumps(value) if isinstance(value, dict) else str(value)
@@ -53,7 +53,7 @@ def test_two_scheduler_processes_execute_one_run(db_url: str, engine: Engine, se
         time.sleep(4.0)  # both up and polling (imports, migration check)
         for proc, _ in procs:
             assert proc.poll() is None, (tmp_path / "scheduler-0.log").read_text()
-        ingest(session, b.id, rc_records)  # the trigger: 10 days of readings, first_training_days = 2
+        ingest(session, b.id, rc_records)  # the trigger: 10 days of readings complete first_training_days = 10
         deadline = time.monotonic() + 180
         runs: list[TrainingRun] = []
         while time.monotonic() < deadline:
