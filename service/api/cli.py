@@ -18,7 +18,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-scheduler",
         action="store_true",
-        help="do not run the retraining scheduler in this process (reserved)",
+        help="do not run the retraining scheduler and training worker in this process "
+        "(overrides MODNN_SCHEDULER_IN_PROCESS; run `modnn scheduler` instead)",
     )
     parser.add_argument(
         "--log-level",
@@ -44,6 +45,8 @@ def run(args: argparse.Namespace) -> int:
     from service.api.app import create_app
     from service.storage import migrate
 
+    if args.no_scheduler:
+        settings = settings.model_copy(update={"scheduler_in_process": False})
     if not args.no_migrate:
         migrate.upgrade(settings.database_url)
     app = create_app(settings)

@@ -19,9 +19,9 @@ from service.domain import registry, training
 from service.domain.worker import TrainingWorker
 from service.storage.base import utcnow
 from service.storage.db import make_sessionmaker
-from service.storage.models import Decision, TrainingRun
+from service.storage.models import Decision, ModelVersion, TrainingRun
 from tests.registry.conftest import ingest, new_building
-from tests.registry.test_execution import LOOSE_GATE, run_in_process
+from tests.registry.test_execution import LOOSE_GATE
 
 
 def child(code: str) -> list[str]:
@@ -29,13 +29,31 @@ def child(code: str) -> list[str]:
     return [sys.executable, "-c", code]
 
 
+@pytest.fixture(scope="session")
+def champion_artifacts() -> tuple[bytes, bytes]:
+    """A tiny ModNN and its control law, trained once (model and policy checkpoints)."""
+    from service.ml.policy import PolicyConfig, train_policy
+    from service.ml.train import TrainConfig, train_and_evaluate
+    from tests.ml.rc_fake import simulate
+
+    frame = simulate(days=10, seed=3)
+    tm = train_and_evaluate(frame, "modnn", TrainConfig(max_epochs=1, train_stride=8, val_stride=8, test_stride=8))
+    tp = train_policy(tm, frame, PolicyConfig(epochs=1, hidden_size=8, n_augment=0, stride=8))
+    return tm.to_bytes(), tp.to_bytes()
+
+
 @pytest.fixture
-def with_champion(session: Session, engine: Engine, rc_records, tiny_settings: Callable[..., Settings]):
-    """A building with a champion (trained in-process) and one served decision; returns (building id, snapshot)."""
+def with_champion(session: Session, champion_artifacts: tuple[bytes, bytes], rc_records):
+    """A building with readings, a champion v1 and one served decision; returns (building id, snapshot)."""
     b = new_building(session)
     ingest(session, b.id, rc_records)
-    assert run_in_process(engine, tiny_settings(**LOOSE_GATE), b.id, ["modnn"]).status == "succeeded"
-    session.add(Decision(building_id=b.id, ts=utcnow().replace(microsecond=0), source="policy", model_version=1,
+    now = utcnow()
+    session.add(ModelVersion(
+        building_id=b.id, version=1, kind="modnn", created_at=now, data_start=now, data_end=now, data_digest="0" * 64,
+        config={}, metrics={"mae_c": 0.5}, history=[], gate={"passed": True, "checks": []}, status="champion",
+        artifact=champion_artifacts[0], policy_artifact=champion_artifacts[1], promoted_at=now,
+    ))
+    session.add(Decision(building_id=b.id, ts=now.replace(microsecond=0), source="policy", model_version=1,
                          supply_airflow_m3s=0.1, setpoint_c=24.0, hvac_power_w=-1500.0, reason="champion v1"))
     session.commit()
 
@@ -45,7 +63,8 @@ def with_champion(session: Session, engine: Engine, rc_records, tiny_settings: C
         assert champ is not None
         decisions = [(d.ts, d.source, d.model_version, d.supply_airflow_m3s, d.reason)
                      for d in session.scalars(select(Decision).where(Decision.building_id == b.id))]
-        return champ.id, champ.version, champ.status, champ.artifact, champ.policy_artifact, decisions
+        versions = [(mv.version, mv.status) for mv in registry.get_all(session, building_id=b.id)]
+        return champ.id, champ.version, champ.status, champ.artifact, champ.policy_artifact, decisions, versions
 
     return b.id, snapshot
 
