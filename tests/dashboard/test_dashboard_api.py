@@ -198,6 +198,7 @@ def test_series_buckets_a_summer_into_at_most_max_points(client, building, admin
     s = r.json()
     assert s["bucket_s"] == 900 * 15
     assert s["raw_readings"] == len(rows)
+    assert len(r.content) < 150_000  # ~100 KB of JSON for a summer, whatever its length
     readings = s["readings"]
     assert 0 < len(readings["t"]) <= 600
     assert sum(readings["n"]) == len(rows)

@@ -455,13 +455,17 @@
 
   async function doPromote(building, m) {
     const failed = m.gate && m.gate.passed === false;
+    const noPolicy = m.has_policy === false;
+    const why = [
+      failed ? 'it did not pass the gate' : null,
+      noPolicy ? 'it has no control law (decisions would come from the on-off fallback)' : null,
+    ].filter(Boolean);
     const done = await askReason({
       title: `Promote v${m.version} (${m.kind})`,
-      text: failed
-        ? 'This version did not pass the gate. Promoting it needs "force" and is recorded as a forced promotion.'
+      text: why.length
+        ? `This version needs "force": ${why.join(', and ')}. A forced promotion is recorded as such.`
         : 'The current champion is retired and this version serves decisions from now on.',
-      withForce: true,
-      forceChecked: false,
+      withForce: why.length > 0,
       confirm: 'Promote',
       action: ({ reason, force }) => api(`/v1/buildings/${encodeURIComponent(building.id)}/models/${m.version}/promote`,
         { method: 'POST', body: { reason, force } }),
