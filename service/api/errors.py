@@ -3,9 +3,11 @@
 Domain errors map by class (:data:`STATUS_BY_ERROR`); FastAPI's request validation
 errors become ``validation_error`` with row/field/reason details; Starlette's own
 HTTP errors (404 no route, 405, 413 ...) keep their status with a code from
-:data:`CODE_BY_STATUS`; database connectivity errors become 503
-``database_unavailable`` (the request's transaction was rolled back, so nothing of
-it was written); anything else is a logged 500 ``internal_error``.
+:data:`CODE_BY_STATUS`; database connectivity errors, and a database that
+refuses writes (read-only transaction, SQLSTATE 25006), become 503 ``database_unavailable``
+with ``Retry-After`` (the request's transaction was rolled back, so nothing of it was
+written, unless the connection died after the server committed: docs/reliability.md);
+anything else is a logged 500 ``internal_error``.
 """
 
 from __future__ import annotations
@@ -64,6 +66,17 @@ DATABASE_UNAVAILABLE = (
     sa_exc.DisconnectionError,
     sa_exc.TimeoutError,  # connection pool exhausted
 )
+# SQLSTATEs that mean "the database cannot take writes now" although it answers: 25006
+# read_only_sql_transaction (a failover to a standby, default_transaction_read_only). psycopg
+# raises it as an InternalError, which would otherwise be a 500.
+READ_ONLY_SQLSTATES = frozenset({"25006"})
+
+
+def is_database_unavailable(exc: BaseException) -> bool:
+    """Tell whether an error means the database cannot serve the request now (-> 503, retry later)."""
+    if isinstance(exc, DATABASE_UNAVAILABLE):
+        return True
+    return isinstance(exc, sa_exc.DBAPIError) and getattr(exc.orig, "sqlstate", None) in READ_ONLY_SQLSTATES
 
 MAX_DETAILS = 1000  # a 10,000-row batch of garbage should not answer with a 10 MB error body
 
@@ -171,6 +184,13 @@ async def _database_unavailable(request: Request, exc: Exception) -> JSONRespons
     )
 
 
+async def _database_error(request: Request, exc: Exception) -> JSONResponse:
+    # Other DBAPI errors: a read-only database is unavailable for writes (503); the rest are bugs (500).
+    if is_database_unavailable(exc):
+        return await _database_unavailable(request, exc)
+    return await _internal_error(request, exc)
+
+
 async def _internal_error(request: Request, exc: Exception) -> JSONResponse:
     logger.exception("unhandled error during %s %s", request.method, request.url.path, exc_info=exc)
     return error_response(500, "internal_error", "internal error; the failure was logged")
@@ -183,4 +203,5 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(StarletteHTTPException, _http_error)
     for exc_type in DATABASE_UNAVAILABLE:
         app.add_exception_handler(exc_type, _database_unavailable)
+    app.add_exception_handler(sa_exc.InternalError, _database_error)
     app.add_exception_handler(Exception, _internal_error)
