@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import logging
 from datetime import timedelta
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Request
 
 from service.api.deps import BuildingAccessDep, MetricsDep, SessionDep, SettingsDep
+from service.api.errors import is_database_unavailable
 from service.api.schemas.common import Timestamp
 from service.api.schemas.decisions import (
     DecisionPublic,
@@ -18,6 +20,8 @@ from service.api.schemas.decisions import (
 from service.api.schemas.errors import error_responses
 from service.domain import decisions
 from service.domain.errors import ErrorDetail, InvalidInputError
+
+logger = logging.getLogger(__name__)
 
 router = APIRouter(prefix="/v1/buildings/{building_id}", tags=["decisions"])
 
@@ -44,7 +48,15 @@ def get_decision(
         max_reading_age=timedelta(minutes=settings.decision_max_reading_age_min),
         budget_s=settings.decision_budget_ms / 1000.0,
     )
-    decisions.record(session, decision=result)
+    try:
+        decisions.record(session, decision=result)
+    except Exception as exc:
+        if not is_database_unavailable(exc):
+            raise
+        # The database reads but does not take writes (read-only, disk full, unwritable file): the
+        # building still gets its decision; only the record of it is lost (docs/reliability.md).
+        session.rollback()
+        logger.warning("decision for building %s at %s served but not recorded: %s", building.id, at_utc, exc)
     metrics.decisions.inc(source=result.source)
     return DecisionPublic(
         building_id=result.building_id,
