@@ -129,21 +129,25 @@ class FaultProxy:
             _close(client)
             _close(upstream)
             return
-        threading.Thread(target=self._pipe, args=(upstream, client, False), daemon=True).start()
-        self._pipe(client, upstream, True)
+        muted = threading.Event()  # set: the upstream's answers are dropped (a lost acknowledgement)
+        threading.Thread(target=self._pipe, args=(upstream, client, False, muted), daemon=True).start()
+        self._pipe(client, upstream, True, muted)
 
-    def _pipe(self, src: socket.socket, dst: socket.socket, from_client: bool) -> None:
+    def _pipe(self, src: socket.socket, dst: socket.socket, from_client: bool, muted: threading.Event) -> None:
         try:
             while True:
                 data = src.recv(65536)
                 if not data:
                     break
+                if not from_client and muted.is_set():
+                    continue
                 cut = self._cut if from_client else None
                 if cut is not None and cut[0] in data:
                     self._cut = None
                     if not cut[1]:
+                        muted.set()
                         dst.sendall(data)
-                        time.sleep(0.2)  # let the upstream act on it before the connection dies
+                        time.sleep(0.3)  # the upstream acts on it; its answer is dropped
                     self.cuts += 1
                     break
                 dst.sendall(data)
