@@ -200,7 +200,7 @@ def live_service(
                 "--port",
                 str(port),
                 "--log-level",
-                "warning",
+                "info",  # with the access log: a test checks the token never shows up in it
             ],
             cwd=REPO,
             env=env,

@@ -193,3 +193,10 @@ def test_promote_with_a_reason_appears_in_the_audit_log(
     )
     assert models.json()["champion_version"] == live_service.champion_version
     page.screenshot(path=str(screenshots / "building-after-promote.png"), full_page=True)
+
+
+def test_the_token_never_reaches_the_service_log(live_service: LiveService) -> None:
+    """Runs last: every page above was loaded, every API call made; the access log has their URLs."""
+    log = live_service.log.read_text()
+    assert "GET /v1/dashboard/buildings" in log  # the access log is on
+    assert live_service.admin_token not in log
