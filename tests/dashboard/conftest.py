@@ -6,8 +6,8 @@ session with the bridge's baseline controller), one training run (ModNN and the 
 challenger), and a day of served decisions, so every chart of the dashboard has data.
 
 The browser is Debian's Chromium at /usr/bin/chromium driven by playwright; playwright's
-own browser download is never used. Without /usr/bin/chromium (or without playwright) the
-browser tests are skipped and say why.
+own browser download is never used. Without /usr/bin/chromium the browser tests are skipped
+and say why (playwright itself is a dev dependency, so its absence is an error).
 """
 
 from __future__ import annotations
@@ -104,13 +104,12 @@ class LiveService:
 
 @pytest.fixture(scope="session")
 def chromium_path() -> Path:
-    """Debian's Chromium; skip (with the reason) when it or playwright is missing."""
+    """Debian's Chromium; skip (with the reason) when it is missing. playwright is a dev dependency: no skip."""
     if not CHROMIUM.exists():
         pytest.skip(
             f"{CHROMIUM} is missing: install Debian's chromium and chromium-driver (apt-get) "
             "to run the dashboard browser tests (.ci/run does)"
         )
-    pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install -e '.[dev]')")
     return CHROMIUM
 
 
