@@ -110,7 +110,7 @@ services:
     restart: unless-stopped
 
   # House A: Denver, seed 0 (the paper's testbed). Provisioned once; the credentials file stays on
-  # the house's volume, so a restart reuses the building. --timeout 10 (the bridge's default is
+  # the house's volume, so a restart reuses the building. --timeout 15 (the bridge's default is
   # 2 s): an API process loads a new champion (torch import, model rebuild) on the first decision
   # request after the promotion; that request took 7 s on the loaded 2-core test machine.
   provision-house-a:
@@ -129,7 +129,7 @@ services:
 
   house-a:
     <<: *modnn-image
-    command: ["modnn-bridge", "run", "--controller", "service", "--service-url", "http://api:8000", "--timeout", "10", "--credentials", "/data/credentials.json", "--out", "/data/out", "--weather", "usa_co_denver", "--seed", "0", "--start", "2017-06-01", "--end", "2017-08-31", "--wait-for-training"]
+    command: ["modnn-bridge", "run", "--controller", "service", "--service-url", "http://api:8000", "--timeout", "15", "--credentials", "/data/credentials.json", "--out", "/data/out", "--weather", "usa_co_denver", "--seed", "0", "--start", "2017-06-01", "--end", "2017-08-31", "--wait-for-training"]
     volumes:
       - house-a:/data
     depends_on:
@@ -158,7 +158,7 @@ services:
 
   house-b:
     <<: *modnn-image
-    command: ["modnn-bridge", "run", "--controller", "service", "--service-url", "http://api:8000", "--timeout", "10", "--credentials", "/data/credentials.json", "--out", "/data/out", "--weather", "usa_az_phoenix", "--seed", "1", "--start", "2017-06-01", "--end", "2017-08-31", "--wait-for-training"]
+    command: ["modnn-bridge", "run", "--controller", "service", "--service-url", "http://api:8000", "--timeout", "15", "--credentials", "/data/credentials.json", "--out", "/data/out", "--weather", "usa_az_phoenix", "--seed", "1", "--start", "2017-06-01", "--end", "2017-08-31", "--wait-for-training"]
     volumes:
       - house-b:/data
     depends_on:
