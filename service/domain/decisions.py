@@ -465,9 +465,14 @@ def champion_ref(session: Session, building_id: str) -> tuple[int, int] | None:
 
 def load_controller(session: Session, model_version_id: int) -> Controller:
     """Rebuild the champion's control law (with its frozen model) from the policy artifact in the database."""
+    import torch
+
     from service.ml.policy import load_policy
     from service.storage.models import ModelVersion
 
+    # One intra-op thread for inference: decisions are tiny, and two OpenMP threads fight the training
+    # child process for the same two cores (the ML package measured 10-40x slowdowns under contention).
+    torch.set_num_threads(1)
     mv = session.get(ModelVersion, model_version_id)
     if mv is None:
         raise LookupError(f"model version {model_version_id} vanished")

@@ -127,7 +127,15 @@ class TrainedModel:
 
     def predict_windows(self, w: Windows) -> np.ndarray:
         """Predict (B, F) zone temperatures in degC for windows ``w`` (float64)."""
-        return self.scalers.t_inv(M.predict_scaled(M.as_float64(self.model), w))
+        return self.scalers.t_inv(M.predict_scaled(self.eval_model64(), w))
+
+    def eval_model64(self) -> nn.Module:
+        """Return the float64 evaluation copy of the model, made once (a deepcopy per prediction cost
+        36 ms of an 85 ms decision, measured); the trained model is not modified after training."""
+        cached = self.__dict__.get("_model64")
+        if cached is None:
+            cached = self.__dict__["_model64"] = M.as_float64(self.model)
+        return cached
 
     def predict(self, history: ReadingsFrame, *, outdoor_temp_c, solar_w_m2, occupancy, hvac_power_w) -> np.ndarray:
         """Predict zone temperature (degC) over the horizon after the last row of ``history``.

@@ -1,0 +1,90 @@
+"""A short closed loop through a real `modnn serve` process and real EnergyPlus (issue 7).
+
+Ten simulated days, training after five, tiny epochs. The gate thresholds are
+opened for this test only (MODNN_GATE_*): it checks the loop's structure and
+bounds — every step decided, fallback before the champion, policy after, every
+reading stored once — not model quality, which tests/ml and tests/registry cover.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as dt
+import json
+import os
+import sqlite3
+import subprocess
+import sys
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+DAYS = 10
+STEPS = DAYS * 96
+
+
+@pytest.fixture(scope="module")
+def demo_out(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "run"
+    env = dict(os.environ)
+    env.update(
+        {
+            "MODNN_GATE_MMD_MAX": "10",
+            "MODNN_GATE_MAE_MAX_C": "10",
+            "MODNN_POLICY_MAX_EPOCHS": "3",
+            "MODNN_TRAINING_CONFIG": json.dumps({"patience": 2}),
+        }
+    )
+    cmd = [
+        sys.executable, "-m", "service.cli", "demo", "--out", str(out), "--start", "2017-06-01",
+        "--end", f"2017-06-{DAYS:02d}", "--first-training-days", "5", "--max-epochs", "3", "--kinds", "modnn",
+        "--no-report-figures",
+    ]
+    result = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stderr[-4000:]
+    return out, result
+
+
+def test_every_step_was_decided_by_the_service(demo_out):
+    out, _ = demo_out
+    with open(out / "modnn" / "decisions.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == STEPS
+    kpis = json.loads((out / "modnn" / "kpis.json").read_text())
+    # no step fell to the bridge's local baseline: the service answered every one
+    assert kpis["controller_counts"].get("local-baseline", 0) == 0, kpis["controller_counts"]
+
+
+def test_fallback_before_the_champion_policy_after(demo_out):
+    out, _ = demo_out
+    db = sqlite3.connect(out / "modnn.db")
+    decisions = db.execute("select ts, source, model_version, supply_airflow_m3s from decisions order by ts").fetchall()
+    assert len(decisions) == STEPS
+    sources = [d[1] for d in decisions]
+    first_policy = sources.index("policy")
+    assert set(sources[:first_policy]) == {"fallback"}
+    # the first champion comes after five days of readings
+    assert first_policy >= 5 * 96 - 1
+    after = decisions[first_policy:]
+    assert all(d[1] == "policy" and d[2] is not None for d in after), {d[1] for d in after}
+    assert all(0.0 <= d[3] <= 0.16 for d in decisions)
+    promoted = db.execute("select count(*) from model_versions where status = 'champion'").fetchone()[0]
+    assert promoted == 1
+
+
+def test_readings_complete_and_kpis_written(demo_out):
+    out, _ = demo_out
+    db = sqlite3.connect(out / "modnn.db")
+    n, distinct = db.execute("select count(*), count(distinct ts) from readings").fetchone()
+    assert n == distinct == STEPS
+    first, last = db.execute("select min(ts), max(ts) from readings").fetchone()
+    assert dt.datetime.fromisoformat(first).replace(tzinfo=dt.UTC) == dt.datetime(2017, 6, 1, 7, 15, tzinfo=dt.UTC)
+    assert dt.datetime.fromisoformat(last).replace(tzinfo=dt.UTC) == dt.datetime(2017, 6, 11, 7, 0, tzinfo=dt.UTC)
+    report = json.loads((out / "kpis.json").read_text())
+    for who in ("baseline", "modnn"):
+        for key in ("occupied_violation_ch", "cooling_energy_kwh", "peak_15_18_w", "mean_daily_peak_15_18_w"):
+            assert report[who][key] >= 0.0
+    assert report["models"]["modnn"]["status"] == "champion"
+    assert report["decisions"]["by_source"]["policy"] > 0
+    assert (out / "report.md").read_text().startswith("# Closed-loop virtual testbed")
