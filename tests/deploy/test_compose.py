@@ -8,6 +8,7 @@ own argparse parsers, and the README quoting exactly these commands).
 
 from __future__ import annotations
 
+import os
 import re
 import shlex
 from typing import Any
@@ -23,6 +24,20 @@ from .compose import COMPOSE_FILE, DEPLOY, ENV_EXAMPLE, README
 
 SECRET_NAME = re.compile(r"TOKEN|PASSWORD|SECRET|PASSWD|API_KEY|PRIVATE", re.IGNORECASE)
 REQUIRED = ("db", "migrate", "api", "scheduler")
+
+
+def settings_from_environment(env: dict[str, str]) -> Settings:
+    """Build Settings the way a container does: from exactly these environment variables."""
+    saved = {k: v for k, v in os.environ.items() if k.startswith("MODNN_")}
+    try:
+        for key in saved:
+            del os.environ[key]
+        os.environ.update({k: v for k, v in env.items() if k.startswith("MODNN_")})
+        return Settings(_env_file=None)  # type: ignore[call-arg]
+    finally:
+        for key in [k for k in os.environ if k.startswith("MODNN_")]:
+            del os.environ[key]
+        os.environ.update(saved)
 
 
 @pytest.fixture(scope="module")
@@ -203,10 +218,8 @@ def test_settings_by_environment_only(services: dict[str, dict[str, Any]], doten
                 env["MODNN_DATABASE_URL"].startswith("postgresql://")
                 and "@db:5432/" in env["MODNN_DATABASE_URL"]
             )
-            # The service accepts this environment once the placeholder admin token is replaced.
-            values = {k[len("MODNN_") :].lower(): v for k, v in env.items() if k.startswith("MODNN_")}
-            values["admin_token"] = "a-real-token-of-enough-length-0123456789"
-            Settings(_env_file=None, **values)  # type: ignore[call-arg]
+            # The service reads this environment (as the container's) once the placeholder token is replaced.
+            settings_from_environment(env | {"MODNN_ADMIN_TOKEN": "a-real-token-of-enough-length-0123456789"})
     # Every variable the file interpolates is defined in .env.example or has a default.
     raw = COMPOSE_FILE.read_text()
     for var in compose.variables(raw):
@@ -249,7 +262,7 @@ def test_env_example_is_placeholders_refused_in_production(dotenv: dict[str, str
         if SECRET_NAME.search(key):
             assert value in ("change-me", "changethis"), f"{key}: .env.example holds placeholders only"
     with pytest.raises(ValidationError, match="MODNN_ADMIN_TOKEN is missing, a placeholder"):
-        Settings(_env_file=None, env="production", admin_token=dotenv["MODNN_ADMIN_TOKEN"])  # type: ignore[call-arg]
+        settings_from_environment(dotenv)
     assert ".env" in (DEPLOY / ".gitignore").read_text().split()
     assert ".env" in (DEPLOY / ".." / ".dockerignore").read_text().replace("**/", "").split()
 

@@ -127,7 +127,10 @@ def test_copied_paths_are_in_the_build_context() -> None:
 
 @pytest.mark.timeout(300)
 def test_the_wheel_carries_every_package_file(tmp_path: Path) -> None:
-    """The image installs the project non-editable: migrations and dashboard files must be in the wheel."""
+    """The image installs the project non-editable: migrations and dashboard files must be in the wheel.
+
+    Built as the image builds it (pip's build isolation: the build backend from pyproject.toml).
+    """
     proc = subprocess.run(
         [
             sys.executable,
@@ -135,7 +138,6 @@ def test_the_wheel_carries_every_package_file(tmp_path: Path) -> None:
             "pip",
             "wheel",
             "--no-deps",
-            "--no-build-isolation",
             "-w",
             str(tmp_path),
             str(ROOT),

@@ -472,7 +472,12 @@ def _row_counts(database: str) -> dict[str, int]:
                 "SELECT tablename FROM pg_tables WHERE schemaname = 'public' ORDER BY tablename"
             )
         ]
-        return {t: conn.execute(f'SELECT count(*) FROM "{t}"').fetchone()[0] for t in tables}
+        counts = {}
+        for table in tables:
+            row = conn.execute(f'SELECT count(*) FROM "{table}"').fetchone()
+            assert row is not None
+            counts[table] = int(row[0])
+        return counts
 
 
 def test_readme_backup_and_restore(topology: Topology, tmp_path: Path) -> None:
