@@ -38,6 +38,7 @@ from service.domain import forecasts as forecasts_domain
 from service.domain.errors import ErrorDetail, InvalidInputError
 from service.domain.frames import frame_for_building
 from service.storage.base import utcnow
+from service.storage.db import begin_write
 from service.storage.models import Building, Decision, Reading
 
 logger = logging.getLogger(__name__)
@@ -420,6 +421,10 @@ def decide(
 
 def record(session: Session, *, decision: DecisionResult) -> None:
     """Store the decision served (replacing an earlier answer for the same interval) and commit."""
+    # The request already read in a deferred transaction; upgrading it to a write on SQLite fails at
+    # once with "database is locked" while another writer (the training worker) holds the lock, instead
+    # of waiting on the busy timeout. begin_write starts a fresh BEGIN IMMEDIATE that queues.
+    begin_write(session)
     session.execute(
         delete(Decision).where(Decision.building_id == decision.building_id, Decision.ts == decision.timestamp)
     )
