@@ -374,6 +374,7 @@ def _model_metrics(m: dict[str, Any] | None) -> dict[str, Any] | None:
     gate = m.get("gate") or {}
     return {
         "version": m["version"],
+        "kind": m.get("kind"),
         "status": m.get("status"),
         **(m.get("metrics") or {}),
         "gate_passed": gate.get("passed"),
