@@ -188,6 +188,27 @@ def gate_report(
     return report
 
 
+def artifact_check(report: dict[str, Any], artifact: bytes) -> dict[str, Any]:
+    """Fail the gate report of a version whose artifact does not rebuild a finite model.
+
+    The metrics may have been computed before the weights went bad (or the bytes are wrong): what
+    the registry stores must be what the decision endpoint can load, or it is never promoted.
+    """
+    try:
+        load_checkpoint(artifact)
+    except Exception as exc:
+        check = CheckRecord("artifact", None, None, False, f"the stored artifact does not load: {exc}").to_dict()
+        return {**report, "checks": [*report["checks"], check], "passed": False}
+    return report
+
+
+def _check_policy_artifact(data: bytes) -> None:
+    """Raise if a control law's artifact does not load (non-finite weights, a frozen model that does not rebuild)."""
+    from service.ml.policy import load_policy
+
+    load_policy(data)
+
+
 # --- progress -----------------------------------------------------------------------------------------------
 
 
@@ -309,7 +330,8 @@ def _execute(sm: sessionmaker[Session], *, run_id: str, owner: str, settings: Se
         tm = train_and_evaluate(frame, kind, cfg, progress=progress.epoch)
         progress.stage("evaluating", kind=kind)
         report = gate_report(tm, frame, settings, champion, champion_error)
-        trained.append(Trained(kind=kind, model=tm, gate=report, artifact=tm.to_bytes()))
+        artifact = tm.to_bytes()
+        trained.append(Trained(kind=kind, model=tm, gate=artifact_check(report, artifact), artifact=artifact))
 
     progress.stage("gating")
     chosen = registry.choose_promotion(
@@ -326,6 +348,7 @@ def _execute(sm: sessionmaker[Session], *, run_id: str, owner: str, settings: Se
         progress.stage("training policy", kind=t.kind)
         try:
             t.policy_artifact, t.policy_metrics = train_policy(t.model, frame, building, settings, progress=progress.epoch)
+            _check_policy_artifact(t.policy_artifact)
         except LeaseLost:
             raise
         except Exception as exc:
