@@ -46,6 +46,7 @@ from torch import nn
 N_EXT = 4  # keep in step with service.ml.data.N_EXT
 N_INT = 3  # keep in step with service.ml.data.N_INT
 _POS_FLOOR = 1e-6  # added to exp(raw) so positivity is strict even if exp underflows
+_INIT_RATES = (0.01, 0.1, 0.01, 0.01)  # initial a_out, a_am, a_ma, a_mo per step (time constants of hours to a day)
 
 
 @dataclass
@@ -58,12 +59,16 @@ class ModelConfig:
     latent_size: int = 8  # ModNN: dimension of the latent heat fluxes q_ext, q_int, q_hvac
     envelope_nodes: int = 2  # ModNN: linear envelope states: 0 none, 1 air (a (Tout - T)), 2 air + mass
     max_envelope_rate: float = 0.1  # ModNN: bound of the outdoor and mass-side coupling rates per step
-    max_mass_rate: float = 0.4  # ModNN: bound of the air <- mass coupling rate per step (diag of A >= 0.5)
+    # ModNN: bound of the air <- mass coupling rate per step (diag of A >= 0.3). The EnergyPlus house gives
+    # back ~0.47 of a one-step HVAC impulse in the next step (ARX on 14-92 days: u_t 0.48, u_{t-1} -0.23
+    # degC/kW), more than the former bound 0.4 allowed (measured).
+    max_mass_rate: float = 0.6
     # ModNN: solar/internal/mass heat fluxes >= 0 (softplus); heat leaves only through the envelope
     # term and the HVAC. Without it the disturbance modules learn the controller's mean cooling
     # (closed-loop data) and the HVAC gain comes out ~3x too small (MMD 0.16 vs 0.03 on the RC fake).
     nonnegative_gains: bool = True
-    init_hvac_gain: float = 0.02  # ModNN: initial b.W_h, scaled-temp per scaled-u per step
+    init_hvac_gain: float = 0.02  # ModNN: initial b.W_h, scaled-temp per scaled-u per step (TrainConfig.linear_prior
+    # replaces it by the training data's least-squares estimate)
     lstm_hidden_size: int = 48  # LSTM: hidden size of encoder and decoder
     lstm_layers: int = 1  # LSTM: stacked layers
 
@@ -102,8 +107,8 @@ class ModNN(nn.Module):
         self.log_balance_b = nn.Parameter(torch.full((lat,), math.log(per)))
         # Linear envelope rates (per step) through sigmoids; initial values: a_out 0.01, a_am 0.1,
         # a_ma 0.01, a_mo 0.01 (time constants of hours to a day).
-        init = [0.01 / cfg.max_envelope_rate, 0.1 / cfg.max_mass_rate, 0.01 / cfg.max_envelope_rate,
-                0.01 / cfg.max_envelope_rate]
+        init = [_INIT_RATES[0] / cfg.max_envelope_rate, _INIT_RATES[1] / cfg.max_mass_rate,
+                _INIT_RATES[2] / cfg.max_envelope_rate, _INIT_RATES[3] / cfg.max_envelope_rate]
         self.envelope_raw = nn.Parameter(torch.tensor([math.log(p / (1 - p)) for p in init]))
         if cfg.envelope_nodes == 2:
             self.mass0 = nn.Linear(h, 1)  # initial mass temperature offset from the encoder state
@@ -114,6 +119,25 @@ class ModNN(nn.Module):
             for head in (self.head_ext, self.head_int, getattr(self, "head_mass", None)):
                 if head is not None:
                     nn.init.constant_(head.bias, -5.0)
+
+    @torch.no_grad()
+    def init_linear_prior(self, hvac_gain: float, air_mass_rate: float | None = None) -> None:
+        """Set the initial one-step HVAC gain b.W_h (scaled temp per scaled u per step, > 0) and, with the
+        2-node envelope, the initial air <- mass rate a_am (clipped into (0, 0.95 max_mass_rate)).
+
+        Only initial values: the sign structure (exp, sigmoid) is unchanged, so the guarantee holds.
+        """
+        assert math.isfinite(hvac_gain) and hvac_gain > 0, "hvac_gain must be finite and > 0"
+        per = math.log(math.sqrt(hvac_gain / self.cfg.latent_size))
+        self.log_hvac_w.fill_(per)
+        self.log_balance_b.fill_(per)
+        if air_mass_rate is not None and self.cfg.envelope_nodes == 2 and math.isfinite(air_mass_rate):
+            p = min(max(air_mass_rate / self.cfg.max_mass_rate, 0.01), 0.95)
+            self.envelope_raw[1] = math.log(p / (1 - p))
+
+    def init_envelope_rates(self) -> dict[str, float]:
+        """The initial values of the envelope rates per step (before training), by name."""
+        return dict(zip(("a_out", "a_am", "a_ma", "a_mo"), _INIT_RATES, strict=True))
 
     def hvac_w(self) -> torch.Tensor:
         return torch.exp(self.log_hvac_w) + _POS_FLOOR  # (L,) > 0
@@ -126,7 +150,8 @@ class ModNN(nn.Module):
         (state 0 = zone air, 1 = mass) and the outdoor coupling rates of air and mass per step.
 
         1 node: A = [[1 - a_out]]. 2 nodes: A = [[1 - a_out - a_am, a_am], [a_ma, 1 - a_ma - a_mo]].
-        Each rate is max_rate * sigmoid(raw), so every entry of A is >= 0 and its diagonal >= 0.5.
+        Each rate is max_rate * sigmoid(raw), so every entry of A is >= 0 and its diagonal
+        >= 1 - max_envelope_rate - max_mass_rate (0.3 by default) > 0.
         """
         n = self.cfg.envelope_nodes
         r = torch.sigmoid(self.envelope_raw)

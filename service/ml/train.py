@@ -6,6 +6,25 @@ trains on windows whose horizon lies in the training days (Adam, MSE on the
 scaled horizon, early stopping on the validation days, a max epoch count and
 a wall-time budget), restores the best epoch's weights and computes the
 metrics of service.ml.metrics on every test window.
+
+Linear prior of ModNN (``TrainConfig.linear_prior``, on by default). Before
+training, an ARX least-squares fit on the training rows (scaled units, inside
+contiguous segments)
+
+    T_t - T_{t-1} ~ c_u u_t + c_lag u_{t-1} + c_out (Tout_t - T_{t-1}) + solar_t + occupancy_t + sin/cos hour + 1
+
+gives the one-step HVAC gain c_u and the share of it the zone gives back in
+the next step, r = -c_lag / c_u. ModNN starts from b.W_h = c_u (its Jacobian
+diagonal) and a_am = r - a_out (a 2-node envelope returns a_out + a_am of an
+impulse in the next step). On closed-loop data u_t is decided from readings
+up to t-1, so it is uncorrelated with the step's own disturbance and the
+least-squares estimate is consistent. Why: with the default init (b.W_h 0.08
+degC/kW) and 14-21 days (3-5 optimiser steps per epoch, early stopping after
+20-30 epochs) ModNN ended at 0.12-0.19 degC/kW while the data says 0.45-0.49
+(ARX c_u on 14, 21, 30 and 92 days of the EnergyPlus summer: stable), and
+its MMD was 0.13-0.19. The prior only sets initial values: the sign
+structure, and hence TRV = 0, is unchanged. If c_u is not > 0 (no HVAC
+activity, too few rows) the defaults of ModelConfig stay.
 """
 
 from __future__ import annotations
@@ -73,6 +92,8 @@ class TrainConfig:
     val_fraction: float = 0.15  # last share of the remaining days used for early stopping
     max_cooling_w: float | None = None  # |u| of maximum cooling for TRV; None = largest training cooling
     mmd_max_points: int = M.MMD_MAX_POINTS  # subsample size of P and Q
+    # ModNN: start the HVAC gain and the air <- mass rate from the training rows' ARX fit (module docstring)
+    linear_prior: bool = True
     seed: int = 0  # torch and numpy seed (weights, shuffling, MMD test sequence)
     # torch intra-op threads during the run (restored after). 1 by default: on a shared 2-core machine
     # two OpenMP threads made a GRU batch 10-40x slower under contention (measured), one thread never did.
@@ -245,6 +266,35 @@ def prepare(frame: ReadingsFrame, cfg: TrainConfig) -> Prepared:
     return Prepared(split, sc, feat, tr, va, te)
 
 
+def arx_prior(frame: ReadingsFrame, prep: Prepared) -> dict[str, float] | None:
+    """ARX least squares on the training rows (module docstring), scaled units.
+
+    Returns {"hvac_gain": c_u, "giveback": -c_lag / c_u, "n_rows": n} or None if c_u is not finite and > 0
+    or there are fewer rows than 10 per regressor.
+    """
+    f = prep.features
+    idx = [np.arange(a + 1, min(b, prep.split.val_start)) for a, b in frame.segments()
+           if min(b, prep.split.val_start) - a >= 2]
+    i = np.concatenate(idx) if idx else np.zeros(0, dtype=np.int64)
+    x = np.stack([f.u[i], f.u[i - 1], f.ext[i, 0] - f.temp[i - 1], f.ext[i, 1], f.int_[i, 0], f.ext[i, 2],
+                  f.ext[i, 3], np.ones(len(i))], axis=1)
+    if len(i) < 10 * x.shape[1]:
+        return None
+    c = np.linalg.lstsq(x, f.temp[i] - f.temp[i - 1], rcond=None)[0]
+    if not (np.all(np.isfinite(c)) and c[0] > 0):
+        return None
+    return {"hvac_gain": float(c[0]), "giveback": float(-c[1] / c[0]), "n_rows": float(len(i))}
+
+
+def _apply_prior(model: nn.Module, prior: dict[str, float] | None) -> None:
+    if prior is None or not hasattr(model, "init_linear_prior"):
+        return
+    a_am = None
+    if prior["giveback"] > 0:
+        a_am = prior["giveback"] - model.init_envelope_rates()["a_out"]
+    model.init_linear_prior(prior["hvac_gain"], a_am if a_am is not None and a_am > 0 else None)
+
+
 def _batch_tensors(w: Windows) -> dict[str, torch.Tensor]:
     return M._tensors(w, torch.float32)
 
@@ -366,6 +416,8 @@ def _train_and_evaluate(frame: ReadingsFrame, kind: str, cfg: TrainConfig, progr
     prep = prepare(frame, cfg)
     mc = cfg.model
     model = build_model(kind, mc)
+    prior = arx_prior(frame, prep) if cfg.linear_prior and kind == "modnn" else None
+    _apply_prior(model, prior)
     t0 = time.monotonic()
     history = fit(model, make_windows(prep.features, prep.train_t0, mc.history_steps, mc.horizon_steps),
                   make_windows(prep.features, prep.val_t0, mc.history_steps, mc.horizon_steps),
@@ -375,5 +427,12 @@ def _train_and_evaluate(frame: ReadingsFrame, kind: str, cfg: TrainConfig, progr
     metrics = evaluate(model, frame, prep, cfg)
     metrics["fit_seconds"] = fit_s
     metrics["epochs"] = float(len(history))
+    if prior is not None:
+        sc = prep.scalers
+        metrics["prior_hvac_gain_c_per_kw"] = prior["hvac_gain"] * sc.temp_scale_c / sc.u_scale_w * 1000.0
+        metrics["prior_giveback"] = prior["giveback"]
+    if kind == "modnn":
+        g = float((model.hvac_w() * model.balance_b()).sum().detach())
+        metrics["hvac_gain_c_per_kw"] = g * prep.scalers.temp_scale_c / prep.scalers.u_scale_w * 1000.0
     return TrainedModel(model=model, kind=kind, config=cfg, scalers=prep.scalers, metrics=metrics,
                         history=history, data_window=_data_window(frame, prep.split, prep))
