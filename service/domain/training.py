@@ -266,6 +266,10 @@ def _enqueue_quietly(
 
 def claim_next(session: Session, *, owner: str, lease_s: float) -> TrainingRun | None:
     """Claim the oldest queued run for ``owner`` (status running, lease set, attempt + 1); or None."""
+    # A plain read first: an idle worker polls every second and should not take SQLite's write lock for it.
+    if session.scalars(select(TrainingRun.id).where(TrainingRun.status == "queued").limit(1)).first() is None:
+        session.rollback()
+        return None
     begin_write(session)
     postgres = session.get_bind().dialect.name == "postgresql"
     stmt = select(TrainingRun.id).where(TrainingRun.status == "queued").order_by(TrainingRun.created_at).limit(5)
@@ -372,8 +376,11 @@ def release(session: Session, *, run_id: str, owner: str, note: str) -> bool:
 def reap_expired(session: Session, *, max_attempts: int, now: datetime | None = None) -> list[tuple[str, str]]:
     """Re-queue (or fail, after ``max_attempts``) running runs whose lease expired; return (id, new status)."""
     now = now or utcnow()
-    begin_write(session)
     stmt = select(TrainingRun).where(TrainingRun.status == "running", TrainingRun.lease_expires_at < now)
+    if session.scalars(stmt.with_only_columns(TrainingRun.id).limit(1)).first() is None:
+        session.rollback()
+        return []  # the usual case, answered by a read without the write lock
+    begin_write(session)
     if session.get_bind().dialect.name == "postgresql":
         stmt = stmt.with_for_update(skip_locked=True)
     changed: list[tuple[str, str]] = []
