@@ -205,13 +205,13 @@ def _conflict(building_id: str, active: TrainingRun) -> ConflictError:
 def check_data_trigger(session: Session, *, building_id: str, settings: Settings) -> TrainingRun | None:
     """Queue a ``data`` run if the data trigger is due; return the building's active run (or None).
 
-    Cheap enough to call after every readings commit: three indexed lookups when nothing is due.
+    Cheap enough to call after every readings commit: two indexed lookups when nothing is due.
     """
-    active = get_active(session, building_id=building_id)
-    if active is not None:
-        return active
-    first, latest = readings_span(session, building_id=building_id)
+    # The newest run is the active one if there is any: no run can be queued while one is active.
     last = get_last(session, building_id=building_id)
+    if last is not None and last.status in ACTIVE_RUN_STATUSES:
+        return last
+    first, latest = readings_span(session, building_id=building_id)
     end = data_trigger_end(
         first_ts=first,
         latest_ts=latest,
