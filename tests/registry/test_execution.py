@@ -171,3 +171,25 @@ def test_too_little_data_fails_readably_and_leaves_the_champion(
     after = registry.get_champion(session, building_id=b.id)
     assert after is not None and (after.id, after.version, after.artifact) == (before.id, before.version, before.artifact)
     assert session.scalars(select(ModelVersion).where(ModelVersion.training_run_id == failed.id)).all() == []
+
+
+def test_a_champion_changed_during_the_run_is_not_overridden(
+    session: Session, engine: Engine, rc_records, loose: Settings, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from service.domain import training_worker
+
+    b = new_building(session)
+    ingest(session, b.id, rc_records)
+    run_in_process(engine, loose, b.id, ["modnn", "lstm"])  # v1 champion, v2 rejected
+
+    def admin_acts_meanwhile(tm, frame, building, settings, progress=None):  # type: ignore[no-untyped-def]
+        with make_sessionmaker(engine)() as s:
+            registry.promote(s, building_id=b.id, version=2, actor="admin", reason="meanwhile", force=True)
+        return b"policy", {"note": "fake"}
+
+    monkeypatch.setattr(training_worker, "train_policy", admin_acts_meanwhile)
+    run = run_in_process(engine, loose, b.id, ["modnn"])
+    vs = versions(session, b.id)
+    assert run.status == "succeeded" and run.result["promoted_version"] is None  # type: ignore[index]
+    assert (vs[2].status, vs[3].status) == ("champion", "candidate")
+    assert vs[3].status_reason is not None and "champion changed to v2 during the run" in vs[3].status_reason
