@@ -99,7 +99,7 @@ def create_app(settings: Settings, *, engine: Engine | None = None) -> FastAPI:
     app.state.sessionmaker = make_sessionmaker(engine)
     app.state.metrics = metrics
     app.state.head_revision = migrate.head_revision()
-    app.state.champions = decisions_domain.make_champion_cache()  # loaded control laws, by model version
+    app.state.champions = decisions_domain.make_champion_cache(app.state.sessionmaker)  # loaded control laws, by model version
     app.state.typical_days = decisions_domain.TypicalDayCache()
     app.state.model_cache = ModelCache()  # dashboard views: loaded model versions, by (building, version)
 

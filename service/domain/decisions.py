@@ -55,6 +55,7 @@ class FallbackReason:
     STALE_READING = "stale_reading"
     NO_CHAMPION = "no_champion"
     MODEL_UNAVAILABLE = "model_unavailable"
+    MODEL_LOADING = "model_loading"
     MISSING_INPUTS = "missing_inputs"
     INFERENCE_ERROR = "inference_error"
     INFERENCE_TIMEOUT = "inference_timeout"
@@ -118,33 +119,40 @@ class Controller:
 
 
 class ChampionCache:
-    """Per-process cache of loaded champions, keyed by (building, model version).
+    """Per-process cache of loaded champions, keyed by model version.
 
     Each decision asks the database for the champion's version (one indexed row);
     the artifact is loaded only when that version is new to this process, so a
-    promotion made by another replica is served from the next decision on. A
-    version that fails to load is remembered as failed for ``retry_s`` so a corrupt
-    artifact costs one load attempt, not one per request.
+    promotion made by another replica is served from the next decision on. Loading
+    (torch import, artifact decode: seconds under load, measured up to 37 s at load
+    average 8) runs in a background thread: a decision waits for it only within its
+    budget and otherwise falls back with ``model_loading``. A version that fails to
+    load is remembered as failed for ``retry_s`` so a corrupt artifact costs one load
+    attempt, not one per request.
     """
 
     def __init__(
         self,
         *,
         lookup: Callable[[Session, str], tuple[int, int] | None],
-        loader: Callable[[Session, int], Controller],
+        loader: Callable[[int], Controller],
         max_entries: int = 64,
         retry_s: float = 60.0,
     ) -> None:
         self._lookup = lookup  # (session, building_id) -> (model_version_id, version) | None
-        self._loader = loader  # (session, model_version_id) -> Controller
+        self._loader = loader  # (model_version_id) -> Controller, with a session of its own
         self._entries: OrderedDict[int, Controller] = OrderedDict()
         self._failed: dict[int, tuple[float, str]] = {}
+        self._loading: dict[int, concurrent.futures.Future[Controller | None]] = {}
         self._lock = threading.Lock()
+        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="modnn-load")
         self._max = max_entries
         self._retry_s = retry_s
 
-    def champion(self, session: Session, building_id: str) -> tuple[Controller | None, str | None]:
-        """Return (controller, None), or (None, fallback reason) when there is none usable."""
+    def champion(
+        self, session: Session, building_id: str, *, wait_s: float = 10.0
+    ) -> tuple[Controller | None, str | None]:
+        """Return (controller, None), or (None, fallback reason) when there is none usable within ``wait_s``."""
         found = self._lookup(session, building_id)
         if found is None:
             return None, f"{FallbackReason.NO_CHAMPION}: no model has passed the gate for this building yet"
@@ -156,19 +164,35 @@ class ChampionCache:
             failed = self._failed.get(mv_id)
             if failed is not None and time.monotonic() - failed[0] < self._retry_s:
                 return None, failed[1]
+            future = self._loading.get(mv_id)
+            if future is None:
+                future = self._pool.submit(self._load, mv_id, version, building_id)
+                self._loading[mv_id] = future
         try:
-            controller = self._loader(session, mv_id)
+            controller = future.result(timeout=max(wait_s, 0.0))
+        except concurrent.futures.TimeoutError:
+            return None, f"{FallbackReason.MODEL_LOADING}: champion v{version} is being loaded"
+        if controller is None:
+            with self._lock:
+                return None, self._failed[mv_id][1]
+        return controller, None
+
+    def _load(self, mv_id: int, version: int, building_id: str) -> Controller | None:
+        try:
+            controller = self._loader(mv_id)
         except Exception as exc:  # a corrupt or incompatible artifact must not take the endpoint down
             reason = f"{FallbackReason.MODEL_UNAVAILABLE}: champion v{version} could not be loaded ({exc})"
             logger.exception("champion v%s of building %s failed to load", version, building_id)
             with self._lock:
                 self._failed[mv_id] = (time.monotonic(), reason)
-            return None, reason
+                self._loading.pop(mv_id, None)
+            return None
         with self._lock:
             self._entries[mv_id] = controller
             while len(self._entries) > self._max:
                 self._entries.popitem(last=False)
-        return controller, None
+            self._loading.pop(mv_id, None)
+        return controller
 
 
 class TypicalDayCache:
@@ -321,6 +345,7 @@ def decide(
     budget_s: float,
 ) -> DecisionResult:
     """Decide the interval starting at ``at`` (UTC), falling back to the on-off rule when needed."""
+    deadline = time.monotonic() + budget_s  # loading the champion and inference share the budget
     since = at - RECENT
     rows = list(
         session.scalars(
@@ -343,7 +368,7 @@ def decide(
             f"{FallbackReason.STALE_READING}: the latest reading ({latest.ts.isoformat()}) is "
             f"{age.total_seconds() / 60:.0f} min old (limit {max_reading_age.total_seconds() / 60:.0f} min)"
         )
-    controller, why = cache.champion(session, building.id)
+    controller, why = cache.champion(session, building.id, wait_s=deadline - time.monotonic())
     if controller is None:
         return fallback(why or FallbackReason.NO_CHAMPION)
     if latest.ts != at:
@@ -363,7 +388,7 @@ def decide(
 
     future = _INFERENCE_POOL.submit(controller.plan, inputs)
     try:
-        power_w, temp_c = future.result(timeout=budget_s)
+        power_w, temp_c = future.result(timeout=max(deadline - time.monotonic(), 0.0))
     except concurrent.futures.TimeoutError:
         return fallback(f"{FallbackReason.INFERENCE_TIMEOUT}: the control law took longer than {budget_s * 1000:.0f} ms")
     except Exception as exc:
@@ -499,6 +524,11 @@ def load_controller(session: Session, model_version_id: int) -> Controller:
     return Controller(version=mv.version, history_steps=mc.history_steps, horizon_steps=mc.horizon_steps, plan=plan)
 
 
-def make_champion_cache() -> ChampionCache:
-    """Create the process's champion cache backed by the registry's tables."""
-    return ChampionCache(lookup=champion_ref, loader=load_controller)
+def make_champion_cache(sessionmaker: Callable[[], Session]) -> ChampionCache:
+    """Create the process's champion cache backed by the registry's tables (loads use their own session)."""
+
+    def loader(model_version_id: int) -> Controller:
+        with sessionmaker() as session:
+            return load_controller(session, model_version_id)
+
+    return ChampionCache(lookup=champion_ref, loader=loader)

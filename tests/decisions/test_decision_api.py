@@ -20,7 +20,7 @@ AT = T0 + timedelta(days=1)  # decisions after one day of readings
 
 
 def _cache(plan=None, *, fail: Exception | None = None, version: int = 3) -> ChampionCache:
-    def loader(_session, _mv_id):
+    def loader(_mv_id):
         if fail is not None:
             raise fail
         return Controller(version=version, history_steps=48, horizon_steps=96, plan=plan)
@@ -50,7 +50,7 @@ def test_no_readings_falls_back(client, make_building, app) -> None:
 
 
 def test_no_champion_falls_back_with_on_off_rule(client, make_building, app) -> None:
-    app.state.champions = ChampionCache(lookup=lambda _s, _b: None, loader=lambda *_: None)
+    app.state.champions = ChampionCache(lookup=lambda _s, _b: None, loader=lambda _id: None)
     b = make_building()
     # zone at 26 C, occupied -> above 24 + 0.25: the rule switches cooling on at full airflow
     _post_day(client, b, zone_temp_c=26.0, occupancy=1.0, supply_airflow_m3s=0.0)
@@ -63,7 +63,7 @@ def test_no_champion_falls_back_with_on_off_rule(client, make_building, app) -> 
 
 
 def test_fallback_holds_state_inside_the_band_and_uses_unoccupied_setpoint(client, make_building, app) -> None:
-    app.state.champions = ChampionCache(lookup=lambda _s, _b: None, loader=lambda *_: None)
+    app.state.champions = ChampionCache(lookup=lambda _s, _b: None, loader=lambda _id: None)
     b = make_building()
     _post_day(client, b, zone_temp_c=24.1, occupancy=1.0, supply_airflow_m3s=0.16)  # inside band, was on
     assert _decide(client, b).json()["supply_airflow_m3s"] == pytest.approx(0.16)
@@ -124,7 +124,7 @@ def test_bad_policy_outputs_fall_back(client, make_building, app, settings, plan
 def test_corrupt_champion_falls_back_and_is_not_reloaded_every_request(client, make_building, app) -> None:
     calls = []
 
-    def loader(_s, _id):
+    def loader(_id):
         calls.append(1)
         raise ValueError("checkpoint digest mismatch")
 
@@ -180,7 +180,7 @@ def test_forecasts_are_used_when_posted(client, make_building, app) -> None:
 
 
 def test_decisions_are_recorded_once_per_interval(client, make_building, app) -> None:
-    app.state.champions = ChampionCache(lookup=lambda _s, _b: None, loader=lambda *_: None)
+    app.state.champions = ChampionCache(lookup=lambda _s, _b: None, loader=lambda _id: None)
     b = make_building()
     _post_day(client, b)
     _decide(client, b)
@@ -205,3 +205,23 @@ def test_other_buildings_token_is_403(client, make_building) -> None:
     a, b = make_building(name="a"), make_building(name="b")
     r = client.get(b.url("/decision"), params={"at": AT.isoformat()}, headers=a.headers)
     assert r.status_code == 403
+
+
+def test_slow_champion_load_falls_back_then_serves_the_policy(client, make_building, app, settings) -> None:
+    settings.decision_budget_ms = 100.0
+
+    def slow_loader(_id):
+        time.sleep(0.5)  # a torch import and artifact decode on a busy machine
+        return Controller(version=4, history_steps=48, horizon_steps=96,
+                          plan=lambda i: (np.full(96, -500.0), np.full(96, 24.0)))
+
+    app.state.champions = ChampionCache(lookup=lambda _s, _b: (9, 4), loader=slow_loader)
+    b = make_building()
+    _post_day(client, b)
+    started = time.monotonic()
+    body = _decide(client, b).json()
+    assert time.monotonic() - started < 0.45  # answered within the budget, not after the load
+    assert body["source"] == "fallback" and body["reason"].startswith("model_loading")
+    time.sleep(0.6)
+    body = _decide(client, b).json()
+    assert body["source"] == "policy" and body["model_version"] == 4
