@@ -61,10 +61,11 @@ def _batch(start_step: int, rows: int) -> bytes:
 class Server:
     """A ``modnn serve`` child process on a free loopback port."""
 
-    def __init__(self, database_url: str) -> None:
+    def __init__(self, database_url: str, extra_env: dict[str, str] | None = None) -> None:
         self.port = _free_port()
         env = {k: v for k, v in os.environ.items() if not k.startswith("MODNN_")}
         env.update(MODNN_DATABASE_URL=database_url, MODNN_ADMIN_TOKEN=ADMIN_TOKEN, MODNN_ENV="production")
+        env.update(extra_env or {})
         self.proc = subprocess.Popen(
             [
                 sys.executable,

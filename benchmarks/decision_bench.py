@@ -1,0 +1,170 @@
+"""Decision latency through HTTP: a real ``modnn serve`` with a trained champion, 1 and 16 clients.
+
+    python -m benchmarks.decision_bench                  # SQLite and Postgres
+    python -m benchmarks.decision_bench --backend sqlite --requests 200
+
+Set-up (not timed): two weeks of EnergyPlus testbed readings (baseline on-off,
+Denver) are posted through the API; the data trigger queues the first training
+run, whose champion (tiny training settings and an open gate: this measures
+serving, not model quality) is waited for. Then ``GET /decision`` for the
+interval after the last reading is asked ``--requests`` times per client over
+keep-alive connections, and ``GET /healthz`` of the same server the same way:
+the ratio says what the decision costs beyond the HTTP stack. Each decision
+is a real one: reads, champion lookup, policy inference, the stored record.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import csv
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+
+from benchmarks.ingest_bench import ADMIN_TOKEN, DEFAULT_POSTGRES_URL, Server, _postgres_database
+
+ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
+SERVER_ENV = {
+    "MODNN_SCHEDULER_IN_PROCESS": "true",
+    "MODNN_GATE_MMD_MAX": "10",
+    "MODNN_GATE_MAE_MAX_C": "10",
+    "MODNN_TRAINING_KINDS": "modnn",
+    "MODNN_TRAINING_MAX_EPOCHS": "3",
+    "MODNN_POLICY_MAX_EPOCHS": "3",
+    "MODNN_RATE_LIMIT_PER_S": "0",
+}
+
+
+def _testbed_readings(tmp: Path) -> list[dict]:
+    out = tmp / "bl"
+    subprocess.run(
+        [sys.executable, "-m", "simulator_bridge.cli", "run", "--controller", "baseline", "--start", "2017-06-01",
+         "--end", "2017-06-14", "--out", str(out), "--quiet"],
+        check=True, stdout=subprocess.DEVNULL,
+    )
+    with open(out / "readings.csv") as f:
+        return [{k: (v if k == "timestamp" else float(v)) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def _setup(http: httpx.Client, rows: list[dict]) -> tuple[str, dict[str, str], str]:
+    b = http.post("/v1/buildings", json={"name": "bench", "timezone": "Etc/GMT+7"}, headers=ADMIN)
+    b.raise_for_status()
+    bid, gw = b.json()["id"], {"Authorization": f"Bearer {b.json()['gateway_token']}"}
+    run = None
+    for i in range(0, len(rows), 1000):
+        r = http.post(f"/v1/buildings/{bid}/readings", json={"readings": rows[i : i + 1000]}, headers=gw)
+        r.raise_for_status()
+        run = r.json().get("training_run") or run
+    if run is None:
+        raise SystemExit("the data trigger queued no training run")
+    deadline = time.monotonic() + 900
+    while time.monotonic() < deadline:
+        status = http.get(f"/v1/training-runs/{run['id']}", headers=ADMIN).json()["status"]
+        if status in ("succeeded", "failed"):
+            break
+        time.sleep(1)
+    models = http.get(f"/v1/buildings/{bid}/models", headers=ADMIN).json()["models"]
+    if not any(m["status"] == "champion" for m in models):
+        raise SystemExit(f"no champion after the training run ({status})")
+    at = rows[-1]["timestamp"]
+    # Warm up: the first decision loads the champion in the background.
+    for _ in range(100):
+        if http.get(f"/v1/buildings/{bid}/decision", params={"at": at}, headers=gw).json()["source"] == "policy":
+            break
+        time.sleep(0.2)
+    return bid, gw, at
+
+
+def _latencies(base: str, path: str, params: dict, headers: dict, clients: int, requests: int) -> list[float]:
+    def client_loop(_: int) -> list[float]:
+        out = []
+        with httpx.Client(base_url=base, timeout=30) as http:
+            for _ in range(requests):
+                t = time.perf_counter()
+                r = http.get(path, params=params, headers=headers)
+                out.append((time.perf_counter() - t) * 1000)
+                if r.status_code != 200:
+                    raise SystemExit(f"{path}: {r.status_code} {r.text[:300]}")
+        return out
+
+    with concurrent.futures.ThreadPoolExecutor(clients) as pool:
+        return [x for part in pool.map(client_loop, range(clients)) for x in part]
+
+
+def _pct(xs: list[float], q: float) -> float:
+    xs = sorted(xs)
+    return xs[min(len(xs) - 1, int(round(q * (len(xs) - 1))))]
+
+
+def bench(database_url: str, rows: list[dict], *, requests: int) -> dict:
+    server = Server(database_url, extra_env=SERVER_ENV)
+    try:
+        with httpx.Client(base_url=server.base, timeout=60) as http:
+            bid, gw, at = _setup(http, rows)
+            sources = set()
+            result = {}
+            for clients in (1, 16):
+                n = requests if clients == 1 else max(requests // 4, 20)
+                dec = _latencies(server.base, f"/v1/buildings/{bid}/decision", {"at": at}, gw, clients, n)
+                triv = _latencies(server.base, "/healthz", {}, {}, clients, n)
+                sources.add(http.get(f"/v1/buildings/{bid}/decision", params={"at": at}, headers=gw).json()["source"])
+                result[f"{clients}_clients"] = {
+                    "decision_p50_ms": round(statistics.median(dec), 2),
+                    "decision_p99_ms": round(_pct(dec, 0.99), 2),
+                    "healthz_p50_ms": round(statistics.median(triv), 2),
+                    "healthz_p99_ms": round(_pct(triv, 0.99), 2),
+                    "ratio_p50": round(statistics.median(dec) / statistics.median(triv), 1),
+                    "requests": len(dec),
+                }
+                print(f"  {clients:>2} clients: {result[f'{clients}_clients']}", flush=True)
+            result["sources"] = sorted(sources)
+            return result
+    finally:
+        server.stop()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--backend", choices=["sqlite", "postgres", "both"], default="both")
+    parser.add_argument("--requests", type=int, default=300, help="requests per client with 1 client")
+    parser.add_argument("--postgres-url", default=DEFAULT_POSTGRES_URL)
+    parser.add_argument("--json", help="write the results to this file")
+    args = parser.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = _testbed_readings(Path(tmp))
+        summary = {}
+        for backend in (["sqlite", "postgres"] if args.backend == "both" else [args.backend]):
+            print(f"{backend}:", flush=True)
+            if backend == "sqlite":
+                summary[backend] = bench(f"sqlite:///{tmp}/bench.db", rows, requests=args.requests)
+            else:
+                import psycopg
+
+                url, conninfo = _postgres_database(args.postgres_url)
+                try:
+                    summary[backend] = bench(url, rows, requests=args.requests)
+                finally:
+                    name = url.rsplit("/", 1)[1]
+                    with psycopg.connect(conninfo, autocommit=True) as conn:
+                        conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+    print("\n| backend | clients | decision p50 ms | decision p99 ms | /healthz p50 ms | ratio p50 |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for backend, res in summary.items():
+        for clients in (1, 16):
+            r = res[f"{clients}_clients"]
+            print(f"| {backend} | {clients} | {r['decision_p50_ms']} | {r['decision_p99_ms']} | {r['healthz_p50_ms']} | "
+                  f"{r['ratio_p50']} |")
+    if args.json:
+        Path(args.json).write_text(json.dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
