@@ -6,7 +6,10 @@ Checks (DESIGN.md "Registry and gates"), each a CheckRecord:
   by default; the TRV is computed in float64 and is exactly 0 for ModNN, so no
   epsilon is needed).
 - ``mmd`` <= ``mmd_max`` (default 0.12, calibrated on the RC fake and the
-  EnergyPlus summer: see README "Models and consistency metrics").
+  EnergyPlus summer: see README "Models and consistency metrics"). With the
+  linear prior of service.ml.train, ModNN on the first 14 and 21 days scores
+  0.05-0.08 (seeds 0, 1); the estimator's own noise at that test size is
+  <= 0.07 (tests/ml/test_prior.py), so the threshold was kept.
 - ``mae_c`` <= ``mae_max_c`` (default 1.0 degC; the paper's ModNN has 0.75).
 - ``champion_mae``: with a champion's MAE on the same test window, the
   candidate's MAE may be worse by at most ``champion_margin_c`` (default

@@ -50,7 +50,7 @@ def test_prior_sets_the_initial_gain_and_keeps_the_sign_structure(rc_frame):
     assert (a >= 0).all() and (torch.diagonal(a) > 0).all()
     # A huge give-back is clipped inside the rate bound, never past it.
     model.init_linear_prior(0.1, air_mass_rate=5.0)
-    assert float(model.envelope()[0][0, 1]) < model.cfg.max_mass_rate
+    assert float(model.envelope()[0][0, 1].detach()) < model.cfg.max_mass_rate
 
 
 def test_no_prior_without_hvac_activity():
