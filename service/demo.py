@@ -61,7 +61,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weather", default="usa_co_denver", help="bundled TMY3 climate (default usa_co_denver)")
     parser.add_argument("--first-training-days", type=int, default=14, help="days of readings before the first run")
     parser.add_argument("--retrain-every-days", type=int, default=7, help="retrain after this many new days")
-    parser.add_argument("--kinds", default="modnn,lstm", help="model kinds per training run (default modnn,lstm)")
+    parser.add_argument("--kinds", default="modnn", help="model kinds of the loop's training runs (default modnn)")
+    parser.add_argument(
+        "--challenger",
+        default="lstm",
+        help="after the loop, train this kind on the first champion's data window through the API, for the "
+        "paper's comparison (default lstm; 'none' to skip)",
+    )
     parser.add_argument("--max-epochs", type=int, default=None, help="cap training epochs (default: the service's)")
     parser.add_argument("--max-train-seconds", type=float, default=None, help="cap training wall time per model")
     parser.add_argument("--port", type=int, default=0, help="service port (default: a free one)")
@@ -185,6 +191,8 @@ def run(args: argparse.Namespace) -> int:
         if controlled.returncode != 0:
             print(f"modnn demo: the service-controlled run failed (exit {controlled.returncode})", file=sys.stderr)
             return 1
+        if args.challenger != "none":
+            _train_challenger(api, bid, admin_h, args.challenger)
         state = _collect(api, bid, admin_h, weather.location.tzinfo)
         if not args.no_report_figures:
             state["figures"] = _figures(api, bid, admin_h, state, out)
@@ -211,6 +219,37 @@ def run(args: argparse.Namespace) -> int:
     print(_summary(report), file=sys.stderr)
     print(f"report: {out / 'report.md'}; kpis: {out / 'kpis.json'}; wall {wall_s / 60:.1f} min", file=sys.stderr)
     return 0
+
+
+def _reference_modnn(models: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The ModNN the paper's table shows: the first one promoted, else the newest one."""
+    modnn = sorted((m for m in models if m.get("kind") == "modnn"), key=lambda m: m["version"])
+    promoted = [m for m in modnn if m.get("promoted_at")]
+    return promoted[0] if promoted else (modnn[-1] if modnn else None)
+
+
+def _train_challenger(api: httpx.Client, bid: str, admin_h: dict[str, str], kind: str) -> None:
+    """Train ``kind`` on the reference ModNN's data window (same data, same test days) and wait for it."""
+    models = _check(api.get(f"/v1/buildings/{bid}/models", headers=admin_h))["models"]
+    ref = _reference_modnn(models)
+    if ref is None:
+        print("no ModNN version to compare a challenger with", file=sys.stderr)
+        return
+    run = _check(
+        api.post(
+            f"/v1/buildings/{bid}/training-runs",
+            json={"kinds": [kind], "data_start": ref["data_start"], "data_end": ref["data_end"]},
+            headers=admin_h,
+        )
+    )
+    print(f"challenger: training {kind} on the data of ModNN v{ref['version']} (run {run['id']})", file=sys.stderr)
+    deadline = time.monotonic() + 1800
+    while time.monotonic() < deadline:
+        status = _check(api.get(f"/v1/training-runs/{run['id']}", headers=admin_h))["status"]
+        if status in ("succeeded", "failed"):
+            print(f"challenger run {status}", file=sys.stderr)
+            return
+        time.sleep(1)
 
 
 def _collect(api: httpx.Client, bid: str, admin_h: dict[str, str], tz: dt.tzinfo) -> dict[str, Any]:
@@ -246,9 +285,12 @@ def _collect(api: httpx.Client, bid: str, admin_h: dict[str, str], tz: dt.tzinfo
 
 
 def _best(models: list[dict[str, Any]], kind: str) -> dict[str, Any] | None:
-    """The first version of a kind (the paper compares models trained on the same data)."""
+    """The version of a kind the paper's table shows: the reference ModNN, and the newest LSTM
+    (the challenger trained on the reference ModNN's data window)."""
+    if kind == "modnn":
+        return _reference_modnn(models)
     of_kind = [m for m in models if m.get("kind") == kind]
-    return min(of_kind, key=lambda m: m["version"]) if of_kind else None
+    return max(of_kind, key=lambda m: m["version"]) if of_kind else None
 
 
 def _figures(api: httpx.Client, bid: str, admin_h: dict[str, str], state: dict[str, Any], out: Path) -> dict[str, str]:
@@ -452,7 +494,8 @@ def _report_md(args: argparse.Namespace, r: dict[str, Any], state: dict[str, Any
         f"First policy decision: {r['first_policy_decision']}; compared days: {r['compared_days']} "
         f"({c['days']} days). Decisions by source: {r['decisions']['by_source']}.",
         "",
-        "## Models (first version of each kind, 96-step-ahead on the held-out test days)",
+        "## Models (the first promoted ModNN, and the LSTM trained on its data window; 96-step-ahead on the "
+        "held-out test days)",
         "",
         "| metric | ModNN (this run) | ModNN (paper) | LSTM (this run) | LSTM (paper) |",
         "| --- | --- | --- | --- | --- |",
