@@ -78,3 +78,31 @@ def test_comfort_band_and_peak_price(rc_frame, trained_modnn):
     np.testing.assert_array_equal(up[0], np.where(occ, 24.0, 32.0))
     x = policy_inputs(w, up, pr, cfg, 20.0, 10.0)
     assert x.shape == (1, 2 * 48 + 5 * 96 + 2)
+
+
+def test_forecast_inputs_are_the_served_ones(rc_frame, trained_modnn):
+    """Training/evaluation inputs built like decisions._horizon_inputs: typical day, conservative mask, expected occupancy."""
+    from service.control import forecast as fc
+    from service.ml.policy import forecast_inputs, typical_occupancy
+
+    cfg = PolicyConfig()
+    prob = typical_occupancy(rc_frame, 0, len(rc_frame))
+    assert prob.shape == (96,) and np.nanmax(prob) <= 1.0
+    w = trained_modnn.windows(rc_frame, np.array([47]))  # decision at 12:00 local: first step starts 12:00
+    w_in, up, pr = forecast_inputs(w, prob, cfg)
+    slots = (48 + np.arange(96)) % 96
+    mask = fc.occupied_mask(prob, slots)
+    np.testing.assert_array_equal(up[0], np.where(mask, 24.0, 32.0))
+    np.testing.assert_allclose(w_in.fut_int[0, :, 0], np.nan_to_num(prob[slots], nan=1.0))
+    np.testing.assert_array_equal(pr, comfort_and_price(w, cfg)[1])
+    np.testing.assert_array_equal(w.fut_int[..., 1:], w_in.fut_int[..., 1:])  # time features untouched
+
+
+def test_loss_has_a_linear_energy_term():
+    from service.ml.policy import policy_loss
+
+    cfg = PolicyConfig(w_energy=1.0, w_energy_linear=2.0, lower_c=None)
+    u = torch.full((1, 4), -3000.0)  # 3 kW at COP 3 -> 1 (price 1) and 3 (price 3)
+    price = torch.tensor([[1.0, 1.0, 3.0, 3.0]])
+    loss = policy_loss(u, torch.full((1, 4), 20.0), torch.full((1, 4), 24.0), price, cfg)
+    assert float(loss) == pytest.approx((1 + 1 + 9 + 9) / 4 + 2.0 * (1 + 1 + 3 + 3) / 4)
