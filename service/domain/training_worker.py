@@ -36,6 +36,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.config import Settings
 from service.domain import registry, training
+from service.domain.frames import frame_for_building
 from service.ml.data import NUMERIC_COLUMNS, DataError, ReadingsFrame, time_split, window_starts
 from service.ml.gate import GateThresholds, evaluate_gate
 from service.ml.metrics import CheckRecord, accuracy
@@ -105,15 +106,7 @@ def frame_of(rows: Sequence[Reading], timezone: str) -> ReadingsFrame:
     """Build the model's frame from stored readings, on the building's local clock (per-row UTC offset)."""
     if not rows:
         raise DataError("no readings in the run's data window")
-    tz = ZoneInfo(timezone)
-    secs = np.fromiter((int(r.ts.timestamp()) for r in rows), dtype=np.int64, count=len(rows))
-    offsets = np.fromiter(
-        (int(r.ts.astimezone(tz).utcoffset().total_seconds() // 60) for r in rows),  # type: ignore[union-attr]
-        dtype=np.int64,
-        count=len(rows),
-    )
-    cols = {c: np.fromiter((getattr(r, c) for r in rows), dtype=np.float64, count=len(rows)) for c in NUMERIC_COLUMNS}
-    return ReadingsFrame(timestamps_utc=secs.astype("datetime64[s]"), utc_offset_min=offsets, **cols)
+    return frame_for_building(rows, ZoneInfo(timezone))
 
 
 def data_digest(rows: Sequence[Reading]) -> str:
