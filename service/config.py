@@ -31,7 +31,9 @@ MODEL_KINDS = ("modnn", "lstm")
 class Settings(BaseSettings):
     """Settings of one service process; every field is ``MODNN_<FIELD>`` in the environment."""
 
-    model_config = SettingsConfigDict(env_prefix="MODNN_", env_file=".env", extra="ignore")
+    # hide_input_in_errors: a refused setting must not print the input (the admin token, a database
+    # URL with its password) into the error that `modnn serve` writes to its log.
+    model_config = SettingsConfigDict(env_prefix="MODNN_", env_file=".env", extra="ignore", hide_input_in_errors=True)
 
     # --- process ---------------------------------------------------------------------------
     env: Literal["development", "production"] = "development"
