@@ -38,7 +38,7 @@ def list_buildings(
     principal: PrincipalDep,
     session: SessionDep,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0,
 ) -> BuildingsPublic:
     """Retrieve buildings: all for the admin, its own for a gateway."""
     if principal.is_admin:

@@ -104,7 +104,7 @@ def buildings_overview(
     session: SessionDep,
     settings: SettingsDep,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0,
 ) -> OverviewPublic:
     """Retrieve every building's status, champion version, last reading age and last day's decisions."""
     now = datetime.now(UTC)

@@ -24,7 +24,7 @@ from service.domain import model_views, registry
 
 router = APIRouter(prefix="/v1/buildings/{building_id}", tags=["models"])
 
-Version = Annotated[int, Path(ge=1, description="Model version number of the building")]
+Version = Annotated[int, Path(ge=1, le=2**31 - 1, description="Model version number of the building")]
 Window = Annotated[
     int | None, Query(ge=0, description="0-based index among the version's test windows (default: the last)")
 ]

@@ -53,7 +53,7 @@ def list_training_runs(
     _admin: AdminDep,
     session: SessionDep,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0,
 ) -> TrainingRunsPublic:
     """Retrieve the building's training runs, newest first (admin)."""
     runs = training.get_all(session, building_id=building.id, limit=limit, offset=offset)
