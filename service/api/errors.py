@@ -169,6 +169,13 @@ async def _request_validation_error(_request: Request, exc: Exception) -> JSONRe
 
 async def _http_error(_request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
+    if exc.status_code == 400 and isinstance(exc.__cause__, UnicodeDecodeError):
+        # FastAPI answers 400 for a body that is not UTF-8, but 422 for one that is not JSON: both
+        # are an invalid JSON body to a client, so they get the same documented answer.
+        reason = f"invalid JSON: the body is not UTF-8 text ({exc.__cause__.reason} at byte {exc.__cause__.start})"
+        return error_response(
+            422, "validation_error", "1 invalid field(s) in request; nothing was written", [ErrorDetail(reason=reason).as_dict()]
+        )
     code = CODE_BY_STATUS.get(exc.status_code, "http_error")
     message = exc.detail if isinstance(exc.detail, str) else code.replace("_", " ")
     return error_response(exc.status_code, code, message, headers=exc.headers)
