@@ -21,7 +21,9 @@ from service.domain.errors import ErrorDetail, InvalidInputError
 router = APIRouter(prefix="/v1/buildings/{building_id}/forecasts", tags=["forecasts"])
 
 
-@router.post("", response_model=ForecastIngestPublic, responses=error_responses(401, 403, 404, 413, 422, 503))
+@router.post(
+    "", response_model=ForecastIngestPublic, responses=error_responses(401, 403, 404, 413, 422, 429, 503)
+)
 def post_forecast(
     building: BuildingAccessDep,
     _rows: ForecastRowLimitDep,

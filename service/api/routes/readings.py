@@ -29,7 +29,9 @@ router = APIRouter(prefix="/v1/buildings/{building_id}/readings", tags=["reading
 MAX_PAGE_ROWS = 10_000
 
 
-@router.post("", response_model=ReadingIngestPublic, responses=error_responses(401, 403, 404, 413, 422, 503))
+@router.post(
+    "", response_model=ReadingIngestPublic, responses=error_responses(401, 403, 404, 413, 422, 429, 503)
+)
 def post_readings(
     building: BuildingAccessDep,
     _rows: ReadingsRowLimitDep,
