@@ -1,23 +1,17 @@
 """End to end over HTTP on the EnergyPlus testbed: two weeks of readings, one training run, the gate's verdicts.
 
 The readings come from the real testbed (``modnn-bridge run --controller baseline``, June 1-16,
-seed 0: 16 days to 06-17 00:00) and are posted through the API; the reading that completes them
-fires the data trigger in the same request, and the in-process scheduler's worker (a real child
-process, as in ``modnn serve`` on SQLite) trains ModNN and the LSTM with the default training
-config and is judged by the default gate.
+seed 0: 16 days to 06-17 00:00) and are posted through the API; the reading that completes 14 days
+(``first_training_days``' default) fires the data trigger in the request that brings it, and the
+in-process scheduler's worker (a real child process, as in ``modnn serve`` on SQLite) trains ModNN
+and the LSTM on exactly those 14 days, judged by the default gate. Training is capped by epochs
+(30, and the control law 20) with no binding wall budget, so the result does not depend on how busy
+the machine is.
 
-What the gate says here (measured, default TrainConfig, one torch thread):
-
-| days | ModNN MAE / MMD | LSTM MAE / TRV+ / TRV- / MMD |
-|---|---|---|
-| 14 | 0.597 / 0.127 (rejected: MMD > 0.12) | 0.496 / 0 / 0 / 0.138 |
-| 15 | 0.608 / 0.117 | 0.575 / 0 / 0 / 0.129 |
-| 16 | 0.546 / 0.118 | 0.593 / 0 / 0 / 0.129 |
-
-So the test trains on the 16 days (``first_training_days=16``): ModNN TRV+ = TRV- = 0 and passes,
-champion with its control law. The LSTM's TRV is 0 on these short subsets too (README "Models and
-consistency metrics": it shows on the full summer); it is rejected on MMD, and the test asserts
-what the gate named rather than TRV.
+Measured on these 14 days (30 epochs): ModNN MAE 0.415 degC, TRV+ = TRV- = 0, MMD 0.057: champion
+with its control law. LSTM MAE 0.421, TRV+ = TRV- = 0, MMD 0.146: rejected on MMD. The LSTM's TRV
+is 0 on these short subsets (README "Models and consistency metrics": it shows on the full summer),
+so the test asserts what the gate named rather than TRV.
 """
 
 from __future__ import annotations
@@ -62,7 +56,10 @@ def testbed_readings(tmp_path_factory: pytest.TempPathFactory) -> list[dict[str,
 @pytest.fixture
 def served(settings_factory: Callable[..., Settings], engine: Engine) -> Iterator[TestClient]:
     """The app with the in-process scheduler (triggers + worker), default training and gate."""
-    settings = settings_factory(scheduler_in_process=True, worker_poll_s=0.2, first_training_days=16)
+    settings = settings_factory(
+        scheduler_in_process=True, worker_poll_s=0.2, first_training_days=14,
+        training_max_epochs=30, training_max_seconds=600.0, policy_max_epochs=20, policy_max_seconds=600.0,
+    )
     with TestClient(create_app(settings, engine=engine)) as client:
         yield client
 
@@ -76,10 +73,11 @@ def test_two_weeks_of_testbed_readings_train_a_modnn_champion_and_reject_the_lst
     gateway = {"Authorization": f"Bearer {building['gateway_token']}"}
     base = f"/v1/buildings/{building['id']}"
 
-    # The 16 days complete at the last reading: that batch reports the run it queued.
-    first = served.post(f"{base}/readings", json={"readings": testbed_readings[:-1]}, headers=gateway)
+    # 14 days complete at the 1344th reading: the batch that brings it reports the run it queued,
+    # which trains on exactly the first 14 days although the batch goes on for two more.
+    first = served.post(f"{base}/readings", json={"readings": testbed_readings[: 14 * 96 - 1]}, headers=gateway)
     assert first.json()["training_run"] is None
-    second = served.post(f"{base}/readings", json={"readings": testbed_readings[-1:]}, headers=gateway)
+    second = served.post(f"{base}/readings", json={"readings": testbed_readings[14 * 96 - 1 :]}, headers=gateway)
     run_ref = second.json()["training_run"]
     assert run_ref is not None and run_ref["status"] in ("queued", "running")
     conflict = served.post(f"{base}/training-runs", json={}, headers=ADMIN)
@@ -96,9 +94,9 @@ def test_two_weeks_of_testbed_readings_train_a_modnn_champion_and_reject_the_lst
             break
         time.sleep(0.2)
     assert run["status"] == "succeeded", run
-    # The data window ends at the reading that fired the trigger (06-17 00:00 local).
-    assert run["trigger"] == "data" and run["data_end"] == "2017-06-17T07:00:00Z"
-    assert run["result"]["n_readings"] == 16 * 96
+    # The data window ends at the reading that completed the 14 days (06-15 00:00 local).
+    assert run["trigger"] == "data" and run["data_end"] == "2017-06-15T07:00:00Z"
+    assert run["result"]["n_readings"] == 14 * 96
     assert "training modnn" in stages and "training lstm" in stages and stages[-1] == "done", stages
 
     models = {m["kind"]: m for m in served.get(f"{base}/models", headers=ADMIN).json()["models"]}
