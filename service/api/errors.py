@@ -169,10 +169,17 @@ async def _request_validation_error(_request: Request, exc: Exception) -> JSONRe
 
 async def _http_error(_request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
-    if exc.status_code == 400 and isinstance(exc.__cause__, UnicodeDecodeError):
-        # FastAPI answers 400 for a body that is not UTF-8, but 422 for one that is not JSON: both
-        # are an invalid JSON body to a client, so they get the same documented answer.
-        reason = f"invalid JSON: the body is not UTF-8 text ({exc.__cause__.reason} at byte {exc.__cause__.start})"
+    cause = exc.__cause__
+    if exc.status_code == 400 and isinstance(cause, ValueError | RecursionError):
+        # FastAPI answers 422 for a body that is not JSON, but 400 when the decoder fails otherwise
+        # (not UTF-8, nested too deeply, an integer of more than 4300 digits): all are an invalid
+        # JSON body to a client, so they get the same documented answer.
+        if isinstance(cause, UnicodeDecodeError):
+            reason = f"invalid JSON: the body is not UTF-8 text ({cause.reason} at byte {cause.start})"
+        elif isinstance(cause, RecursionError):
+            reason = "invalid JSON: nested too deeply"
+        else:
+            reason = f"invalid JSON: {cause}"
         return error_response(
             422, "validation_error", "1 invalid field(s) in request; nothing was written", [ErrorDetail(reason=reason).as_dict()]
         )
