@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test lint bench clean
+.PHONY: venv demo test lint bench soak clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -27,6 +27,11 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.run --out benchmarks/results.json
+
+# 10-minute soak: 20 gateways posting readings and asking for decisions every 0.5 s against a real
+# modnn serve on loopback; server RSS and latency at the start and the end (docs/reliability.md).
+soak: $(STAMP)
+	$(BIN)/python -m benchmarks.soak --duration 600 --json out/soak.json
 
 clean:
 	rm -rf $(VENV) out .pytest_cache
