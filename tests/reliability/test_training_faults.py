@@ -85,6 +85,7 @@ def new_versions(session: Session, building_id: str) -> list[ModelVersion]:
     return [mv for mv in registry.get_all(session, building_id=building_id) if mv.version > 1]
 
 
+@pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)  # backend-independent; the run writes on both elsewhere
 def test_weights_that_diverge_to_nan_in_training_are_rejected(
     session: Session, engine: Engine, champion: Any, settings_factory: Callable[..., Settings],
     monkeypatch: pytest.MonkeyPatch,
@@ -110,6 +111,7 @@ def test_weights_that_diverge_to_nan_in_training_are_rejected(
         load_checkpoint(mv.artifact)  # the stored artifact would be refused on load too
 
 
+@pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)
 def test_weights_that_go_nan_after_a_passing_evaluation_are_never_promoted(
     session: Session, engine: Engine, champion: Any, settings_factory: Callable[..., Settings],
     monkeypatch: pytest.MonkeyPatch,
