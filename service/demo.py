@@ -30,6 +30,7 @@ import logging
 import os
 import secrets
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -138,6 +139,8 @@ def run(args: argparse.Namespace) -> int:
     from simulator_bridge import kpis as bridge_kpis
     from simulator_bridge.weather import read_epw, resolve_weather
 
+    # A SIGTERM must still stop the service and bridge processes this harness started (finally blocks).
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     started = time.monotonic()
     out = Path(args.out)
     if out.exists():
@@ -166,7 +169,7 @@ def run(args: argparse.Namespace) -> int:
     admin_h = {"Authorization": f"Bearer {admin}"}
 
     print(f"modnn demo: {args.weather} {args.start}..{args.end} seed {args.seed} -> {out}", file=sys.stderr)
-    baseline = subprocess.Popen(
+    baseline = subprocess.Popen(  # noqa: SIM115 (waited for below)
         [*_bridge_cmd(args, "baseline", out / "baseline"), "--quiet"],
         stdout=subprocess.DEVNULL,
         stderr=(out / "baseline.log").open("w"),
