@@ -35,6 +35,14 @@ marginal cost at u = 0, so the policy cooled a little everywhere, all day (0.11 
 = +110 %, peak-window max 1227 W). w_energy_linear = 1: +57 %, 1210 W; 3: -4 % energy but 2.25
 degC*h/day; 2 with an effective peak price of 6: 1.6 degC*h/day, +15 % energy, peak-window max 209 W
 (-86 %, mean peak-window cooling -92 %): it pre-cools before 15:00 and coasts through the peak.
+Defaults w_energy_linear = 1, comfort_margin_c = 0.3: 0.39 degC*h/day, +90 %, 320 W (pre-cools at 1.2 kW).
+
+The frozen model is optimistic: in the closed-loop EnergyPlus demo (Denver June, 14-28-day champions,
+13 days after the first; baseline 129.6 degC*h occupied violation, 271 kWh, mean daily peak-window
+max 1400 W) the former policy gave 20.7 degC*h, 455 kWh (+68 %), 1703 W; w_energy_linear 2 without
+margin 143.2 degC*h, 295 kWh (+9 %), 959 W (-32 %; no pre-cooling learnt from the small-data models,
+it held the bound at night exactly and ran warm); the defaults 86.3 degC*h, 357 kWh (+32 %), 1136 W
+(-19 %).
 
 Because ModNN's prediction is affine in u with an input-independent Jacobian
 (service.ml.models), training uses T = T(u=0) + J u with T(u=0) precomputed
@@ -92,6 +100,9 @@ class PolicyConfig:
     occupied_upper_c: float = 24.0  # comfort upper bound when occupancy forecast > 0, degC
     unoccupied_upper_c: float = 32.0  # upper bound otherwise, degC
     lower_c: float | None = 20.0  # lower bound (over-cooling), degC; None = no lower bound
+    # The loss's upper bound is the band's minus this margin (model error and forecast error; the KPIs
+    # keep the band itself): the frozen model is the policy's only plant, EnergyPlus runs warmer.
+    comfort_margin_c: float = 0.3
     peak_start_h: float = 15.0  # local hour the peak price starts (interval start)
     peak_end_h: float = 18.0  # local hour it ends
     peak_price: float = 3.0  # price multiplier in the peak window (1 elsewhere): the signal the policy sees
@@ -101,7 +112,7 @@ class PolicyConfig:
     cop: float = 3.0  # coefficient of performance turning thermal into electric power
     u_max_w: float | None = None  # max cooling power, W; None = the model's max_cooling_w
     w_energy: float = 1.0  # weight of the energy cost term (price * kW / COP)^2
-    w_energy_linear: float = 2.0  # weight of the linear energy cost term price * kW / COP (see the docstring)
+    w_energy_linear: float = 1.0  # weight of the linear energy cost term price * kW / COP (see the docstring)
     w_comfort: float = 2.0  # weight of the squared comfort violation term (degC^2); see README for 10
     epochs: int = 60  # max passes over the training windows
     batch_size: int = 256  # windows per step
@@ -333,7 +344,7 @@ def policy_loss(u_w: torch.Tensor, temp_c: torch.Tensor, upper_c: torch.Tensor, 
     """Eq. 8: energy cost (price * kW / COP)^2 plus squared comfort violations, mean over batch and horizon."""
     cost = price * u_w.abs() / 1000.0 / cfg.cop
     energy = (cost**2).mean()
-    comfort = (torch.relu(temp_c - upper_c) ** 2).mean()
+    comfort = (torch.relu(temp_c - (upper_c - cfg.comfort_margin_c)) ** 2).mean()
     if cfg.lower_c is not None:
         comfort = comfort + (torch.relu(cfg.lower_c - temp_c) ** 2).mean()
     return cfg.w_energy * energy + cfg.w_energy_linear * cost.mean() + cfg.w_comfort * comfort
