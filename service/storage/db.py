@@ -11,10 +11,11 @@ from __future__ import annotations
 
 from typing import Any
 
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Engine, create_engine, event, make_url
 from sqlalchemy.orm import Session, sessionmaker
 
 SQLITE_BUSY_TIMEOUT_MS = 10_000
+PG_CONNECT_TIMEOUT_S = 5
 _IMMEDIATE = "modnn_sqlite_immediate"
 
 
@@ -30,7 +31,13 @@ def make_engine(database_url: str, *, echo: bool = False) -> Engine:
         _configure_sqlite(engine)
         return engine
     # pool_pre_ping: a replica survives a Postgres restart without serving one error per pooled connection.
-    return create_engine(database_url, echo=echo, pool_pre_ping=True, pool_size=10, max_overflow=10)
+    # connect_timeout: a server that accepts TCP but never answers (overloaded, half a partition) fails a
+    # new connection after this many seconds instead of holding a request thread forever (libpq waits
+    # without limit by default). A connect_timeout in the URL wins.
+    connect_args = {} if "connect_timeout" in make_url(database_url).query else {"connect_timeout": PG_CONNECT_TIMEOUT_S}
+    return create_engine(
+        database_url, echo=echo, pool_pre_ping=True, pool_size=10, max_overflow=10, connect_args=connect_args
+    )
 
 
 def _configure_sqlite(engine: Engine) -> None:
