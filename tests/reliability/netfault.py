@@ -12,6 +12,7 @@ Faults:
 
 - ``stop()`` / ``start()``: nothing listens / listening again; ``stop`` also cuts every open
   connection (as a crashed database host or a failed-over address would).
+- ``frozen.set()``: new connections are accepted and then get no answer at all (until cleared).
 - ``cut_on(marker, before=True)``: the next connection whose client sends ``marker`` is cut
   just before (or just after) that chunk is forwarded, once, e.g. ``b"COMMIT"`` to lose a
   Postgres transaction in flight, or its acknowledgement.
@@ -53,6 +54,7 @@ class FaultProxy:
         self._socks: set[socket.socket] = set()
         self._lock = threading.Lock()
         self._cut: tuple[bytes, bool] | None = None
+        self.frozen = threading.Event()  # set: new connections are accepted and then never answered
 
     # -- control ------------------------------------------------------------------------------
     def start(self) -> FaultProxy:
@@ -114,6 +116,8 @@ class FaultProxy:
         if not self._track(client):
             _close(client)
             return
+        while self.frozen.is_set() and self._listener is not None:
+            time.sleep(0.05)  # a host that accepts the connection and never says a word
         deadline = time.monotonic() + self.hold_s
         while True:
             try:

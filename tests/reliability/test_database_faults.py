@@ -164,6 +164,25 @@ def test_postgres_goes_away_and_comes_back(pg_url: str, settings_factory: Callab
 
 
 @ON_POSTGRES
+def test_postgres_that_accepts_but_never_answers_fails_fast(pg_url: str, settings_factory: Callable[..., Settings]) -> None:
+    # The engine's default connect_timeout (5 s): without it libpq waits forever and each request
+    # needing a new connection holds a thread until the host answers.
+    upstream = make_url(pg_url).port or 5432
+    with FaultProxy(upstream) as proxy:
+        url = make_url(pg_url).set(host="127.0.0.1", port=proxy.port).render_as_string(hide_password=False)
+        with TestClient(app_for(settings_factory, url)) as client:
+            proxy.frozen.set()
+            t0 = time.monotonic()
+            ready = client.get("/readyz")
+            waited = time.monotonic() - t0
+            assert ready.status_code == 503 and ready.json()["error"]["code"] == "database_unavailable"
+            assert 3 <= waited < 15, waited
+            assert client.get("/healthz").status_code == 200
+            proxy.frozen.clear()
+            until(lambda: client.get("/readyz").status_code == 200)
+
+
+@ON_POSTGRES
 @pytest.mark.parametrize("at_commit", ["before", "after"])
 def test_postgres_connection_cut_at_commit(pg_url: str, settings_factory: Callable[..., Settings], at_commit: str) -> None:
     upstream = make_url(pg_url).port or 5432
