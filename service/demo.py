@@ -70,7 +70,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "paper's comparison (default lstm; 'none' to skip)",
     )
     parser.add_argument("--max-epochs", type=int, default=None, help="cap training epochs (default: the service's)")
-    parser.add_argument("--max-train-seconds", type=float, default=None, help="cap training wall time per model")
+    # Twelve runs over a summer: the per-run budgets keep the whole job near 15 minutes on 2 cores.
+    parser.add_argument("--max-train-seconds", type=float, default=30.0,
+                        help="training wall-time budget per model, s (default 30)")
+    parser.add_argument("--policy-max-seconds", type=float, default=20.0,
+                        help="control-law training budget per run, s (default 20)")
     parser.add_argument("--port", type=int, default=0, help="service port (default: a free one)")
     parser.add_argument("--no-report-figures", action="store_true", help="skip the PNG figures")
 
@@ -165,6 +169,8 @@ def run(args: argparse.Namespace) -> int:
         env["MODNN_TRAINING_MAX_EPOCHS"] = str(args.max_epochs)
     if args.max_train_seconds is not None:
         env["MODNN_TRAINING_MAX_SECONDS"] = str(args.max_train_seconds)
+    if args.policy_max_seconds is not None:
+        env["MODNN_POLICY_MAX_SECONDS"] = str(args.policy_max_seconds)
     port = args.port or _free_port()
     admin_h = {"Authorization": f"Bearer {admin}"}
 
