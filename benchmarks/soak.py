@@ -253,6 +253,9 @@ def run(*, duration_s: float = 600.0, gateways: int = 20, interval_s: float = 0.
 
     rss_start = statistics.fmean(rss_first) if rss_first else float("nan")
     rss_end = statistics.fmean(rss_last) if rss_last else float("nan")
+    # The second half alone: the warm-up growth (allocator arenas, caches filling) is over by then.
+    rss_mid = [m for t, m in rss if abs(t - measured_s / 2) <= span / 2]
+    rss_half = rss_end - statistics.fmean(rss_mid) if rss_mid else float("nan")
     return {
         "config": {"duration_s": duration_s, "gateways": gateways, "interval_s": interval_s, "warmup_s": warmup_s,
                    "window": window, "max_requests": max_requests,
@@ -265,7 +268,7 @@ def run(*, duration_s: float = 600.0, gateways: int = 20, interval_s: float = 0.
         "latency_start": by_kind(first),
         "latency_end": by_kind(last),
         "rss_mb": {"start": round(rss_start, 1), "end": round(rss_end, 1), "max": round(max(m for _, m in rss), 1),
-                   "growth": round(rss_end - rss_start, 1),
+                   "growth": round(rss_end - rss_start, 1), "growth_second_half": round(rss_half, 1),
                    "series": [(round(t, 1), round(m, 1)) for t, m in rss[:: max(1, len(rss) // 60)]]},
         "server_log_tracebacks": log_tail.count("Traceback"),
     }
@@ -287,7 +290,7 @@ def markdown(result: dict[str, Any]) -> str:
     c = result["config"]
     head = (f"{c['gateways']} gateways every {c['interval_s']} s for {result['measured_s']} s ({c['backend']}): "
             f"{result['requests']} requests, {result['requests_per_s']}/s, statuses {result['statuses']}, "
-            f"RSS max {r['max']} MiB, growth {r['growth']} MiB")
+            f"RSS max {r['max']} MiB, growth {r['growth']} MiB ({r['growth_second_half']} MiB in the second half)")
     return head + "\n\n" + "\n".join(rows)
 
 
