@@ -51,6 +51,8 @@ RUN_FIRST = datetime.fromisoformat("2017-07-01T00:15:00-07:00")  # the first int
 STEPS = 192
 KILL_AFTER_READINGS = 100  # SIGKILL once this many of the run's readings are stored
 DOWN_S = 2.0  # then keep the service gone this long before starting it again
+# Read at import: the settings fixtures clear every MODNN_* variable before a test runs.
+FULL = bool(os.environ.get("MODNN_RELIABILITY_FULL"))
 
 
 def registry_state(engine: Engine, building_id: str) -> dict[str, Any]:
@@ -88,7 +90,7 @@ def count_run_readings(engine: Engine, building_id: str) -> int:
 def champion_building(db_url: str, session: Session, engine: Engine, rc_records: list[dict[str, Any]],
                       settings_factory: Callable[..., Settings]) -> tuple[str, str]:
     """A building with ten June days of the RC fake and a champion trained on them; (id, gateway token)."""
-    if not db_url.startswith("sqlite") and not os.environ.get("MODNN_RELIABILITY_FULL"):
+    if not db_url.startswith("sqlite") and not FULL:
         # CI time: the embedded default is the case where a killed process must recover the file
         # itself (WAL); the Postgres run (docs/reliability.md) is opt-in.
         pytest.skip("Postgres restart run: set MODNN_RELIABILITY_FULL=1")
