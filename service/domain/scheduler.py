@@ -61,6 +61,9 @@ def cron_trigger(expression: str, timezone: str) -> CronTrigger:
     return CronTrigger.from_crontab(expression, timezone=ZoneInfo(timezone))
 
 
+CRON_OFF = frozenset({"", "off", "none"})  # MODNN_RETRAIN_CRON values that turn the cron schedule off
+
+
 class Scheduler:
     """The triggers and the worker of one process; ``start()`` then ``shutdown()``."""
 
@@ -84,7 +87,8 @@ class Scheduler:
     def start(self) -> None:
         """Start the jobs and the worker thread."""
         if self.run_triggers:
-            cron_trigger(self.settings.retrain_cron, "UTC")  # an invalid expression fails here, loudly
+            if self.cron_enabled:
+                cron_trigger(self.settings.retrain_cron, "UTC")  # an invalid expression fails here, loudly
             self._aps.add_job(self.sync_buildings, "interval", seconds=SYNC_BUILDINGS_S, id="sync-buildings")
             self._aps.add_job(
                 self.check_data_triggers, "interval", seconds=self.settings.trigger_poll_s, id="data-trigger"
@@ -114,9 +118,16 @@ class Scheduler:
 
     # --- jobs ---------------------------------------------------------------------------------------
 
+    @property
+    def cron_enabled(self) -> bool:
+        """Tell whether the cron schedule is on (MODNN_RETRAIN_CRON empty or "off" leaves only the data trigger)."""
+        return self.settings.retrain_cron.strip().lower() not in CRON_OFF
+
     @job
     def sync_buildings(self) -> None:
         """Add the cron job of every building that has none, drop those of deleted buildings."""
+        if not self.cron_enabled:
+            return
         with self.sm() as session:
             found = {b.id: b.timezone for b in session.scalars(select(Building))}
         for building_id, tz in found.items():

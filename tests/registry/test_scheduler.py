@@ -24,6 +24,17 @@ def test_cron_runs_in_the_building_time_zone() -> None:
     assert fire is not None and fire.astimezone(UTC) == datetime(2017, 6, 2, 9, 0, tzinfo=UTC)
 
 
+def test_cron_off_leaves_only_the_data_trigger(
+    session: Session, engine: Engine, tiny_settings: Callable[..., Settings]
+) -> None:
+    for value in ("", "off"):
+        new_building(session, f"house {value!r}", "America/Denver")
+        scheduler = Scheduler(tiny_settings(retrain_cron=value), make_sessionmaker(engine), run_worker=False)
+        scheduler.sync_buildings()
+        assert not scheduler.cron_enabled
+        assert [j.id for j in scheduler._aps.get_jobs()] == []
+
+
 def test_sync_buildings_adds_one_cron_job_per_building_and_the_job_queues_a_schedule_run(
     session: Session, engine: Engine, rc_records, tiny_settings: Callable[..., Settings]
 ) -> None:
