@@ -163,6 +163,8 @@ def run(args: argparse.Namespace) -> int:
             "MODNN_RETRAIN_EVERY_DAYS": str(args.retrain_every_days),
             "MODNN_TRAINING_KINDS": args.kinds,
             "MODNN_SCHEDULER_IN_PROCESS": "true",
+            # Simulated time is 2017: the wall-clock cron must not add runs the data trigger did not ask for.
+            "MODNN_RETRAIN_CRON": "off",
         }
     )
     if args.max_epochs is not None:
