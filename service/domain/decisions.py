@@ -28,7 +28,9 @@ from dataclasses import dataclass, field
 from zoneinfo import ZoneInfo
 
 import numpy as np
-from sqlalchemy import delete, select
+from sqlalchemy import select
+from sqlalchemy.dialects.postgresql import insert as postgresql_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
 
 from service.control import forecast as fc
@@ -445,27 +447,34 @@ def decide(
 
 
 def record(session: Session, *, decision: DecisionResult) -> None:
-    """Store the decision served (replacing an earlier answer for the same interval) and commit."""
+    """Store the decision served (replacing an earlier answer for the same interval) and commit.
+
+    One upsert (INSERT ... ON CONFLICT DO UPDATE), so concurrent requests for the same interval
+    cannot collide on the primary key (a delete-then-insert did, on Postgres, under 16 clients).
+    """
     # The request already read in a deferred transaction; upgrading it to a write on SQLite fails at
     # once with "database is locked" while another writer (the training worker) holds the lock, instead
     # of waiting on the busy timeout. begin_write starts a fresh BEGIN IMMEDIATE that queues.
     begin_write(session)
-    session.execute(
-        delete(Decision).where(Decision.building_id == decision.building_id, Decision.ts == decision.timestamp)
+    values = {
+        "building_id": decision.building_id,
+        "ts": decision.timestamp,
+        "served_at": utcnow(),
+        "source": decision.source,
+        "model_version": decision.model_version,
+        "supply_airflow_m3s": decision.supply_airflow_m3s,
+        "setpoint_c": decision.setpoint_c,
+        "hvac_power_w": decision.hvac_power_w,
+        "reason": decision.reason[:500],
+    }
+    dialect = session.get_bind().dialect.name
+    insert = postgresql_insert if dialect == "postgresql" else sqlite_insert
+    stmt = insert(Decision).values(**values)
+    stmt = stmt.on_conflict_do_update(
+        index_elements=[Decision.building_id, Decision.ts],
+        set_={k: stmt.excluded[k] for k in values if k not in ("building_id", "ts")},
     )
-    session.add(
-        Decision(
-            building_id=decision.building_id,
-            ts=decision.timestamp,
-            served_at=utcnow(),
-            source=decision.source,
-            model_version=decision.model_version,
-            supply_airflow_m3s=decision.supply_airflow_m3s,
-            setpoint_c=decision.setpoint_c,
-            hvac_power_w=decision.hvac_power_w,
-            reason=decision.reason[:500],
-        )
-    )
+    session.execute(stmt)
     session.commit()
 
 

@@ -225,3 +225,17 @@ def test_slow_champion_load_falls_back_then_serves_the_policy(client, make_build
     time.sleep(0.6)
     body = _decide(client, b).json()
     assert body["source"] == "policy" and body["model_version"] == 4
+
+
+def test_concurrent_requests_for_one_interval_store_one_decision(client, make_building, app) -> None:
+    """Sixteen simultaneous requests for the same interval: all answered, one row stored (no 500)."""
+    import concurrent.futures
+
+    app.state.champions = ChampionCache(lookup=lambda _s, _b: None, loader=lambda _id: None)
+    b = make_building()
+    _post_day(client, b)
+    with concurrent.futures.ThreadPoolExecutor(16) as pool:
+        codes = list(pool.map(lambda _: _decide(client, b).status_code, range(48)))
+    assert codes == [200] * 48
+    rows = client.get(b.url("/decisions"), headers=b.headers).json()["decisions"]
+    assert len(rows) == 1
