@@ -9,7 +9,6 @@ stored (``as_of`` replays what was known at a given time).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from datetime import UTC, datetime, timedelta
 from typing import Protocol
@@ -18,8 +17,9 @@ from sqlalchemy import Table, and_, bindparam, func, insert, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from service.domain import readings
 from service.domain.errors import ErrorDetail, InvalidInputError
-from service.domain.readings import READING_RANGES, IngestResult, check_timestamps
+from service.domain.readings import IngestResult, check_timestamps
 from service.storage.base import utcnow
 from service.storage.db import begin_write
 from service.storage.models import ForecastPoint
@@ -70,19 +70,7 @@ def ingest(
 
 
 def _check_values(points: Sequence[ForecastPointLike]) -> None:
-    details: list[ErrorDetail] = []
-    for row, point in enumerate(points):
-        for field in FORECAST_FIELDS:
-            low, high = READING_RANGES[field]
-            value = getattr(point, field)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-                details.append(ErrorDetail(row=row, field=field, reason="must be a finite number"))
-            elif not low <= value <= high:
-                details.append(
-                    ErrorDetail(row=row, field=field, reason=f"must be within [{low:g}, {high:g}]")
-                )
-    if details:
-        raise InvalidInputError(f"{len(details)} invalid value(s) in forecast; nothing was written", details)
+    readings.check_values(points, fields=FORECAST_FIELDS, what="forecast")
 
 
 def _upsert(

@@ -119,11 +119,12 @@ def check_timestamps(
     return out
 
 
-def check_values(readings: Sequence[ReadingLike]) -> None:
-    """Check every value is a finite number within :data:`READING_RANGES`; raise InvalidInputError."""
+def check_values(readings: Sequence[object], *, fields: Sequence[str] = VALUE_FIELDS, what: str = "batch") -> None:
+    """Check every value of ``fields`` is a finite number within :data:`READING_RANGES`; raise InvalidInputError."""
     details: list[ErrorDetail] = []
     for row, reading in enumerate(readings):
-        for field, (low, high) in READING_RANGES.items():
+        for field in fields:
+            low, high = READING_RANGES[field]
             value = getattr(reading, field)
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
                 details.append(ErrorDetail(row=row, field=field, reason="must be a finite number"))
@@ -132,7 +133,7 @@ def check_values(readings: Sequence[ReadingLike]) -> None:
                     ErrorDetail(row=row, field=field, reason=f"must be within [{low:g}, {high:g}]")
                 )
     if details:
-        raise InvalidInputError(f"{len(details)} invalid value(s) in batch; nothing was written", details)
+        raise InvalidInputError(f"{len(details)} invalid value(s) in {what}; nothing was written", details)
 
 
 def ingest(
