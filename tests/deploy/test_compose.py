@@ -181,7 +181,8 @@ def test_every_command_is_a_valid_cli_invocation(services: dict[str, dict[str, A
         parsed[name] = compose.parse_command(compose.command_of(svc))
     serve = parsed["api"]
     assert serve.subcommand == "serve" and serve.args.no_migrate and serve.args.no_scheduler
-    # `modnn serve` does not act on --no-scheduler yet: the setting keeps the scheduler out of the API.
+    # Either one keeps the scheduler and training worker out of the API process (--no-scheduler
+    # overrides the setting: tests/registry/test_serve_flags.py); Postgres defaults to out as well.
     assert services["api"]["environment"]["MODNN_SCHEDULER_IN_PROCESS"] == "false"
     assert serve.args.host == "0.0.0.0"
     api_port = serve.args.port
