@@ -5,8 +5,9 @@ errors become ``validation_error`` with row/field/reason details; Starlette's ow
 HTTP errors (404 no route, 405, 413 ...) keep their status with a code from
 :data:`CODE_BY_STATUS`; database connectivity errors, and a database that
 refuses writes (read-only transaction, SQLSTATE 25006), become 503 ``database_unavailable``
-with ``Retry-After`` (the request's transaction was rolled back, so nothing of it was
-written, unless the connection died after the server committed: docs/reliability.md);
+with ``Retry-After`` and a message per endpoint saying whether a retry is safe (the
+transaction was usually rolled back, but when the connection dies after the server
+committed, the write landed and only its acknowledgement was lost: docs/reliability.md);
 anything else is a logged 500 ``internal_error``.
 """
 
@@ -77,6 +78,39 @@ def is_database_unavailable(exc: BaseException) -> bool:
     if isinstance(exc, DATABASE_UNAVAILABLE):
         return True
     return isinstance(exc, sa_exc.DBAPIError) and getattr(exc.orig, "sqlstate", None) in READ_ONLY_SQLSTATES
+
+# The 503 message of each write endpoint (method, route template). A write the database did not
+# confirm may have landed (a commit whose acknowledgement was lost), so "nothing was written" is not
+# a promise the service can make; each message says what a retry does instead. Reads (GET) write
+# nothing (a decision whose record fails is still served), so they just say "retry later".
+_UNCONFIRMED = "the database is unavailable or did not confirm the write, so "
+UNAVAILABLE_READ_MESSAGE = "the database is unavailable; retry later"
+UNAVAILABLE_WRITE_MESSAGES: dict[tuple[str, str], str] = {
+    ("POST", "/v1/buildings/{building_id}/readings"): _UNCONFIRMED
+    + "the batch may or may not be stored; retrying the same request is safe (readings ingestion is idempotent)",
+    ("POST", "/v1/buildings/{building_id}/forecasts"): _UNCONFIRMED
+    + "the forecast may or may not be stored; retrying the same request is safe (forecast ingestion is idempotent)",
+    ("POST", "/v1/buildings"): _UNCONFIRMED
+    + "the building may have been created without its token reaching you: look for it in GET /v1/buildings "
+    "before retrying (a retry creates another building)",
+    ("POST", "/v1/buildings/{building_id}/models/{version}/promote"): _UNCONFIRMED
+    + "the promotion may have taken effect; retrying is safe (it answers 409 if the version is already the champion)",
+    ("POST", "/v1/buildings/{building_id}/rollback"): _UNCONFIRMED
+    + "the rollback may have taken effect: check the champion (GET .../models) before retrying "
+    "(a retry rolls back one step further)",
+    ("POST", "/v1/buildings/{building_id}/training-runs"): _UNCONFIRMED
+    + "the run may have been queued: check GET .../training-runs before retrying "
+    "(a retry answers 409 while it is queued or running, else queues another run)",
+}
+UNAVAILABLE_WRITE_DEFAULT = _UNCONFIRMED + "the request may or may not have taken effect: check before retrying"
+
+
+def unavailable_message(method: str, route_template: str | None) -> str:
+    """Return the 503 ``database_unavailable`` message of a request (see :data:`UNAVAILABLE_WRITE_MESSAGES`)."""
+    if method in ("GET", "HEAD", "OPTIONS"):
+        return UNAVAILABLE_READ_MESSAGE
+    return UNAVAILABLE_WRITE_MESSAGES.get((method, route_template or ""), UNAVAILABLE_WRITE_DEFAULT)
+
 
 MAX_DETAILS = 1000  # a 10,000-row batch of garbage should not answer with a 10 MB error body
 
@@ -190,11 +224,9 @@ async def _http_error(_request: Request, exc: Exception) -> JSONResponse:
 
 async def _database_unavailable(request: Request, exc: Exception) -> JSONResponse:
     logger.warning("database unavailable during %s %s: %s", request.method, request.url.path, exc)
+    template = getattr(request.scope.get("route"), "path", None)
     return error_response(
-        503,
-        "database_unavailable",
-        "the database is unavailable; nothing of this request was written, retry later",
-        headers={"Retry-After": "5"},
+        503, "database_unavailable", unavailable_message(request.method, template), headers={"Retry-After": "5"}
     )
 
 

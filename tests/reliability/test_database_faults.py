@@ -7,7 +7,9 @@ stops and starts again, or has its backends terminated with ``pg_terminate_backe
 
 Expected answers (docs/reliability.md, "Database faults"):
 
-- ingestion: 503 ``database_unavailable`` with ``Retry-After``, and nothing of the batch stored;
+- ingestion: 503 ``database_unavailable`` with ``Retry-After``, and nothing of the batch stored,
+  except when the commit landed and only its acknowledgement was lost (then all of it is, and
+  the retry the message calls safe is a no-op);
 - decisions: 503 with ``Retry-After`` while the database cannot be read (the gateway token
   cannot be checked without it; the bridge then decides that step with its local baseline);
   the decision itself (policy or fallback) while it can be read but not written;
@@ -194,6 +196,9 @@ def test_postgres_connection_cut_at_commit(pg_url: str, settings_factory: Callab
         response = api.post(batch)
         assert proxy.cuts == 1
         assert_503(response)
+        # The service cannot tell the two cuts apart, so its message promises neither outcome.
+        message = response.json()["error"]["message"]
+        assert "may or may not be stored" in message and "retrying the same request is safe" in message
         after = stored(pg_url, api.id)
         if at_commit == "before":
             assert after == before  # the server never saw the COMMIT: the whole batch rolled back

@@ -303,7 +303,8 @@ def test_database_failure_is_503_and_writes_nothing(client, building, engine: En
     assert response.json() == {
         "error": {
             "code": "database_unavailable",
-            "message": "the database is unavailable; nothing of this request was written, retry later",
+            "message": "the database is unavailable or did not confirm the write, so the batch may or may not "
+            "be stored; retrying the same request is safe (readings ingestion is idempotent)",
             "details": [],
         }
     }
