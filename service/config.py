@@ -45,6 +45,12 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(default=8 * 1024 * 1024, gt=0)  # request body limit -> 413
     max_batch_rows: int = Field(default=10_000, gt=0)  # rows per readings/forecast batch -> 413
     max_future_hours: float = Field(default=24.0, ge=0)  # how far ahead of the server clock a reading may lie
+    # How far behind the server clock a reading may lie, in days (older -> 422 naming the row and
+    # field); 0 = no bound, the default. Late data is welcome, but a bogus 1970 reading would stretch
+    # the data trigger's span and queue a training run. Off by default because the EnergyPlus
+    # testbed and the demo post simulated 2017 timestamps (and the tests' series 2024 ones): any
+    # bound a real deployment would pick (e.g. 400) rejects them. Set it in production.
+    max_past_days: float = Field(default=0.0, ge=0)
     # Ingestion rate limit per bearer token (POST readings/forecasts): a token bucket refilled at
     # rate_limit_per_s requests a second holding at most rate_limit_burst; past it 429 + Retry-After.
     # Generous defaults, so the simulated closed loop (faster than real time) and the benchmarks are

@@ -79,11 +79,15 @@ def is_on_grid(ts: datetime) -> bool:
 
 
 def check_timestamps(
-    timestamps: Sequence[datetime], *, latest_allowed: datetime | None = None
+    timestamps: Sequence[datetime],
+    *,
+    latest_allowed: datetime | None = None,
+    earliest_allowed: datetime | None = None,
+    past_reason: str = "timestamp is too far in the past",
 ) -> list[datetime]:
-    """Check a batch's timestamps (aware, on grid, not too far ahead, unique); return them in UTC.
+    """Check a batch's timestamps (aware, on grid, not too far ahead or behind, unique); return them in UTC.
 
-    Raises InvalidInputError listing every bad row (``field`` "timestamp").
+    ``None`` bounds are not checked. Raises InvalidInputError listing every bad row (``field`` "timestamp").
     """
     details: list[ErrorDetail] = []
     seen: dict[datetime, int] = {}
@@ -107,6 +111,8 @@ def check_timestamps(
             details.append(
                 ErrorDetail(row=row, field="timestamp", reason="timestamp is too far in the future")
             )
+        elif earliest_allowed is not None and ts < earliest_allowed:
+            details.append(ErrorDetail(row=row, field="timestamp", reason=past_reason))
         first = seen.setdefault(ts, row)
         if first != row:
             details.append(
@@ -117,6 +123,14 @@ def check_timestamps(
     if details:
         raise InvalidInputError(f"{len(details)} invalid row(s) in batch; nothing was written", details)
     return out
+
+
+def _past_reason(max_past: timedelta | None) -> str:
+    """Return the 422 reason of a reading older than ``max_past`` (MODNN_MAX_PAST_DAYS)."""
+    if max_past is None:
+        return "timestamp is too far in the past"
+    days = max_past.total_seconds() / 86400
+    return f"timestamp is more than {days:g} days before the server time (MODNN_MAX_PAST_DAYS)"
 
 
 def check_values(readings: Sequence[object], *, fields: Sequence[str] = VALUE_FIELDS, what: str = "batch") -> None:
@@ -143,15 +157,23 @@ def ingest(
     readings: Sequence[ReadingLike],
     now: datetime | None = None,
     max_future: timedelta = timedelta(hours=24),
+    max_past: timedelta | None = None,
     values_checked: bool = False,
 ) -> IngestResult:
     """Upsert a batch of readings atomically and idempotently; return the counts.
 
-    ``values_checked=True`` skips :func:`check_values` when the caller (the API schema)
-    has already enforced finiteness and the ranges.
+    A timestamp more than ``max_future`` after ``now``, or more than ``max_past`` before it
+    (``None``: no lower bound, the default), rejects the batch. ``values_checked=True`` skips
+    :func:`check_values` when the caller (the API schema) has already enforced finiteness and
+    the ranges.
     """
     now = now or utcnow()
-    stamps = check_timestamps([r.timestamp for r in readings], latest_allowed=now + max_future)
+    stamps = check_timestamps(
+        [r.timestamp for r in readings],
+        latest_allowed=now + max_future,
+        earliest_allowed=None if max_past is None else now - max_past,
+        past_reason=_past_reason(max_past),
+    )
     if not values_checked:
         check_values(readings)
     incoming: dict[datetime, tuple[float, ...]] = {

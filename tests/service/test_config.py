@@ -26,6 +26,7 @@ def test_defaults() -> None:
     assert s.scheduler_in_process is True  # SQLite: one process owns the file
     assert (s.decision_max_reading_age_min, s.decision_budget_ms) == (30, 500)
     assert s.max_batch_rows == 10_000
+    assert s.max_past_days == 0  # off: the testbed and demo post simulated 2017 timestamps
     assert s.cors_origins == []
 
 
@@ -34,7 +35,9 @@ def test_environment_is_read_with_prefix(monkeypatch: pytest.MonkeyPatch) -> Non
     monkeypatch.setenv("MODNN_CORS_ORIGINS", "http://a.example, http://b.example")
     monkeypatch.setenv("MODNN_GATE_MMD_MAX", "0.07")
     monkeypatch.setenv("MODNN_MAX_BATCH_ROWS", "500")
+    monkeypatch.setenv("MODNN_MAX_PAST_DAYS", "400")
     s = Settings(_env_file=None)  # type: ignore[call-arg]
+    assert s.max_past_days == 400
     assert s.database_url == "postgresql+psycopg://u@db:5432/modnn"  # psycopg 3, not psycopg2
     assert s.cors_origins == ["http://a.example", "http://b.example"]
     assert s.gate_mmd_max == 0.07

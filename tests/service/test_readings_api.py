@@ -253,6 +253,49 @@ def test_too_many_rows_is_413_and_writes_nothing(settings_factory, engine: Engin
         assert len(stored(engine, b["id"])) == 10
 
 
+def test_max_past_days_rejects_old_readings_when_set(  # type: ignore[no-untyped-def]
+    client, settings_factory, engine: Engine, admin_headers
+) -> None:
+    from service.api.app import create_app
+    from tests.conftest import TestClient
+
+    now = datetime.now(UTC)
+    recent = datetime.fromtimestamp(int(now.timestamp()) // 900 * 900 - 86400, UTC)  # on the grid, a day ago
+    rows = [
+        reading(recent),
+        reading(recent - timedelta(days=401)),
+        dict(reading(T0), timestamp="1970-01-01T00:00:00Z"),
+    ]
+    app = create_app(settings_factory(max_past_days=400), engine=engine)
+    with TestClient(app) as limited:
+        b = limited.post("/v1/buildings", json={"name": "b", "timezone": "UTC"}, headers=admin_headers).json()
+        headers = {"Authorization": f"Bearer {b['gateway_token']}"}
+        url = f"/v1/buildings/{b['id']}/readings"
+        response = limited.post(url, json={"readings": rows}, headers=headers)
+        assert response.status_code == 422
+        reason = "timestamp is more than 400 days before the server time (MODNN_MAX_PAST_DAYS)"
+        assert response.json() == {
+            "error": {
+                "code": "validation_error",
+                "message": "2 invalid row(s) in batch; nothing was written",
+                "details": [
+                    {"row": 1, "field": "timestamp", "reason": reason},
+                    {"row": 2, "field": "timestamp", "reason": reason},
+                ],
+            }
+        }
+        assert stored(engine, b["id"]) == []
+        assert limited.post(url, json={"readings": rows[:1]}, headers=headers).status_code == 200
+    # The default (0, off): the same batch is accepted, 1970 included.
+    default = client.post("/v1/buildings", json={"name": "d", "timezone": "UTC"}, headers=admin_headers).json()
+    response = client.post(
+        f"/v1/buildings/{default['id']}/readings",
+        json={"readings": rows},
+        headers={"Authorization": f"Bearer {default['gateway_token']}"},
+    )
+    assert response.status_code == 200 and response.json()["inserted"] == 3
+
+
 def test_body_over_byte_limit_is_413(settings_factory, engine: Engine, admin_headers) -> None:  # type: ignore[no-untyped-def]
     from service.api.app import create_app
     from tests.conftest import TestClient

@@ -136,6 +136,23 @@ def test_bad_timestamp_rejects_the_whole_batch(
     assert table(session, building_id) == []
 
 
+def test_max_past_rejects_older_rows_and_is_off_by_default(session: Session, building_id: str) -> None:
+    limit = timedelta(days=400)
+    edge, older, ancient = NOW - limit, NOW - limit - timedelta(minutes=15), datetime(1970, 1, 1, tzinfo=UTC)
+    batch = [R(timestamp=edge), R(timestamp=older), R(timestamp=ancient)]
+    with pytest.raises(InvalidInputError) as info:
+        readings.ingest(session, building_id=building_id, readings=batch, now=NOW, max_past=limit)
+    reason = "timestamp is more than 400 days before the server time (MODNN_MAX_PAST_DAYS)"
+    assert [d.as_dict() for d in info.value.details] == [
+        {"row": 1, "field": "timestamp", "reason": reason},
+        {"row": 2, "field": "timestamp", "reason": reason},
+    ]
+    assert table(session, building_id) == []
+    # Exactly max_past old is still in; without max_past (the default) even 1970 is.
+    assert readings.ingest(session, building_id=building_id, readings=batch[:1], now=NOW, max_past=limit).inserted == 1
+    assert ingest(session, building_id, batch[1:]).inserted == 2
+
+
 @pytest.mark.parametrize(
     ("field", "value", "reason"),
     [

@@ -46,6 +46,7 @@ def post_readings(
         building_id=building.id,
         readings=batch.readings,
         max_future=timedelta(hours=settings.max_future_hours),
+        max_past=timedelta(days=settings.max_past_days) if settings.max_past_days else None,
         values_checked=True,  # the schema enforced finiteness and the physical ranges
     )
     for outcome in ("inserted", "updated", "unchanged"):

@@ -45,7 +45,8 @@ class ReadingBatchCreate(BaseModel):
 
     readings: list[ReadingCreate] = Field(
         description="At most MODNN_MAX_BATCH_ROWS rows (413 past it); timestamps unique within the batch, "
-        "on the 15-minute grid, at most MODNN_MAX_FUTURE_HOURS ahead; any order."
+        "on the 15-minute grid, at most MODNN_MAX_FUTURE_HOURS ahead and, when set, MODNN_MAX_PAST_DAYS "
+        "behind the server clock; any order."
     )
 
 
