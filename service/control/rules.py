@@ -10,8 +10,15 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 RHO_AIR_KG_M3 = 1.2  # air density used for conversions in the service (DESIGN.md)
 CP_AIR_J_KGK = 1005.0  # specific heat of air, J/(kg K)
+# rho * cp of supply air per volume flow, J/(m3 K): the default conversion until a building's own
+# readings give theirs (estimate_air_heat_capacity). At altitude the air is thinner: the EnergyPlus
+# house in Denver (1600 m) measures ~990, so 1206 made every planned power ~18 % short (measured).
+DEFAULT_AIR_HEAT_CAPACITY_J_M3K = RHO_AIR_KG_M3 * CP_AIR_J_KGK
+MIN_FIT_ROWS = 20  # readings with substantial airflow needed to estimate the conversion
 DEADBAND_C = 0.5  # paper Table 1: on-off with a 0.5 degC deadband
 MIN_SUPPLY_DELTA_C = 0.5  # below this zone-supply difference supply air cannot cool: airflow 0
 
@@ -26,13 +33,15 @@ def baseline_on(*, zone_temp_c: float, setpoint_c: float, was_on: bool, deadband
     return was_on
 
 
-def power_for_airflow_w(*, airflow_m3s: float, zone_temp_c: float, supply_temp_c: float) -> float:
+def power_for_airflow_w(*, airflow_m3s: float, zone_temp_c: float, supply_temp_c: float,
+                        heat_capacity_j_m3k: float = DEFAULT_AIR_HEAT_CAPACITY_J_M3K) -> float:
     """Return the thermal power (W, negative = cooling) that ``airflow_m3s`` of supply air delivers."""
-    return RHO_AIR_KG_M3 * CP_AIR_J_KGK * airflow_m3s * (supply_temp_c - zone_temp_c)
+    return heat_capacity_j_m3k * airflow_m3s * (supply_temp_c - zone_temp_c)
 
 
 def airflow_for_power_m3s(
-    *, hvac_power_w: float, zone_temp_c: float, supply_temp_c: float, airflow_min_m3s: float, airflow_max_m3s: float
+    *, hvac_power_w: float, zone_temp_c: float, supply_temp_c: float, airflow_min_m3s: float, airflow_max_m3s: float,
+    heat_capacity_j_m3k: float = DEFAULT_AIR_HEAT_CAPACITY_J_M3K,
 ) -> float:
     """Return the supply airflow (m3/s) that delivers ``hvac_power_w``, clipped to the building's limits.
 
@@ -43,5 +52,33 @@ def airflow_for_power_m3s(
     delta_c = zone_temp_c - supply_temp_c
     if not (math.isfinite(hvac_power_w) and math.isfinite(delta_c)) or hvac_power_w >= 0 or delta_c < MIN_SUPPLY_DELTA_C:
         return airflow_min_m3s
-    airflow = -hvac_power_w / (RHO_AIR_KG_M3 * CP_AIR_J_KGK * delta_c)
+    airflow = -hvac_power_w / (heat_capacity_j_m3k * delta_c)
     return min(max(airflow, airflow_min_m3s), airflow_max_m3s)
+
+
+def estimate_air_heat_capacity(zone_temp_c, supply_airflow_m3s, hvac_power_w, *, supply_temp_c: float,
+                               min_delta_c: float = 2.0) -> float | None:
+    """Estimate rho * cp of the supply air (J/(m3 K)) from consecutive readings, or None if too few.
+
+    Readings on the 15-minute grid, oldest first: row i's airflow and mean power belong to the interval
+    that ends at row i, and row i - 1's zone temperature is the one a decision for that interval sees.
+    So the estimate is the median of ``-P_i / (V_i (T_{i-1} - T_supply))`` over the cooling intervals
+    with at least a quarter of the largest airflow and a zone at least ``min_delta_c`` above the supply
+    air: it absorbs the site's air density and the zone's cooling within the interval, which is what
+    turning a planned power into an airflow needs.
+    """
+    t = np.asarray(zone_temp_c, dtype=float)
+    v = np.asarray(supply_airflow_m3s, dtype=float)
+    p = np.asarray(hvac_power_w, dtype=float)
+    if t.size < 2 or not (v.size == t.size == p.size):
+        return None
+    delta = t[:-1] - supply_temp_c
+    v1, p1 = v[1:], p[1:]
+    vmax = float(np.nanmax(v1)) if np.isfinite(v1).any() else 0.0
+    ok = np.isfinite(delta) & np.isfinite(v1) & np.isfinite(p1) & (delta >= min_delta_c) & (p1 < 0)
+    ok &= v1 >= 0.25 * vmax if vmax > 0 else np.zeros_like(ok)
+    if int(ok.sum()) < MIN_FIT_ROWS:
+        return None
+    k = float(np.median(-p1[ok] / (v1[ok] * delta[ok])))
+    # A plausible rho * cp (sea level ~1206; 3000 m ~ 0.9 kg/m3): anything else is bad data, not air.
+    return k if 600.0 <= k <= 1500.0 else None

@@ -61,6 +61,7 @@ cooling power in the peak window, mean cooling power in the 3 h before it.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import io
 import logging
 import math
@@ -73,6 +74,7 @@ import torch
 from torch import nn
 
 from service.control import forecast as fc
+from service.control import rules
 from service.ml import metrics as M
 from service.ml.data import (
     STEP_HOURS,
@@ -89,7 +91,6 @@ log = logging.getLogger(__name__)
 
 POLICY_FORMAT = "modnn-policy"
 POLICY_VERSION = 1
-RHO_CP_J_M3K = 1.2 * 1005.0  # air, for the baseline's supply-air cooling power (DESIGN.md)
 
 
 @dataclass
@@ -126,8 +127,17 @@ class PolicyConfig:
     temp_shift_c: float = 1.0  # std of the shift of the initial (history) temperature, degC
     outdoor_shift_c: float = 1.0  # std of the outdoor temperature offset per window, degC
     solar_scale: float = 0.15  # solar multiplied by U(1 - s, 1 + s) per window
-    supply_temp_c: float = 13.0  # baseline rule: supply air temperature, degC
-    airflow_max_m3s: float = 0.16  # baseline rule: airflow when on, m3/s
+    supply_temp_c: float = 13.0  # supply air temperature, degC (the building's)
+    airflow_max_m3s: float = 0.16  # largest supply airflow, m3/s (the building's; the baseline's when on)
+    # rho * cp of the supply air, J/(m3 K): None = estimated from the training readings
+    # (service.control.rules.estimate_air_heat_capacity) and stored with the policy, which serves its
+    # plans' power -> airflow conversion with it. The actuator's limit is an airflow, so the cooling it
+    # can deliver grows with the zone temperature: ``air_heat_capacity * airflow_max * (T - T_supply)``.
+    air_heat_capacity_j_m3k: float | None = None
+    # Weight of the squared excess of planned cooling over what the airflow limit delivers at the
+    # predicted zone temperature (kW^2; the paper's actuator penalty, here state-dependent). The hard
+    # bound u_max is the delivery at the warmest zone temperature the band allows.
+    w_actuator: float = 10.0
     deadband_c: float = 0.5  # baseline rule deadband, degC
     seed: int = 0  # torch / numpy seed
     # Train and evaluate the policy on the inputs the served decision builds (service.control.forecast):
@@ -222,6 +232,11 @@ class TrainedPolicy:
     @property
     def u_max_w(self) -> float:
         return self.config.u_max_w or self.model.scalers.max_cooling_w
+
+    @property
+    def air_heat_capacity_j_m3k(self) -> float:
+        """rho * cp of this building's supply air the plans assume, J/(m3 K)."""
+        return self.config.air_heat_capacity_j_m3k or rules.DEFAULT_AIR_HEAT_CAPACITY_J_M3K
 
     def plan_windows(self, w: Windows, upper_c=None, price=None) -> tuple[np.ndarray, np.ndarray]:
         """Plans (B, F) W and the model's predicted temperatures (B, F) degC for windows ``w``."""
@@ -329,6 +344,7 @@ class _Frozen:
         if not self.affine:
             log.warning("model is not affine in u; the policy trains through the model (slower)")
         self._t = M._tensors(w, torch.float32)
+        self.temp0 = torch.as_tensor(sc.t_inv(w.hist_temp[:, -1]), dtype=torch.float32)  # (B,) degC
 
     def temps(self, idx: torch.Tensor, u_w: torch.Tensor) -> torch.Tensor:
         """(B, F) degC for windows ``idx`` under plans ``u_w`` (B, F) W, differentiable in u_w."""
@@ -339,15 +355,31 @@ class _Frozen:
         return self.model32(**t, fut_u=u_w / sc.u_scale_w) * sc.temp_scale_c + sc.temp_center_c
 
 
+def deliverable_cooling_w(zone_temp_c, cfg: PolicyConfig):
+    """Largest cooling power (W, >= 0) the airflow limit delivers into a zone at ``zone_temp_c``
+    (numpy array or torch tensor)."""
+    k = cfg.air_heat_capacity_j_m3k or rules.DEFAULT_AIR_HEAT_CAPACITY_J_M3K
+    delta = zone_temp_c - cfg.supply_temp_c
+    delta = torch.relu(delta) if isinstance(delta, torch.Tensor) else np.maximum(delta, 0.0)
+    return k * cfg.airflow_max_m3s * delta
+
+
 def policy_loss(u_w: torch.Tensor, temp_c: torch.Tensor, upper_c: torch.Tensor, price: torch.Tensor,
-                cfg: PolicyConfig) -> torch.Tensor:
-    """Eq. 8: energy cost (price * kW / COP)^2 plus squared comfort violations, mean over batch and horizon."""
+                cfg: PolicyConfig, temp0_c: torch.Tensor | None = None) -> torch.Tensor:
+    """Eq. 8: energy cost (price * kW / COP)^2 plus squared comfort violations, mean over batch and horizon,
+    plus (with ``temp0_c``, the zone temperature at the decision point (B,)) the squared excess of the
+    planned cooling over what the airflow limit delivers at each step's starting temperature."""
     cost = price * u_w.abs() / 1000.0 / cfg.cop
     energy = (cost**2).mean()
     comfort = (torch.relu(temp_c - (upper_c - cfg.comfort_margin_c)) ** 2).mean()
     if cfg.lower_c is not None:
         comfort = comfort + (torch.relu(cfg.lower_c - temp_c) ** 2).mean()
-    return cfg.w_energy * energy + cfg.w_energy_linear * cost.mean() + cfg.w_comfort * comfort
+    loss = cfg.w_energy * energy + cfg.w_energy_linear * cost.mean() + cfg.w_comfort * comfort
+    if temp0_c is not None and cfg.w_actuator > 0:
+        start = torch.cat([temp0_c[:, None], temp_c[:, :-1]], dim=1)  # zone temp at each step's start
+        excess = torch.relu(u_w.abs() - deliverable_cooling_w(start, cfg)) / 1000.0
+        loss = loss + cfg.w_actuator * (excess**2).mean()
+    return loss
 
 
 def train_policy(trained_model: TrainedModel, frame: ReadingsFrame, policy_cfg: PolicyConfig | None = None,
@@ -357,7 +389,7 @@ def train_policy(trained_model: TrainedModel, frame: ReadingsFrame, policy_cfg: 
     ``progress(epoch, train_loss, val_loss)``; the validation loss is on the validation days, unaugmented.
     The returned policy carries ``evaluation`` = evaluate_policy on the test days.
     """
-    cfg = policy_cfg or PolicyConfig()
+    cfg = fit_actuator(policy_cfg or PolicyConfig(), trained_model, frame)
     threads = torch.get_num_threads()
     if trained_model.config.num_threads:
         torch.set_num_threads(trained_model.config.num_threads)  # same reason as TrainConfig.num_threads
@@ -365,6 +397,24 @@ def train_policy(trained_model: TrainedModel, frame: ReadingsFrame, policy_cfg: 
         return _train_policy(trained_model, frame, cfg, progress)
     finally:
         torch.set_num_threads(threads)
+
+
+def fit_actuator(cfg: PolicyConfig, tm: TrainedModel, frame: ReadingsFrame) -> PolicyConfig:
+    """Fill in what the readings say about the actuator: the supply air's rho * cp (if not given) and
+    the hard cooling bound u_max (if not given): the larger of the model's training maximum and the
+    delivery at full airflow into a zone at the band's unoccupied bound (or the warmest reading)."""
+    k = cfg.air_heat_capacity_j_m3k
+    if k is None:
+        split = time_split(frame, tm.config.test_fraction, tm.config.val_fraction)
+        rows = slice(0, split.test_start)
+        k = rules.estimate_air_heat_capacity(frame.zone_temp_c[rows], frame.supply_airflow_m3s[rows],
+                                             frame.hvac_power_w[rows], supply_temp_c=cfg.supply_temp_c)
+        k = k if k is not None else rules.DEFAULT_AIR_HEAT_CAPACITY_J_M3K
+    u_max = cfg.u_max_w
+    if u_max is None:
+        warmest = max(cfg.unoccupied_upper_c, float(np.nanmax(frame.zone_temp_c)) if len(frame) else 0.0)
+        u_max = max(tm.scalers.max_cooling_w, k * cfg.airflow_max_m3s * max(warmest - cfg.supply_temp_c, 0.0))
+    return dataclasses.replace(cfg, air_heat_capacity_j_m3k=float(k), u_max_w=float(u_max))
 
 
 def _train_policy(tm: TrainedModel, frame: ReadingsFrame, cfg: PolicyConfig,
@@ -411,7 +461,7 @@ def _train_policy(tm: TrainedModel, frame: ReadingsFrame, cfg: PolicyConfig,
             idx = perm[i : i + cfg.batch_size]
             z = net.logits(x[idx])
             u_w = -u_max * torch.sigmoid(z)
-            loss = policy_loss(u_w, frozen.temps(idx, u_w), up[idx], pr[idx], cfg)
+            loss = policy_loss(u_w, frozen.temps(idx, u_w), up[idx], pr[idx], cfg, frozen.temp0[idx])
             loss = loss + cfg.logit_penalty * (z**2).mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -421,7 +471,7 @@ def _train_policy(tm: TrainedModel, frame: ReadingsFrame, cfg: PolicyConfig,
         vf, vx, vup, vpr = data["val"]
         with torch.no_grad():
             vu = -u_max * net(vx)
-            val = float(policy_loss(vu, vf.temps(torch.arange(vx.shape[0]), vu), vup, vpr, cfg))
+            val = float(policy_loss(vu, vf.temps(torch.arange(vx.shape[0]), vu), vup, vpr, cfg, vf.temp0))
         elapsed = time.monotonic() - t0
         history.append({"epoch": epoch, "train_loss": tot / n, "val_loss": val, "seconds": elapsed})
         if progress is not None:
@@ -488,11 +538,12 @@ def simulate_closed_loop(tm: TrainedModel, frame: ReadingsFrame, starts: np.ndar
         elif controller == "baseline":
             sp = upper[:, 0]
             on = np.where(t_now > sp + cfg.deadband_c / 2, True, np.where(t_now < sp - cfg.deadband_c / 2, False, on))
-            u_w = np.where(on, -RHO_CP_J_M3K * cfg.airflow_max_m3s * np.maximum(t_now - cfg.supply_temp_c, 0.0), 0.0)
+            u_w = np.where(on, -deliverable_cooling_w(t_now, cfg), 0.0)
         elif controller == "off":
             u_w = np.zeros(d)
         else:
             raise ValueError(f"unknown controller {controller!r}; valid: baseline, off, policy")
+        u_w = np.maximum(u_w, -deliverable_cooling_w(t_now, cfg))  # what the airflow limit delivers
         fut_u = np.zeros((d, f))
         fut_u[:, 0] = sc.u(u_w)
         nxt = M.predict_scaled(m64, w.with_u(fut_u))[:, 0]

@@ -75,3 +75,31 @@ def test_persistence_weather_uses_yesterday_then_latest():
     assert temp[49] == 20.0 + 46 and solar[49] == 4600.0
     with pytest.raises(ValueError):
         fc.persistence_weather(ends, {})
+
+
+def test_air_heat_capacity_estimate_recovers_the_conversion_and_refuses_too_little_data():
+    import numpy as np
+
+    from service.control.rules import estimate_air_heat_capacity
+
+    rng = np.random.default_rng(0)
+    n = 400
+    temp = 24 + rng.normal(0, 2, n)
+    flow = np.where(rng.random(n) < 0.5, 0.16, 0.0)
+    power = np.zeros(n)
+    power[1:] = -990.0 * flow[1:] * (temp[:-1] - 13.0)  # the interval's power from the temperature at its start
+    k = estimate_air_heat_capacity(temp, flow, power, supply_temp_c=13.0)
+    assert k is not None and abs(k - 990.0) < 1e-6
+    # sea-level conversion differs by ~18 %: the estimate is what turns a planned power into airflow
+    assert abs(k - 1.2 * 1005) > 200
+    assert estimate_air_heat_capacity(temp[:10], flow[:10], power[:10], supply_temp_c=13.0) is None
+    assert estimate_air_heat_capacity(temp, np.zeros(n), power * 0, supply_temp_c=13.0) is None
+    assert estimate_air_heat_capacity(temp, flow, power * 3, supply_temp_c=13.0) is None  # implausible air
+
+
+def test_airflow_conversion_uses_the_given_heat_capacity():
+    q = power_for_airflow_w(airflow_m3s=0.1, zone_temp_c=25.0, supply_temp_c=13.0, heat_capacity_j_m3k=990.0)
+    assert q == pytest.approx(-990.0 * 0.1 * 12.0)
+    back = airflow_for_power_m3s(hvac_power_w=q, zone_temp_c=25.0, supply_temp_c=13.0, airflow_min_m3s=0,
+                                 airflow_max_m3s=0.16, heat_capacity_j_m3k=990.0)
+    assert back == pytest.approx(0.1)

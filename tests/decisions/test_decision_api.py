@@ -19,11 +19,11 @@ from tests.conftest import T0, readings_series
 AT = T0 + timedelta(days=1)  # decisions after one day of readings
 
 
-def _cache(plan=None, *, fail: Exception | None = None, version: int = 3) -> ChampionCache:
+def _cache(plan=None, *, fail: Exception | None = None, version: int = 3, **controller) -> ChampionCache:
     def loader(_mv_id):
         if fail is not None:
             raise fail
-        return Controller(version=version, history_steps=48, horizon_steps=96, plan=plan)
+        return Controller(version=version, history_steps=48, horizon_steps=96, plan=plan, **controller)
 
     return ChampionCache(lookup=lambda _s, _b: (42, version), loader=loader)
 
@@ -157,6 +157,19 @@ def test_policy_decision_is_bounded_and_explained(client, make_building, app) ->
     inputs = seen["inputs"]
     assert len(inputs.history) == 48 and inputs.forecast_source == "persistence"
     assert inputs.price.max() == 3.0 and set(np.unique(inputs.comfort_upper_c)) <= {24.0, 32.0}
+
+
+def test_policy_airflow_uses_the_champions_air_conversion(client, make_building, app) -> None:
+    # A champion trained on a high-altitude building's readings (rho * cp ~990 J/(m3 K), not 1206): the same
+    # planned kilowatt needs ~22 % more airflow there, and the reported power is what that airflow delivers.
+    app.state.champions = _cache(lambda _i: (np.full(96, -1000.0), np.full(96, 24.0)), version=6,
+                                 air_heat_capacity_j_m3k=990.0)
+    b = make_building()
+    _post_day(client, b, zone_temp_c=25.0, occupancy=1.0)
+    body = _decide(client, b).json()
+    assert body["source"] == "policy"
+    assert body["supply_airflow_m3s"] == pytest.approx(1000 / (990.0 * 12))
+    assert body["hvac_power_w"] == pytest.approx(-1000.0)
 
 
 def test_forecasts_are_used_when_posted(client, make_building, app) -> None:

@@ -106,3 +106,32 @@ def test_loss_has_a_linear_energy_term():
     price = torch.tensor([[1.0, 1.0, 3.0, 3.0]])
     loss = policy_loss(u, torch.full((1, 4), 20.0), torch.full((1, 4), 24.0), price, cfg)
     assert float(loss) == pytest.approx((1 + 1 + 9 + 9) / 4 + 2.0 * (1 + 1 + 3 + 3) / 4)
+
+
+def test_actuator_penalty_charges_cooling_the_airflow_cannot_deliver():
+    from service.ml.policy import deliverable_cooling_w, policy_loss
+
+    cfg = PolicyConfig(w_energy=0.0, w_energy_linear=0.0, w_comfort=0.0, lower_c=None, w_actuator=10.0,
+                       air_heat_capacity_j_m3k=1000.0, airflow_max_m3s=0.1, supply_temp_c=13.0)
+    # zone at 23 degC: full airflow delivers 1000 * 0.1 * 10 = 1 kW; the second step starts at 18 degC (0.5 kW)
+    assert deliverable_cooling_w(np.array([23.0, 18.0, 10.0]), cfg).tolist() == [1000.0, 500.0, 0.0]
+    temps = torch.tensor([[18.0, 18.0]])
+    t0 = torch.tensor([23.0])
+    ok = policy_loss(torch.tensor([[-1000.0, -500.0]]), temps, torch.full((1, 2), 24.0), torch.ones(1, 2), cfg, t0)
+    assert float(ok) == 0.0
+    over = policy_loss(torch.tensor([[-2000.0, -500.0]]), temps, torch.full((1, 2), 24.0), torch.ones(1, 2), cfg, t0)
+    assert float(over) == pytest.approx(10.0 * (1.0**2 + 0.0) / 2)
+    # without the starting temperature the term is off (the paper's loss alone)
+    assert float(policy_loss(torch.tensor([[-2000.0, -500.0]]), temps, torch.full((1, 2), 24.0), torch.ones(1, 2),
+                             cfg)) == 0.0
+
+
+def test_training_fits_the_air_conversion_and_bounds_from_the_readings(policy, rc_frame):
+    # rc_fake delivers rho * cp = 1206 J/(m3 K) of supply air; the policy stores the estimate and its
+    # hard bound is the delivery at full airflow into a zone at the unoccupied bound
+    k = policy.config.air_heat_capacity_j_m3k
+    assert k is not None and abs(k - 1.2 * 1005.0) / 1206.0 < 0.1
+    assert policy.air_heat_capacity_j_m3k == k
+    cfg = policy.config
+    assert policy.u_max_w >= k * cfg.airflow_max_m3s * (cfg.unoccupied_upper_c - cfg.supply_temp_c) - 1e-6
+    assert load_policy(policy.to_bytes()).config.air_heat_capacity_j_m3k == k
