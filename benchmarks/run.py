@@ -1,6 +1,7 @@
-"""`make bench`: run the benchmark suite on this machine and write its numbers to one JSON file.
+"""`make bench`: run the benchmark suite on this machine, write its numbers to one JSON file and the README table.
 
-    python -m benchmarks.run --out benchmarks/results.json [--quick]
+    python -m benchmarks.run --out benchmarks/results.json [--quick] [--readme README.md | --no-readme]
+    python -m benchmarks.run --render-only        # re-render the README table from an existing results JSON
 
 Runs, each as its own process so one cannot disturb another's memory or threads:
 - ingestion readings/s through HTTP, SQLite and Postgres (benchmarks.ingest_bench);
@@ -8,55 +9,230 @@ Runs, each as its own process so one cannot disturb another's memory or threads:
 - ModNN, LSTM and control-law training time on 14/30/60 days of the EnergyPlus summer
   (benchmarks/train_bench.py --policy);
 - the EnergyPlus summer alone (baseline controller in the bridge), the reference for the
-  closed loop's wall time (`modnn demo` reports its own).
-Not included yet: the multi-building fleet run of issue 10.
+  closed loop's wall time (`modnn demo` reports its own in kpis.json: `wall_seconds`);
+- the fleet: 20 houses through two API replicas and two training workers on one Postgres
+  (benchmarks.fleet_bench; --quick: 4 houses).
+The load average is recorded before and after each one (the machine is shared: every number is
+read beside it). The Markdown table goes into README.md between ``<!-- bench:start -->`` and
+``<!-- bench:end -->``; nothing else of the README is touched.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import re
 import subprocess
 import sys
 import tempfile
 import time
+from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
+START_MARK = "<!-- bench:start -->"
+END_MARK = "<!-- bench:end -->"
+# The demo's own record of a closed-loop run (the newest one first); its wall_seconds is the whole run.
+DEMO_KPIS = (REPO / "out" / "demo" / "kpis.json", REPO / "docs" / "demo" / "kpis.json")
+SUMMER = ("2017-06-01", "2017-08-31")
+
+
+def _load() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
 
 
 def _run(cmd: list[str]) -> tuple[str, float]:
     print("$", " ".join(cmd), flush=True)
     t = time.monotonic()
-    out = subprocess.run(cmd, cwd=REPO, check=True, capture_output=True, text=True).stdout
-    print(out, flush=True)
-    return out, time.monotonic() - t
+    proc = subprocess.run(cmd, cwd=REPO, stdout=subprocess.PIPE, text=True)
+    print(proc.stdout, flush=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} exited with {proc.returncode}")
+    return proc.stdout, time.monotonic() - t
+
+
+def parse_ingest(text: str) -> dict[str, dict[str, float]]:
+    """Read benchmarks.ingest_bench's closing table: ``backend  insert/s  re-post/s`` (medians)."""
+    out: dict[str, dict[str, float]] = {}
+    for line in text.splitlines():
+        m = re.match(r"^(sqlite|postgres)\s+([\d,]+)\s+([\d,]+)\s*$", line.strip())
+        if m:
+            out[m.group(1)] = {"insert_per_s": float(m.group(2).replace(",", "")),
+                               "unchanged_per_s": float(m.group(3).replace(",", ""))}
+    return out
+
+
+def measure(args: argparse.Namespace) -> dict[str, Any]:
+    py = sys.executable
+    results: dict[str, Any] = {
+        "measured_at": datetime.now(UTC).isoformat(timespec="seconds"),
+        "quick": bool(args.quick),
+        "machine": {"cores": os.cpu_count()},
+        "load_average": {},
+    }
+
+    def step(name: str) -> None:
+        results["load_average"][name] = _load()
+
+    with tempfile.TemporaryDirectory() as tmp:
+        summer = Path(tmp) / "summer"
+        step("energyplus_before")
+        _, secs = _run([py, "-m", "simulator_bridge.cli", "run", "--controller", "baseline", "--out", str(summer),
+                        "--quiet"])
+        results["energyplus_summer_baseline_process_s"] = round(secs, 2)
+        kpis = json.loads((summer / "kpis.json").read_text())
+        results["energyplus_summer_baseline_eplus_s"] = kpis.get("eplus_run_wall_time_s")
+        step("ingest_before")
+        ingest, _ = _run([py, "-m", "benchmarks.ingest_bench", "--runs", "3" if args.quick else "5"])
+        results["ingest_output"] = ingest.strip().splitlines()[-3:]
+        results["ingest"] = parse_ingest(ingest)
+        step("decision_before")
+        dec_json = Path(tmp) / "decision.json"
+        _run([py, "-m", "benchmarks.decision_bench", "--requests", "100" if args.quick else "300",
+              "--json", str(dec_json)])
+        results["decision_latency"] = json.loads(dec_json.read_text())
+        step("training_before")
+        train_json = Path(tmp) / "train.json"
+        _run([py, "benchmarks/train_bench.py", "--readings", str(summer / "readings.csv"), "--policy",
+              "--json", str(train_json)] + (["--days", "14"] if args.quick else []))
+        results["training"] = json.loads(train_json.read_text())
+        step("fleet_before")
+        fleet_json = Path(tmp) / "fleet.json"
+        _run([py, "-m", "benchmarks.fleet_bench", "--json", str(fleet_json)] + (["--quick"] if args.quick else []))
+        results["fleet"] = json.loads(fleet_json.read_text())
+        step("end")
+    return results
+
+
+# --- the README table --------------------------------------------------------------------------------
+
+
+def demo_wall(paths: tuple[Path, ...] = DEMO_KPIS) -> tuple[float, str] | None:
+    """Return (wall seconds, path) of the newest full-summer closed-loop demo run on record, if any."""
+    for path in paths:
+        try:
+            kpis = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+        cfg = kpis.get("config", {})
+        if (cfg.get("start"), cfg.get("end")) == SUMMER and isinstance(kpis.get("wall_seconds"), int | float):
+            return float(kpis["wall_seconds"]), str(path.relative_to(REPO) if path.is_relative_to(REPO) else path)
+    return None
+
+
+def _fmt(x: Any, digits: int = 1) -> str:
+    if x is None:
+        return "n/a"
+    if isinstance(x, int | float) and abs(x) >= 1000:
+        return f"{x:,.0f}"
+    return f"{x:.{digits}f}" if isinstance(x, float) else str(x)
+
+
+def render(results: dict[str, Any], demo: tuple[float, str] | None) -> str:
+    """Return the Markdown of the benchmark table (what goes between the README markers)."""
+    la = results.get("load_average", {})
+    lines = [
+        f"Measured {results.get('measured_at', '?')} on this {results.get('machine', {}).get('cores', '?')}-core "
+        f"machine{' (--quick)' if results.get('quick') else ''}; load average (1 min) before each benchmark: "
+        + ", ".join(f"{k.removesuffix('_before')} {v[0]}" for k, v in la.items()) + ". "
+        "Regenerated by `make bench` (`benchmarks/results.json`).",
+        "",
+        "| benchmark | figure | value |",
+        "| --- | --- | --- |",
+    ]
+    row = lines.append
+    for backend, label in (("sqlite", "SQLite"), ("postgres", "Postgres")):
+        ing = results.get("ingest", {}).get(backend)
+        if ing:
+            row(f"| ingestion, HTTP, 1000-row batches | {label}: new / re-posted readings/s | "
+                f"{_fmt(ing['insert_per_s'])} / {_fmt(ing['unchanged_per_s'])} |")
+    for backend, label in (("sqlite", "SQLite"), ("postgres", "Postgres")):
+        dec = results.get("decision_latency", {}).get(backend)
+        for clients in (1, 16):
+            r = (dec or {}).get(f"{clients}_clients")
+            if r:
+                row(f"| decision latency, {clients} client{'s' if clients > 1 else ''} | {label}: p50 / p99 ms "
+                    f"(x /healthz p50) | {_fmt(r['decision_p50_ms'])} / {_fmt(r['decision_p99_ms'])} "
+                    f"(x{_fmt(r['ratio_p50'])}) |")
+    for r in results.get("training", {}).get("rows", []):
+        what = f"{r['days']} days: {'ModNN' if r['kind'] == 'modnn' else r['kind'].upper()} s ({r['epochs']} epochs)"
+        value = _fmt(r["seconds"])
+        if r.get("policy_seconds") is not None:
+            what += " / control law s"
+            value += f" / {_fmt(r['policy_seconds'])}"
+        row(f"| training, EnergyPlus Denver summer, default settings, 1 thread | {what} | {value} |")
+    eplus = results.get("energyplus_summer_baseline_process_s")
+    if eplus is not None:
+        row(f"| EnergyPlus summer alone (bridge, baseline, 8832 steps) | whole process s | {_fmt(eplus)} |")
+    if demo is not None and eplus:
+        row(f"| closed-loop summer through the service (`make demo`) | wall s (x EnergyPlus alone) | "
+            f"{_fmt(demo[0])} (x{demo[0] / eplus:.0f}; from {demo[1]}) |")
+    else:
+        row("| closed-loop summer through the service (`make demo`) | wall s | not measured |")
+    fleet = results.get("fleet")
+    if fleet:
+        c, lat, tr = fleet["config"], fleet["decision_latency_ms"], fleet["training_runs"]
+        head = f"fleet, {c['houses']} houses (below)"
+        row(f"| {head} | decisions/s over the wall time | {_fmt(fleet['decisions_per_s'])} "
+            f"({fleet['decisions']} decisions in {_fmt(fleet['wall_s'])} s) |")
+        row(f"| {head} | decision latency p50 / p99 / slowest ms | {_fmt(lat['p50'])} / {_fmt(lat['p99'])} / "
+            f"{_fmt(lat['max'])} |")
+        src = ", ".join(f"{k} {v}" for k, v in sorted(fleet["decisions_by_source"].items()))
+        reasons = ", ".join(f"{k} {v}" for k, v in sorted(fleet["decisions_by_reason"].items()) if k != "policy")
+        row(f"| {head} | decisions by source (fallback reasons) | {src} ({reasons}) |")
+        statuses = ", ".join(f"{v} {k}" for k, v in sorted(tr["by_status"].items()))
+        row(f"| {head} | training runs per building (overlapping) | {tr['per_building']['min']}-"
+            f"{tr['per_building']['max']}: {tr['runs']} runs, {statuses} ({tr['overlapping_pairs']} overlapping; "
+            f"at most {tr['max_active_per_building_seen']} active per building seen) |")
+        if tr.get("duration_s"):
+            row(f"| {head} | run duration p50 / max s (queue wait p50 / max s) | {_fmt(tr['duration_s']['p50'])} / "
+                f"{_fmt(tr['duration_s']['max'])} ({_fmt(tr['queue_wait_s']['p50'])} / {_fmt(tr['queue_wait_s']['max'])}) |")
+        row(f"| {head} | wall s (load average at the end) | {_fmt(fleet['wall_s'])} "
+            f"({fleet.get('load_average_at_end', ['?'])[0]}) |")
+        lines += ["", f"Fleet: {c['houses']} EnergyPlus houses x {c['days']} days ({c['period']}; "
+                  f"{', '.join(c['climates'])}; seeds 0-{c['houses'] - 1}), {c['replicas']} `modnn serve` replicas and "
+                  f"{c['workers']} `modnn scheduler` workers on one Postgres, {c['concurrency']} houses simulated at a "
+                  f"time, houses alternating between the replicas; first training after {c['first_training_days']} "
+                  f"days, then every {c['retrain_every_days']}, 3 + 3 epochs and an open gate; each house waits for "
+                  "its runs (`benchmarks/fleet_bench.py`)."]
+    return "\n".join(lines)
+
+
+def update_readme(path: Path, table: str) -> bool:
+    """Replace the text between the bench markers of ``path``; False (and nothing written) if they are missing."""
+    text = path.read_text(encoding="utf-8")
+    start, end = text.find(START_MARK), text.find(END_MARK)
+    if start < 0 or end < start:
+        return False
+    new = text[: start + len(START_MARK)] + "\n" + table + "\n" + text[end:]
+    if new != text:
+        path.write_text(new, encoding="utf-8")
+    return True
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="benchmarks/results.json")
-    ap.add_argument("--quick", action="store_true", help="fewer runs and requests")
+    ap.add_argument("--quick", action="store_true", help="fewer runs and requests, 14 days of training, 4 houses")
+    ap.add_argument("--readme", default=str(REPO / "README.md"), help="README with the bench markers")
+    ap.add_argument("--no-readme", action="store_true", help="do not touch the README")
+    ap.add_argument("--render-only", action="store_true", help="render --out into the README; measure nothing")
     args = ap.parse_args(argv)
-    py = sys.executable
-    results: dict = {"machine": {"cores": __import__("os").cpu_count()}}
-    with tempfile.TemporaryDirectory() as tmp:
-        summer = Path(tmp) / "summer"
-        _, secs = _run([py, "-m", "simulator_bridge.cli", "run", "--controller", "baseline", "--out", str(summer),
-                        "--quiet"])
-        results["energyplus_summer_baseline_process_s"] = round(secs, 2)
-        ingest, _ = _run([py, "-m", "benchmarks.ingest_bench", "--runs", "3" if args.quick else "5"])
-        results["ingest_output"] = ingest.strip().splitlines()[-6:]
-        dec_json = Path(tmp) / "decision.json"
-        _run([py, "-m", "benchmarks.decision_bench", "--requests", "100" if args.quick else "300",
-              "--json", str(dec_json)])
-        results["decision_latency"] = json.loads(dec_json.read_text())
-        train_json = Path(tmp) / "train.json"
-        _run([py, "benchmarks/train_bench.py", "--readings", str(summer / "readings.csv"), "--policy",
-              "--json", str(train_json)])
-        results["training"] = json.loads(train_json.read_text())
-    Path(args.out).write_text(json.dumps(results, indent=2))
-    print(f"wrote {args.out}")
+    if args.render_only:
+        results = json.loads(Path(args.out).read_text())
+    else:
+        results = measure(args)
+        Path(args.out).write_text(json.dumps(results, indent=2) + "\n")
+        print(f"wrote {args.out}")
+    table = render(results, demo_wall())
+    print(table)
+    if not args.no_readme:
+        if update_readme(Path(args.readme), table):
+            print(f"updated the table in {args.readme}")
+        else:
+            print(f"{args.readme} has no {START_MARK} ... {END_MARK} markers: table not written", file=sys.stderr)
     return 0
 
 

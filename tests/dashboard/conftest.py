@@ -13,9 +13,7 @@ and say why (playwright itself is a dev dependency, so its absence is an error).
 from __future__ import annotations
 
 import csv
-import os
 import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -27,6 +25,8 @@ from typing import Any
 
 import httpx
 import pytest
+
+from tests.procs import ServeProcess, service_env
 
 REPO = Path(__file__).resolve().parents[2]
 CHROMIUM = Path("/usr/bin/chromium")
@@ -58,26 +58,6 @@ TRAINING_ENV = {
     "MODNN_GATE_MAE_MAX_C": "1.5",
     "MODNN_WORKER_POLL_S": "0.2",
 }
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _wait_healthy(base: str, proc: subprocess.Popen[bytes], log: Path, timeout_s: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise AssertionError(f"modnn serve exited with {proc.returncode}:\n{log.read_text()[-4000:]}")
-        try:
-            if httpx.get(f"{base}/readyz", timeout=1.0).status_code == 200:
-                return
-        except httpx.TransportError:
-            pass
-        time.sleep(0.2)
-    raise AssertionError(f"modnn serve did not get ready in time:\n{log.read_text()[-4000:]}")
 
 
 @dataclass(frozen=True)
@@ -177,38 +157,19 @@ def live_service(
 ) -> Iterator[LiveService]:
     """A real ``modnn serve`` (temp SQLite) with a building, its readings, a champion and served decisions."""
     tmp = tmp_path_factory.mktemp("live")
-    port = _free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MODNN_")}
-    env.update(
-        MODNN_DATABASE_URL=f"sqlite:///{tmp / 'dashboard.db'}",
-        MODNN_ADMIN_TOKEN=ADMIN_TOKEN,
+    env = service_env(
+        f"sqlite:///{tmp / 'dashboard.db'}",
+        ADMIN_TOKEN,
         MODNN_ENV="development",
         MODNN_SCHEDULER_IN_PROCESS="true",
         **TRAINING_ENV,
     )
     log = tmp / "serve.log"
-    with log.open("wb") as log_file:
-        proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "service.cli",
-                "serve",
-                "--host",
-                "127.0.0.1",
-                "--port",
-                str(port),
-                "--log-level",
-                "info",  # with the access log: a test checks the token never shows up in it
-            ],
-            cwd=REPO,
-            env=env,
-            stdout=log_file,
-            stderr=subprocess.STDOUT,
-        )
-    base = f"http://127.0.0.1:{port}"
+    # With the access log (log level info): a test checks the token never shows up in it.
+    server = ServeProcess(env, log, log_level="info", access_log=True, ready_path="/readyz")
+    base = server.base
     try:
-        _wait_healthy(base, proc, log)
+        server.start()
         headers = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
         with httpx.Client(base_url=base, headers=headers, timeout=60.0) as http:
             name = "Denver test house"
@@ -251,12 +212,7 @@ def live_service(
             log=log,
         )
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        server.stop(timeout_s=20)
 
 
 @pytest.fixture(scope="session")

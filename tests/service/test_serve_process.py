@@ -4,68 +4,21 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import httpx
 
 from tests.conftest import ADMIN_TOKEN, readings_series
-
-REPO = Path(__file__).resolve().parents[2]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from tests.procs import REPO, ServeProcess, service_env
 
 
-def wait_healthy(base: str, proc: subprocess.Popen[bytes], timeout_s: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise AssertionError(
-                f"modnn serve exited with {proc.returncode}: {proc.stderr.read().decode() if proc.stderr else ''}"
-            )
-        try:
-            if httpx.get(f"{base}/healthz", timeout=1.0).status_code == 200:
-                return
-        except httpx.TransportError:
-            pass
-        time.sleep(0.1)
-    raise AssertionError("modnn serve did not answer /healthz in time")
-
-
-def test_serve_ingests_over_a_real_socket(db_url: str, fresh_db_url: str) -> None:
-    port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MODNN_")}
+def test_serve_ingests_over_a_real_socket(db_url: str, fresh_db_url: str, tmp_path: Path) -> None:
     # A fresh database: `serve` must migrate it itself before answering.
-    env.update(MODNN_DATABASE_URL=fresh_db_url, MODNN_ADMIN_TOKEN=ADMIN_TOKEN, MODNN_ENV="production")
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "service.cli",
-            "serve",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(port),
-            "--log-level",
-            "warning",
-        ],
-        cwd=REPO,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-    )
-    base = f"http://127.0.0.1:{port}"
-    try:
-        wait_healthy(base, proc)
-        with httpx.Client(base_url=base, timeout=10.0) as http:
+    server = ServeProcess(service_env(fresh_db_url, ADMIN_TOKEN), tmp_path / "serve.log", access_log=True)
+    with server:
+        with httpx.Client(base_url=server.base, timeout=10.0) as http:
             assert http.get("/readyz").json()["status"] == "ready"
             created = http.post(
                 "/v1/buildings",
@@ -83,17 +36,11 @@ def test_serve_ingests_over_a_real_socket(db_url: str, fresh_db_url: str) -> Non
             got = http.get(f"/v1/buildings/{building['id']}/readings", headers=gateway).json()["readings"]
             assert [r["zone_temp_c"] for r in got] == [r["zone_temp_c"] for r in rows]
             assert got[0]["timestamp"] == "2024-06-01T00:00:00Z"
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    stderr = proc.stderr.read().decode() if proc.stderr else ""
+    returncode = server.stop()
+    log = server.log()
     # uvicorn shuts down gracefully on SIGTERM, then re-raises the signal: -15 is a clean exit.
-    assert proc.returncode in (0, -signal.SIGTERM), stderr
-    assert "Traceback" not in stderr, stderr
+    assert returncode in (0, -signal.SIGTERM), log
+    assert "Traceback" not in log, log
 
 
 def test_serve_refuses_production_with_placeholder_token(tmp_path: Path) -> None:
