@@ -88,6 +88,7 @@ def run_house(args: argparse.Namespace) -> int:
     from simulator_bridge.weather import read_epw, resolve_weather
 
     records: list[list[Any]] = []  # [ms, status, source, reason code, model_version]
+    others: dict[str, list[float]] = {"readings": [], "forecasts": [], "training-runs": []}  # ms of other requests
 
     class TimedTransport(httpx.BaseTransport):
         """The bridge's keep-alive transport, timing each GET /decision (the body read included)."""
@@ -97,7 +98,13 @@ def run_house(args: argparse.Namespace) -> int:
 
         def handle_request(self, request: httpx.Request) -> httpx.Response:
             if not request.url.path.endswith("/decision"):
-                return self.inner.handle_request(request)
+                kind = next((k for k in others if f"/{k}" in request.url.path), None)
+                t0 = time.perf_counter()
+                response = self.inner.handle_request(request)
+                if kind is not None:
+                    response.read()
+                    others[kind].append(round((time.perf_counter() - t0) * 1000, 3))
+                return response
             t0 = time.perf_counter()
             try:
                 response = self.inner.handle_request(request)
@@ -143,6 +150,7 @@ def run_house(args: argparse.Namespace) -> int:
         "controller_counts": result.controller_counts,
         "service": result.service_stats,
         "decisions": records,
+        "other_requests_ms": others,
     }
     Path(args.result).write_text(json.dumps(out))
     return 0
@@ -240,6 +248,42 @@ def _run_summary(database_url: str) -> dict[str, Any]:
     }
 
 
+STORAGE_TABLES = ("readings", "decisions", "forecast_points", "model_versions", "training_runs")
+
+
+def _storage_summary(database_url: str, *, buildings: int, days: int) -> dict[str, Any]:
+    """Measured on-disk size of the fleet's tables (heap + indexes + TOAST), per row and per building-year.
+
+    Per building-year: readings and decisions are one row per 15 minutes (35,040 a year); forecast
+    points scale with what the gateway posts (the bridge: the next 24 h every hour, kept per issue),
+    so their rows per building-day are measured and scaled to 365 days.
+    """
+    from sqlalchemy import create_engine, text
+
+    engine = create_engine(database_url)
+    out: dict[str, Any] = {}
+    try:
+        with engine.connect() as conn:
+            for table in STORAGE_TABLES:
+                rows = int(conn.execute(text(f"SELECT count(*) FROM {table}")).scalar_one())
+                size = int(conn.execute(text(f"SELECT pg_total_relation_size('{table}')")).scalar_one())
+                out[table] = {"rows": rows, "bytes": size, "bytes_per_row": round(size / rows, 1) if rows else None}
+    finally:
+        engine.dispose()
+    year = 365 * 96
+    per_year: dict[str, float] = {}
+    for table in ("readings", "decisions"):
+        if out[table]["bytes_per_row"]:
+            per_year[table] = out[table]["bytes_per_row"] * year
+    fp = out["forecast_points"]
+    if fp["rows"] and buildings and days:
+        rows_per_day = fp["rows"] / (buildings * days)
+        per_year["forecast_points"] = fp["bytes_per_row"] * rows_per_day * 365
+        out["forecast_points"]["rows_per_building_day"] = round(rows_per_day, 1)
+    out["per_building_year_mib"] = {k: round(v / 2**20, 2) for k, v in per_year.items()}
+    return out
+
+
 def run_fleet(args: argparse.Namespace) -> dict[str, Any]:
     py = sys.executable
     env_extra = deployment_env(args.first_training_days, args.retrain_every_days)
@@ -321,6 +365,7 @@ def run_fleet(args: argparse.Namespace) -> dict[str, Any]:
             stop_progress.set()
             poller.stop()
             runs = _run_summary(url)
+            storage = _storage_summary(url, buildings=len(houses), days=args.days)
             worker_codes = []
             for w in workers:
                 w.terminate()
@@ -355,6 +400,12 @@ def run_fleet(args: argparse.Namespace) -> dict[str, Any]:
         if lat:
             per_api[str(api)] = {"decisions": len(lat), "p50_ms": round(statistics.median(lat), 1),
                                  "p99_ms": round(_pct(lat, 0.99), 1)}
+    other_ms: dict[str, Any] = {}
+    for kind in ("readings", "forecasts"):
+        lat = [x for r in results for x in r.get("other_requests_ms", {}).get(kind, [])]
+        if lat:
+            other_ms[kind] = {"requests": len(lat), "p50": round(statistics.median(lat), 1),
+                              "p99": round(_pct(lat, 0.99), 1), "max": round(max(lat), 1)}
     slowest = max(((d[0], r["house"], d[2], d[3]) for r in results for d in r["decisions"]), default=None)
     load = os.getloadavg()
     summary = {
@@ -377,11 +428,13 @@ def run_fleet(args: argparse.Namespace) -> dict[str, Any]:
         "decisions_by_reason": dict(by_reason),
         "steps_by_bridge_controller": dict(bridge_counts),
         "per_api": per_api,
+        "other_requests_ms": other_ms,
         "training_runs": {**runs, "max_active_per_building_seen": poller.max_active_per_building if poller else None,
                           "max_running_at_once_seen": poller.max_running if poller else None,
                           "poller_samples": poller.samples if poller else 0},
         "house_wall_s": {"p50": round(statistics.median(r["wall_s"] for r in results), 1),
                          "max": round(max(r["wall_s"] for r in results), 1)},
+        "storage": storage,
         "workers_exit_codes": worker_codes,
         "load_average_at_end": [round(x, 2) for x in load],
     }
@@ -401,6 +454,10 @@ def print_summary(s: dict[str, Any]) -> None:
     print(f"| training runs | {tr['runs']} ({tr['by_status']}); per building {tr['per_building']['min']}-"
           f"{tr['per_building']['max']}; overlapping {tr['overlapping_pairs']}; max active per building seen "
           f"{tr['max_active_per_building_seen']} |")
+    st = s.get("storage", {})
+    if st.get("per_building_year_mib"):
+        print(f"| Postgres size per building-year, MiB (from bytes per stored row) | "
+              f"{', '.join(f'{k} {v}' for k, v in st['per_building_year_mib'].items())} |")
     if tr["duration_s"]:
         print(f"| run duration p50 / max, s | {tr['duration_s']['p50']} / {tr['duration_s']['max']} "
               f"(queue wait p50 {tr['queue_wait_s']['p50']}, max {tr['queue_wait_s']['max']}) |")
