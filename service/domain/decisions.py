@@ -543,23 +543,32 @@ def load_controller(session: Session, model_version_id: int) -> Controller:
     import torch
 
     from service.ml.policy import load_policy
-    from service.ml.serving import ServingPlanner
     from service.storage.models import ModelVersion
 
-    # One intra-op thread (process-wide): a batch-1 plan is a chain of tiny ops that no second thread
-    # speeds up (the fast plan: 1 thread p50 X ms, 2 threads X ms, measured, README "Decision latency"),
-    # the inference pool already runs two plans at once, and two OpenMP threads per op fight the
-    # training child process for the same two cores (the ML package measured 10-40x slowdowns).
+    # One intra-op thread: a batch-1 plan is a chain of tiny ops that a second thread does not speed up,
+    # the inference pool already runs two plans at once, and an op waiting for its second OpenMP thread
+    # on a loaded 2-core machine stalls (the fast plan at load average ~4: p50 2.1 ms with 1 thread,
+    # 12-28 ms with 2, measured). The planner also sets it in each inference thread (service.ml.serving:
+    # torch's setting does not reach threads that already ran an op); this sets the process default.
     torch.set_num_threads(1)
     mv = session.get(ModelVersion, model_version_id)
     if mv is None:
         raise LookupError(f"model version {model_version_id} vanished")
     if mv.policy_artifact is None:
         raise ValueError(f"v{mv.version} has no control law")
-    policy = load_policy(mv.policy_artifact)
-    # Built once per loaded champion: frozen copies, merged GRUs, cached envelope responses; it checks
-    # itself against the reference model at load (service.ml.serving).
-    planner = ServingPlanner(policy)
+    return make_controller(load_policy(mv.policy_artifact), version=mv.version)
+
+
+def make_controller(policy: Any, *, version: int, planner: Any = None) -> Controller:
+    """The Controller serving ``policy`` (a TrainedPolicy) through its fast path (service.ml.serving).
+
+    ``planner``: a ServingPlanner of that policy already built (tests); by default one is built here,
+    once per loaded champion: frozen copies, merged GRUs, cached envelope responses, checked against
+    the reference model at load.
+    """
+    from service.ml.serving import ServingPlanner
+
+    planner = planner if planner is not None else ServingPlanner(policy)
 
     def plan(inputs: HorizonInputs) -> tuple[np.ndarray, np.ndarray]:
         return planner.plan(
@@ -572,7 +581,11 @@ def load_controller(session: Session, model_version_id: int) -> Controller:
         )
 
     return Controller(
-        version=mv.version, history_steps=planner.history_steps, horizon_steps=planner.horizon_steps, plan=plan
+        version=version,
+        history_steps=planner.history_steps,
+        horizon_steps=planner.horizon_steps,
+        plan=plan,
+        air_heat_capacity_j_m3k=policy.air_heat_capacity_j_m3k,
     )
 
 

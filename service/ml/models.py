@@ -191,32 +191,53 @@ class ModNN(nn.Module):
                 mass_drive = nn.functional.softplus(mass_drive)
         return self._integrate(temp0, tout, d_temp, mass, mass_drive)
 
-    def _integrate(self, temp0, tout, d_temp, mass0, mass_drive):
-        """x_k = A x_{k-1} + drive_k, T = x[0], as lower-triangular products (exact zeros above the diagonal).
+    def response_matrices(self, horizon: int, dtype: torch.dtype = torch.float64) -> EnvelopeResponse:
+        """The linear envelope's lower-triangular impulse responses over ``horizon`` steps (see _integrate).
 
-        Air drive: a_out * Tout_k + dT_k; mass drive: a_mo * Tout_k + q_mass_k. With A >= 0 the
-        impulse response (A^(k-j))_00 of dT_j on T_k is > 0 (diagonal of A > 0).
+        They depend on the envelope rates only, not on the inputs: an evaluation copy whose weights no
+        longer change can build them once and reuse them (service.ml.serving); forward() builds them
+        per call, so training differentiates through them. All entries are >= 0 (products of A >= 0).
         """
-        f = d_temp.shape[1]
-        a, a_out, a_mo = (t.to(d_temp.dtype) for t in self.envelope())
+        a, a_out, a_mo = (t.to(dtype) for t in self.envelope())
         n = a.shape[0]
         pows = [torch.eye(n, dtype=a.dtype)]
-        for _ in range(f):
+        for _ in range(horizon):
             pows.append(a @ pows[-1])
         p = torch.stack(pows)  # (F+1, n, n) A^0 .. A^F
-        k = torch.arange(f)
+        k = torch.arange(horizon)
         lag = k[:, None] - k[None, :]  # (F, F) i - j
         lower = lag >= 0
         lag = lag.clamp(min=0)
         zero = torch.zeros((), dtype=a.dtype)
         m_air = torch.where(lower, p[lag, 0, 0], zero)  # (F, F) response of air to the air drive
-        air = (a_out * tout + d_temp) @ m_air.T  # (B, F)
-        if n == 1:
-            return temp0[:, None] * p[1:, 0, 0] + air
-        m_mass = torch.where(lower, p[lag, 0, 1], zero)  # (F, F) response of air to the mass drive
+        m_mass = torch.where(lower, p[lag, 0, 1], zero) if n == 2 else None  # response of air to the mass drive
+        return EnvelopeResponse(m_air=m_air, m_mass=m_mass, free=p[1:, 0, :], a_out=a_out, a_mo=a_mo)
+
+    def _integrate(self, temp0, tout, d_temp, mass0, mass_drive, response: EnvelopeResponse | None = None):
+        """x_k = A x_{k-1} + drive_k, T = x[0], as lower-triangular products (exact zeros above the diagonal).
+
+        Air drive: a_out * Tout_k + dT_k; mass drive: a_mo * Tout_k + q_mass_k. With A >= 0 the
+        impulse response (A^(k-j))_00 of dT_j on T_k is > 0 (diagonal of A > 0). ``response``: the
+        matrices of response_matrices(F, d_temp.dtype) if already built (the same values).
+        """
+        r = response if response is not None else self.response_matrices(d_temp.shape[1], d_temp.dtype)
+        air = (r.a_out * tout + d_temp) @ r.m_air.T  # (B, F)
+        if r.m_mass is None:
+            return temp0[:, None] * r.free[:, 0] + air
         x0 = torch.stack([temp0, mass0], dim=1)  # (B, 2)
-        free = x0 @ p[1:, 0, :].T  # (B, F) (A^(i+1) x0)_0
-        return free + air + (a_mo * tout + mass_drive) @ m_mass.T
+        free = x0 @ r.free.T  # (B, F) (A^(i+1) x0)_0
+        return free + air + (r.a_mo * tout + mass_drive) @ r.m_mass.T
+
+
+@dataclass
+class EnvelopeResponse:
+    """ModNN's envelope over a horizon: T = free x0 + m_air (a_out Tout + dT) + m_mass (a_mo Tout + q_mass)."""
+
+    m_air: torch.Tensor  # (F, F) lower triangular, (A^(i-j))_00
+    m_mass: torch.Tensor | None  # (F, F) lower triangular, (A^(i-j))_01; None without the mass node
+    free: torch.Tensor  # (F, n) row i = (A^(i+1))_0,: (the initial state's response)
+    a_out: torch.Tensor  # () outdoor coupling of the air per step
+    a_mo: torch.Tensor  # () outdoor coupling of the mass per step
 
 
 class Seq2SeqLSTM(nn.Module):
