@@ -12,7 +12,9 @@ One command runs a summer of an EnergyPlus house controlled by the service:
    run after ``first_training_days`` of readings and then every
    ``retrain_every_days``, and the bridge waits for each run (the simulated
    building does not run ahead while the model trains);
-4. the same seed with the local baseline controller, in parallel;
+4. the same seed with the local baseline controller, in parallel, and with full
+   airflow all the time (the comfort the air system can reach at best, and
+   what that costs: the bound against which the control goals are read);
 5. a comparison on the days after the first champion, and a report
    (``report.md``, ``kpis.json``, PNG figures in the spirit of the paper).
 
@@ -52,6 +54,9 @@ PAPER = {
     "control": {"baseline_example_day_ch": 14.0, "modnn_example_day_ch": 0.57, "lstm_example_day_ch": 89.0,
                 "peak_reduction_pct": 78.0},
 }
+
+
+FULL_AIRFLOW_M3S = 0.16  # the reference run's airflow: the testbed house's largest (DESIGN.md)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -182,6 +187,11 @@ def run(args: argparse.Namespace) -> int:
         stdout=subprocess.DEVNULL,
         stderr=(out / "baseline.log").open("w"),
     )
+    full_airflow = subprocess.Popen(  # noqa: SIM115 (waited for below)
+        [*_bridge_cmd(args, "constant", out / "full_airflow"), "--airflow", str(FULL_AIRFLOW_M3S), "--quiet"],
+        stdout=subprocess.DEVNULL,
+        stderr=(out / "full_airflow.log").open("w"),
+    )
     with _service(env, port, out / "service.log") as url, httpx.Client(base_url=url, timeout=30) as api:
         building = _check(
             api.post(
@@ -210,14 +220,19 @@ def run(args: argparse.Namespace) -> int:
     if baseline.wait() != 0:
         print(f"modnn demo: the baseline run failed; see {out / 'baseline.log'}", file=sys.stderr)
         return 1
+    if full_airflow.wait() != 0:
+        print(f"modnn demo: the full-airflow run failed; see {out / 'full_airflow.log'}", file=sys.stderr)
+        return 1
 
     base_rows = bridge_kpis.read_readings_csv(out / "baseline" / "readings.csv")
     ctrl_rows = bridge_kpis.read_readings_csv(out / "modnn" / "readings.csv")
+    full_rows = bridge_kpis.read_readings_csv(out / "full_airflow" / "readings.csv")
     first_policy = state["first_policy_day"]
     after = (lambda d: d > first_policy) if first_policy else (lambda d: False)
     comparison = {
         "baseline": bridge_kpis.compute_kpis(base_rows, days=after),
         "modnn": bridge_kpis.compute_kpis(ctrl_rows, days=after),
+        "full_airflow": bridge_kpis.compute_kpis(full_rows, days=after),
         "baseline_whole_period": bridge_kpis.compute_kpis(base_rows),
         "modnn_whole_period": bridge_kpis.compute_kpis(ctrl_rows),
     }
@@ -454,6 +469,7 @@ def _kpis_json(args: argparse.Namespace, state: dict[str, Any], comparison: dict
         }
 
     base, ctrl = slim(comparison["baseline"]), slim(comparison["modnn"])
+    full = slim(comparison["full_airflow"]) if "full_airflow" in comparison else None
     total = sum(state["sources"].values()) or 1
     models = state["models"]
     return {
@@ -464,6 +480,8 @@ def _kpis_json(args: argparse.Namespace, state: dict[str, Any], comparison: dict
         "first_policy_decision": state["first_policy_timestamp"],
         "baseline": base,
         "modnn": ctrl,
+        # reference: full airflow in every interval (the comfort bound of the air system and its energy)
+        "full_airflow": full,
         "reduction": {
             "occupied_violation_pct": _pct(ctrl["occupied_violation_ch"], base["occupied_violation_ch"]),
             "mean_daily_peak_15_18_pct": _pct(ctrl["mean_daily_peak_15_18_w"], base["mean_daily_peak_15_18_w"]),
@@ -495,6 +513,7 @@ def _fmt(v: Any, nd: int = 2) -> str:
 def _report_md(args: argparse.Namespace, r: dict[str, Any], state: dict[str, Any]) -> str:
     m, lstm = r["models"]["modnn"] or {}, r["models"]["lstm"] or {}
     b, c, red = r["baseline"], r["modnn"], r["reduction"]
+    f = r.get("full_airflow") or {}
     figs = state.get("figures", {})
     lines = [
         "# Closed-loop virtual testbed: ModNN control vs the on-off baseline",
@@ -521,20 +540,26 @@ def _report_md(args: argparse.Namespace, r: dict[str, Any], state: dict[str, Any
         "",
         "## Control (days after the first champion)",
         "",
-        "| KPI | baseline on-off | ModNN control law | change |",
-        "| --- | --- | --- | --- |",
+        "| KPI | baseline on-off | ModNN control law | change | full airflow always (reference) |",
+        "| --- | --- | --- | --- | --- |",
         f"| occupied violation, degC*h | {_fmt(b['occupied_violation_ch'], 1)} | {_fmt(c['occupied_violation_ch'], 1)} "
-        f"| {_fmt(red['occupied_violation_pct'], 1)} % less |",
+        f"| {_fmt(red['occupied_violation_pct'], 1)} % less | {_fmt(f.get('occupied_violation_ch'), 1)} |",
         f"| per day: mean / median / max, degC*h | {_fmt(b['occupied_violation_ch_per_day_mean'])} / "
         f"{_fmt(b['occupied_violation_ch_daily_median'])} / {_fmt(b['occupied_violation_ch_daily_max'])} | "
         f"{_fmt(c['occupied_violation_ch_per_day_mean'])} / {_fmt(c['occupied_violation_ch_daily_median'])} / "
-        f"{_fmt(c['occupied_violation_ch_daily_max'])} | |",
+        f"{_fmt(c['occupied_violation_ch_daily_max'])} | | {_fmt(f.get('occupied_violation_ch_per_day_mean'))} / "
+        f"{_fmt(f.get('occupied_violation_ch_daily_median'))} / {_fmt(f.get('occupied_violation_ch_daily_max'))} |",
         f"| cooling energy, kWh | {_fmt(b['cooling_energy_kwh'], 0)} | {_fmt(c['cooling_energy_kwh'], 0)} | "
-        f"{_fmt(red['cooling_energy_change_pct'], 1)} % |",
+        f"{_fmt(red['cooling_energy_change_pct'], 1)} % | {_fmt(f.get('cooling_energy_kwh'), 0)} |",
         f"| peak 15-min cooling in 15:00-18:00, W | {_fmt(b['peak_15_18_w'], 0)} | {_fmt(c['peak_15_18_w'], 0)} | "
-        f"{_fmt(red['peak_15_18_pct'], 1)} % less |",
+        f"{_fmt(red['peak_15_18_pct'], 1)} % less | {_fmt(f.get('peak_15_18_w'), 0)} |",
         f"| mean daily peak in 15:00-18:00, W | {_fmt(b['mean_daily_peak_15_18_w'], 0)} | "
-        f"{_fmt(c['mean_daily_peak_15_18_w'], 0)} | {_fmt(red['mean_daily_peak_15_18_pct'], 1)} % less |",
+        f"{_fmt(c['mean_daily_peak_15_18_w'], 0)} | {_fmt(red['mean_daily_peak_15_18_pct'], 1)} % less | "
+        f"{_fmt(f.get('mean_daily_peak_15_18_w'), 0)} |",
+        "",
+        "Full airflow always is not a controller to use: it is the most comfort this air system can give "
+        "(every interval at the largest airflow) and the energy that comfort costs, so the goals below can "
+        "be read against what the house allows.",
         "",
         "Paper (section 3.5, one example day): baseline 14 degC*h, LSTM 89, ModNN 0.57; up to 78 % peak-load "
         "reduction. Goals of this project: ModNN at or below 1 degC*h per day on average, at least 50 % less "

@@ -9,7 +9,14 @@ of outdoor temperature, solar and occupancy, the comfort band's upper bound
 per step, the price per step and the time of day of the decision point.
 
 Output: ``u_k = -u_max * sigmoid(z_k)``, so the actuator bound
-``-u_max <= u_k <= 0`` (cooling only) holds by construction (no penalty p1).
+``-u_max <= u_k <= 0`` (cooling only) holds by construction. The actuator's real
+limit is an airflow: full airflow delivers ``k * V_max * (T - T_supply)``, more in
+a warm zone than in a cool one (k = rho * cp of the supply air, estimated from the
+building's readings: ~990 J/(m3 K) in Denver, not the sea-level 1206). So u_max is
+the delivery at the band's unoccupied bound, and the loss's actuator term (Eq. 8's
+p1, here state-dependent) charges planned cooling above the delivery at each step's
+predicted starting temperature. The served decision converts the plan with the
+same k (service.domain.decisions).
 
 Loss per window (Eq. 8, comfort and energy weighted, means over the horizon), c_k = price_k * |u_k|[kW] / COP:
 

@@ -93,9 +93,15 @@ def test_readings_complete_and_kpis_written(demo_out):
     assert dt.datetime.fromisoformat(first).replace(tzinfo=dt.UTC) == dt.datetime(2017, 6, 1, 7, 15, tzinfo=dt.UTC)
     assert dt.datetime.fromisoformat(last).replace(tzinfo=dt.UTC) == dt.datetime(2017, 6, 11, 7, 0, tzinfo=dt.UTC)
     report = json.loads((out / "kpis.json").read_text())
-    for who in ("baseline", "modnn"):
+    for who in ("baseline", "modnn", "full_airflow"):
         for key in ("occupied_violation_ch", "cooling_energy_kwh", "peak_15_18_w", "mean_daily_peak_15_18_w"):
             assert report[who][key] >= 0.0
+    # the reference run cools at full airflow in every interval: no less comfort and no less energy than
+    # the baseline on the same days (EnergyPlus, same seed)
+    full, base = report["full_airflow"], report["baseline"]
+    assert full["days"] == base["days"]
+    assert full["occupied_violation_ch"] <= base["occupied_violation_ch"] + 1e-6
+    assert full["cooling_energy_kwh"] >= base["cooling_energy_kwh"]
     assert report["models"]["modnn"]["status"] == "champion"
     assert report["decisions"]["by_source"]["policy"] > 0
     assert (out / "report.md").read_text().startswith("# Closed-loop virtual testbed")
