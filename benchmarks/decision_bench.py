@@ -11,6 +11,9 @@ interval after the last reading is asked ``--requests`` times per client over
 keep-alive connections, and ``GET /healthz`` of the same server the same way:
 the ratio says what the decision costs beyond the HTTP stack. Each decision
 is a real one: reads, champion lookup, policy inference, the stored record.
+Other processes share the machine: the 1-minute load average is recorded
+before each measurement (``load_avg_1m``), and the decisions answered by the
+fallback instead of the control law are counted (``fallbacks``).
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import argparse
 import concurrent.futures
 import csv
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -82,7 +86,11 @@ def _setup(http: httpx.Client, rows: list[dict]) -> tuple[str, dict[str, str], s
     return bid, gw, at
 
 
-def _latencies(base: str, path: str, params: dict, headers: dict, clients: int, requests: int) -> list[float]:
+def _latencies(
+    base: str, path: str, params: dict, headers: dict, clients: int, requests: int, sources: list[str] | None = None
+) -> list[float]:
+    """Latencies (ms) of ``requests`` GETs per client; the decisions' ``source`` go to ``sources`` if given."""
+
     def client_loop(_: int) -> list[float]:
         out = []
         with httpx.Client(base_url=base, timeout=30) as http:
@@ -92,6 +100,8 @@ def _latencies(base: str, path: str, params: dict, headers: dict, clients: int, 
                 out.append((time.perf_counter() - t) * 1000)
                 if r.status_code != 200:
                     raise SystemExit(f"{path}: {r.status_code} {r.text[:300]}")
+                if sources is not None:
+                    sources.append(r.json()["source"])  # after the clock stopped
         return out
 
     with concurrent.futures.ThreadPoolExecutor(clients) as pool:
@@ -112,7 +122,9 @@ def bench(database_url: str, rows: list[dict], *, requests: int) -> dict:
             result = {}
             for clients in (1, 16):
                 n = requests if clients == 1 else max(requests // 4, 20)
-                dec = _latencies(server.base, f"/v1/buildings/{bid}/decision", {"at": at}, gw, clients, n)
+                load = os.getloadavg()[0]
+                served: list[str] = []
+                dec = _latencies(server.base, f"/v1/buildings/{bid}/decision", {"at": at}, gw, clients, n, served)
                 triv = _latencies(server.base, "/healthz", {}, {}, clients, n)
                 sources.add(http.get(f"/v1/buildings/{bid}/decision", params={"at": at}, headers=gw).json()["source"])
                 result[f"{clients}_clients"] = {
@@ -122,6 +134,8 @@ def bench(database_url: str, rows: list[dict], *, requests: int) -> dict:
                     "healthz_p99_ms": round(_pct(triv, 0.99), 2),
                     "ratio_p50": round(statistics.median(dec) / statistics.median(triv), 1),
                     "requests": len(dec),
+                    "fallbacks": sum(s != "policy" for s in served),
+                    "load_avg_1m": round(load, 2),
                 }
                 print(f"  {clients:>2} clients: {result[f'{clients}_clients']}", flush=True)
             result["sources"] = sorted(sources)
@@ -154,13 +168,14 @@ def main(argv: list[str] | None = None) -> int:
                     name = url.rsplit("/", 1)[1]
                     with psycopg.connect(conninfo, autocommit=True) as conn:
                         conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
-    print("\n| backend | clients | decision p50 ms | decision p99 ms | /healthz p50 ms | ratio p50 |")
-    print("| --- | --- | --- | --- | --- | --- |")
+    print("\n| backend | clients | decision p50 ms | decision p99 ms | /healthz p50 ms | ratio p50 | fallbacks | "
+          "load avg 1 min |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for backend, res in summary.items():
         for clients in (1, 16):
             r = res[f"{clients}_clients"]
             print(f"| {backend} | {clients} | {r['decision_p50_ms']} | {r['decision_p99_ms']} | {r['healthz_p50_ms']} | "
-                  f"{r['ratio_p50']} |")
+                  f"{r['ratio_p50']} | {r['fallbacks']}/{r['requests']} | {r['load_avg_1m']} |")
     if args.json:
         Path(args.json).write_text(json.dumps(summary, indent=2))
     return 0

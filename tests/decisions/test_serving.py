@@ -1,0 +1,96 @@
+"""The decision endpoint with a real control law on the fast path (service.ml.serving).
+
+An untrained ModNN and policy network (no training: seconds matter on the shared machine) behind
+``decisions.make_controller``, the function the champion cache's loader uses: the served plan equals
+the reference ``TrainedPolicy.plan`` on the same inputs, the air conversion of the champion is used,
+and a non-finite model output still gives the fallback.
+"""
+
+from __future__ import annotations
+
+from datetime import timedelta
+
+import numpy as np
+import pytest
+import torch
+
+from service.domain.decisions import ChampionCache, make_controller
+from service.ml.data import Scalers
+from service.ml.models import ModelConfig, ModNN
+from service.ml.policy import PolicyConfig, TrainedPolicy, _build_net
+from service.ml.serving import ServingPlanner
+from service.ml.train import TrainConfig, TrainedModel
+from tests.conftest import T0, readings_series
+
+AT = T0 + timedelta(days=1)
+
+
+def _policy(*, air_heat_capacity_j_m3k: float | None = None) -> TrainedPolicy:
+    torch.manual_seed(0)
+    cfg = TrainConfig(model=ModelConfig())
+    tm = TrainedModel(model=ModNN(cfg.model).eval(), kind="modnn", config=cfg, scalers=Scalers(), metrics={},
+                      history=[], data_window={})
+    pcfg = PolicyConfig(air_heat_capacity_j_m3k=air_heat_capacity_j_m3k)
+    net = _build_net(tm, pcfg).eval()
+    return TrainedPolicy(net=net, model=tm, config=pcfg, history=[], evaluation={})
+
+
+def _serve(app, controller) -> None:
+    app.state.champions = ChampionCache(lookup=lambda _s, _b: (11, controller.version), loader=lambda _id: controller)
+
+
+def _decide(client, building):
+    _rows = readings_series(96, start=T0 + timedelta(minutes=15), zone_temp_c=25.0, occupancy=1.0)
+    r = client.post(building.url("/readings"), json={"readings": _rows}, headers=building.headers)
+    assert r.status_code == 200, r.text
+    r = client.get(building.url("/decision"), params={"at": AT.isoformat()}, headers=building.headers)
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def test_served_plan_is_the_reference_plan(client, make_building, app) -> None:
+    policy = _policy()
+    controller = make_controller(policy, version=4)
+    seen = {}
+    fast_plan = controller.plan
+
+    def plan(inputs):
+        seen["inputs"] = inputs
+        return fast_plan(inputs)
+
+    controller.plan = plan
+    _serve(app, controller)
+    body = _decide(client, make_building())
+    assert body["source"] == "policy" and body["model_version"] == 4, body["reason"]
+    i = seen["inputs"]
+    u_ref, t_ref = policy.plan(i.history, outdoor_temp_c=i.outdoor_temp_c, solar_w_m2=i.solar_w_m2,
+                               occupancy=i.occupancy, upper_c=i.comfort_upper_c, price=i.price)
+    served_u = np.array([s["hvac_power_w"] for s in body["plan"]])
+    served_t = np.array([s["predicted_zone_temp_c"] for s in body["plan"]])
+    assert np.abs(served_u - u_ref).max() <= 1.0  # W
+    assert np.abs(served_t - t_ref).max() <= 1e-3  # degC
+    assert (served_u < 0).all()  # the untrained policy cools a little everywhere: a real comparison
+
+
+def test_the_champions_air_conversion_is_used(client, make_building, app) -> None:
+    controller = make_controller(_policy(air_heat_capacity_j_m3k=990.0), version=5)
+    assert controller.air_heat_capacity_j_m3k == 990.0
+    _serve(app, controller)
+    body = _decide(client, make_building())
+    first = body["plan"][0]
+    # airflow = -P / (rho*cp * (T_zone - T_supply)) with the champion's rho*cp, zone 25 C, supply 13 C
+    assert first["supply_airflow_m3s"] == pytest.approx(-first["hvac_power_w"] / (990.0 * 12.0))
+
+
+@pytest.mark.parametrize("poison", [float("nan"), float("inf")])
+def test_non_finite_model_output_falls_back(client, make_building, app, poison) -> None:
+    policy = _policy()
+    planner = ServingPlanner(policy)
+    assert planner.fast
+    with torch.no_grad():
+        planner.model.head_ext.bias.fill_(poison)  # the loaded fast model now predicts non-finite temperatures
+    _serve(app, make_controller(policy, version=6, planner=planner))
+    body = _decide(client, make_building())
+    assert body["source"] == "fallback"
+    assert body["reason"].startswith("invalid_output"), body["reason"]
+    assert 0.0 <= body["supply_airflow_m3s"] <= 0.16

@@ -1,0 +1,183 @@
+"""The decision's fast path (service.ml.serving) against the reference TrainedPolicy.plan (float64).
+
+Tolerances: plans within 1 W and predicted temperatures within 1e-3 degC of the reference (measured:
+0 W and ~1e-6 degC on the RC fake's windows). Monotonicity of the fast ModNN is checked exactly (no
+tolerance): raising any planned u never lowers any predicted temperature. Each check is also run on
+something that must fail it (a wrongly merged model, an unconstrained LSTM), so the checks can fail.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from service.ml.data import build_features, make_windows, window_starts
+from service.ml.models import ModelConfig, ModNN, Seq2SeqLSTM
+from service.ml.policy import PolicyConfig, TrainedPolicy, _build_net, comfort_and_price
+from service.ml.serving import SELF_CHECK_TOL_C, FastModNN, ServingPlanner, _random_windows
+
+PLAN_TOL_W = 1.0
+TEMP_TOL_C = 1e-3
+
+
+@pytest.fixture(scope="module")
+def policy(trained_modnn):
+    """The trained RC-fake ModNN with an untrained control-law network (random plans, same code path)."""
+    torch.manual_seed(1)
+    cfg = PolicyConfig()
+    net = _build_net(trained_modnn, cfg)
+    with torch.no_grad():
+        net.net[-1].bias.normal_(0.0, 2.0)  # plans spread over the whole (-u_max, 0) range
+    net.eval()
+    return TrainedPolicy(net=net, model=trained_modnn, config=cfg, history=[], evaluation={})
+
+
+@pytest.fixture(scope="module")
+def planner(policy):
+    return ServingPlanner(policy)
+
+
+@pytest.fixture(scope="module")
+def windows(policy, rc_frame):
+    tm = policy.model
+    rows = window_starts(rc_frame, 48, 96, stride=53)
+    return make_windows(build_features(rc_frame, tm.scalers), rows, 48, 96)
+
+
+def test_fast_plan_equals_reference_on_real_windows(policy, planner, rc_frame):
+    assert planner.fast, "the ModNN champion must take the fast path"
+    for t0 in (100, 333, 500, 777):
+        fut = slice(t0 + 1, t0 + 97)
+        kw = dict(outdoor_temp_c=rc_frame.outdoor_temp_c[fut], solar_w_m2=rc_frame.solar_w_m2[fut],
+                  occupancy=rc_frame.occupancy[fut],
+                  upper_c=np.where(rc_frame.occupancy[fut] > 0, 24.0, 32.0),
+                  price=np.where(np.arange(96) % 24 < 6, 3.0, 1.0))
+        u_ref, t_ref = policy.plan(rc_frame.slice(0, t0 + 1), **kw)
+        u, t = planner.plan(rc_frame.slice(0, t0 + 1), **kw)
+        assert u.shape == t.shape == (96,)
+        assert np.abs(u - u_ref).max() <= PLAN_TOL_W
+        assert np.abs(t - t_ref).max() <= TEMP_TOL_C
+        assert np.ptp(u_ref) > 100.0 and np.ptp(t_ref) > 0.05  # the comparison is on non-trivial plans
+
+
+def test_fast_batch_equals_reference_windows(policy, planner, windows):
+    up, pr = comfort_and_price(windows, policy.config)
+    u_ref, t_ref = policy.plan_windows(windows, up, pr)
+    u, t = planner.plan_windows(windows, up, pr)
+    assert len(windows) >= 10
+    assert np.abs(u - u_ref).max() <= PLAN_TOL_W
+    assert np.abs(t - t_ref).max() <= TEMP_TOL_C
+    # The same comparison of the fast model alone, with measured u (not the policy's).
+    assert np.abs(planner.predict_windows(windows) - policy.model.predict_windows(windows)).max() <= TEMP_TOL_C
+
+
+def _random_model(seed: int, scale: float, nodes: int) -> ModNN:
+    gen = torch.Generator().manual_seed(seed)
+    model = ModNN(ModelConfig(envelope_nodes=nodes))
+    with torch.no_grad():
+        for p in model.parameters():
+            p.copy_(torch.randn(p.shape, generator=gen) * scale)
+    return model.eval()
+
+
+def _inputs(seed: int, b: int, dtype) -> dict[str, torch.Tensor]:
+    x = _random_windows(np.random.default_rng(seed), b, 48, 96)
+    return {k: torch.as_tensor(v, dtype=dtype) for k, v in x.items()}
+
+
+@pytest.mark.parametrize("seed, scale, nodes", [(0, 0.3, 2), (1, 1.0, 2), (2, 1.0, 1), (3, 1.0, 0)])
+def test_fast_model_equals_forward_for_random_weights(seed, scale, nodes):
+    # The merge itself is exact: in float64 the fast model is the forward up to summation order.
+    # In float32 the error is relative (random weights predict up to ~1000 degC): 1e-3 of the largest value.
+    model = _random_model(seed, scale, nodes)
+    ref = copy.deepcopy(model).double()
+    with torch.inference_mode():
+        want = ref(**_inputs(seed, 3, torch.float64)).numpy()
+        got64 = FastModNN(model, 96, torch.float64)(**_inputs(seed, 3, torch.float64)).numpy()
+        got32 = FastModNN(model, 96, torch.float32)(**_inputs(seed, 3, torch.float32)).double().numpy()
+    assert np.abs(got64 - want).max() <= 1e-9 * max(1.0, np.abs(want).max())
+    assert np.abs(got32 - want).max() <= 1e-3 * max(1.0, np.abs(want).max())
+
+
+def test_a_wrong_merge_is_caught_by_the_comparison_and_the_self_check(policy, monkeypatch):
+    # Swap the external and internal modules' input columns: the comparison must see it.
+    import service.ml.serving as serving
+
+    monkeypatch.setattr(serving, "_DEC_EXT_COLS", list(range(3, 7)))
+    monkeypatch.setattr(serving, "_DEC_INT_COLS", list(range(0, 3)))
+    bad = ServingPlanner(policy, self_check=False)
+    assert bad.self_check() > SELF_CHECK_TOL_C
+    guarded = ServingPlanner(policy)  # with the self check: falls back to the reference model
+    assert not guarded.fast
+
+
+def _monotone_violations(predict, u0: np.ndarray, delta: float) -> tuple[int, float]:
+    """Raise each u_j of ``u0`` (F,) by ``delta`` in turn; return (count of T_k that went DOWN, largest rise).
+
+    ``predict(u (F,)) -> T (F,)`` is called with batch 1, as a decision runs it (rows of a larger batch
+    may be summed in another order by the BLAS, which would blur a comparison this fine).
+    """
+    base = predict(u0)
+    down, rise = 0, -np.inf
+    for j in range(u0.shape[0]):
+        u = u0.copy()
+        u[j] += delta
+        diff = predict(u) - base
+        down += int((diff < 0).sum())
+        rise = max(rise, float(diff.max()))
+    return down, rise
+
+
+def test_fast_model_is_monotone_in_u(planner, windows):
+    rng = np.random.default_rng(0)
+    for i in (0, len(windows) - 1):
+        w = windows.take([i])
+        u0 = -rng.uniform(0.0, 1.0, 96)  # scaled u in (-1, 0]: a cooling plan
+
+        def predict(u, w=w):
+            return planner.predict_windows(w.with_u(u[None]))[0]
+
+        for delta in (1e-6, 0.3):  # down to ~16 float32 ulps of u
+            down, rise = _monotone_violations(predict, u0, delta)
+            assert down == 0
+            assert rise > 0  # the harness sees a response at all
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_fast_model_is_monotone_for_random_weights_and_an_lstm_is_not(seed):
+    fast = FastModNN(_random_model(seed, 1.0, 2), 96, torch.float32)
+    lstm = Seq2SeqLSTM(ModelConfig()).eval()
+    with torch.no_grad():
+        for p in lstm.parameters():
+            p.copy_(torch.randn(p.shape, generator=torch.Generator().manual_seed(seed)))
+    x = _inputs(seed, 1, torch.float32)
+    u0 = x.pop("fut_u")[0].numpy().astype(np.float64)
+
+    def runner(model):
+        def predict(u):
+            with torch.inference_mode():
+                return model(**x, fut_u=torch.as_tensor(u[None], dtype=torch.float32))[0].double().numpy()
+        return predict
+
+    assert _monotone_violations(runner(fast), u0, 0.3)[0] == 0
+    assert _monotone_violations(runner(fast), u0, 1e-6)[0] == 0
+    assert _monotone_violations(runner(lstm), u0, 0.3)[0] > 0  # the check can fail
+
+
+def test_serving_uses_one_intra_op_thread_in_any_thread(planner, rc_frame):
+    import concurrent.futures
+
+    kw = dict(outdoor_temp_c=rc_frame.outdoor_temp_c[201:297], solar_w_m2=rc_frame.solar_w_m2[201:297],
+              occupancy=rc_frame.occupancy[201:297], upper_c=np.full(96, 24.0), price=np.ones(96))
+
+    def run():
+        torch.set_num_threads(2)  # a thread that already runs with two
+        torch.zeros(4) + 1  # and has run an op
+        planner.plan(rc_frame.slice(0, 201), **kw)
+        return torch.get_num_threads()
+
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        assert pool.submit(run).result() == 1
