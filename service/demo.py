@@ -78,8 +78,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     # Twelve runs over a summer: the per-run budgets keep the whole job near 15 minutes on 2 cores.
     parser.add_argument("--max-train-seconds", type=float, default=30.0,
                         help="training wall-time budget per model, s (default 30)")
-    parser.add_argument("--policy-max-seconds", type=float, default=20.0,
-                        help="control-law training budget per run, s (default 20)")
+    # The control law's epochs (60) bound it; the wall budget is only a guard, so a loaded machine does
+    # not cut its training short and change the result (a 90-day run takes ~10-30 s).
+    parser.add_argument("--policy-max-seconds", type=float, default=90.0,
+                        help="control-law training wall-time guard per run, s (default 90)")
     parser.add_argument("--port", type=int, default=0, help="service port (default: a free one)")
     parser.add_argument("--no-report-figures", action="store_true", help="skip the PNG figures")
 

@@ -121,7 +121,12 @@ class PolicyConfig:
     u_max_w: float | None = None  # max cooling power, W; None = the model's max_cooling_w
     w_energy: float = 1.0  # weight of the energy cost term (price * kW / COP)^2
     w_energy_linear: float = 1.0  # weight of the linear energy cost term price * kW / COP (see the docstring)
-    w_comfort: float = 2.0  # weight of the squared comfort violation term (degC^2); see README for 10
+    # Weight of the squared comfort violation term (degC^2): the comfort/energy knob. Closed loop through
+    # the service, EnergyPlus Denver June 16-30 (15 days after the first champion; baseline 168.7 degC*h,
+    # 331 kWh, mean daily peak-window max 1534 W; full airflow always 23.5 degC*h at 552 kWh):
+    # 2 -> 151.5 degC*h, 385 kWh (+16 %), 1244 W; 5 -> 69.0, 454 (+37 %), 1555 W; 10 -> 71.1, 440 (+33 %),
+    # 1613 W (one run each, machine loaded: 5 and 10 are within run-to-run noise). Comfort first: 10.
+    w_comfort: float = 10.0
     epochs: int = 60  # max passes over the training windows
     batch_size: int = 256  # windows per step
     learning_rate: float = 1e-3  # Adam step size
