@@ -44,13 +44,18 @@ def _load() -> list[float]:
 
 
 def _run(cmd: list[str]) -> tuple[str, float]:
+    """Run a benchmark, passing its output through as it comes (progress); return the output and the seconds."""
     print("$", " ".join(cmd), flush=True)
     t = time.monotonic()
-    proc = subprocess.run(cmd, cwd=REPO, stdout=subprocess.PIPE, text=True)
-    print(proc.stdout, flush=True)
+    lines: list[str] = []
+    with subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, text=True, bufsize=1) as proc:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            print(line, end="", flush=True)
+            lines.append(line)
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} exited with {proc.returncode}")
-    return proc.stdout, time.monotonic() - t
+    return "".join(lines), time.monotonic() - t
 
 
 def parse_ingest(text: str) -> dict[str, dict[str, float]]:
@@ -179,6 +184,10 @@ def render(results: dict[str, Any], demo: tuple[float, str] | None) -> str:
             f"({fleet['decisions']} decisions in {_fmt(fleet['wall_s'])} s) |")
         row(f"| {head} | decision latency p50 / p99 / slowest ms | {_fmt(lat['p50'])} / {_fmt(lat['p99'])} / "
             f"{_fmt(lat['max'])} |")
+        other = fleet.get("other_requests_ms", {})
+        if other.get("readings"):
+            parts = [f"{k} {v['p50']} / {v['p99']}" for k, v in other.items()]
+            row(f"| {head} | readings (1 row) / forecast (96 points) POST p50 / p99 ms | {', '.join(parts)} |")
         src = ", ".join(f"{k} {v}" for k, v in sorted(fleet["decisions_by_source"].items()))
         reasons = ", ".join(f"{k} {v}" for k, v in sorted(fleet["decisions_by_reason"].items()) if k != "policy")
         row(f"| {head} | decisions by source (fallback reasons) | {src} ({reasons}) |")
@@ -189,6 +198,10 @@ def render(results: dict[str, Any], demo: tuple[float, str] | None) -> str:
         if tr.get("duration_s"):
             row(f"| {head} | run duration p50 / max s (queue wait p50 / max s) | {_fmt(tr['duration_s']['p50'])} / "
                 f"{_fmt(tr['duration_s']['max'])} ({_fmt(tr['queue_wait_s']['p50'])} / {_fmt(tr['queue_wait_s']['max'])}) |")
+        per_year = fleet.get("storage", {}).get("per_building_year_mib")
+        if per_year:
+            row(f"| {head} | Postgres MiB per building-year (tables with indexes) | "
+                f"{', '.join(f'{k} {v}' for k, v in per_year.items())} |")
         row(f"| {head} | wall s (load average at the end) | {_fmt(fleet['wall_s'])} "
             f"({fleet.get('load_average_at_end', ['?'])[0]}) |")
         lines += ["", f"Fleet: {c['houses']} EnergyPlus houses x {c['days']} days ({c['period']}; "
