@@ -114,8 +114,8 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
 # --- the README table --------------------------------------------------------------------------------
 
 
-def demo_wall(paths: tuple[Path, ...] = DEMO_KPIS) -> tuple[float, str] | None:
-    """Return (wall seconds, path) of the newest full-summer closed-loop demo run on record, if any."""
+def demo_wall(paths: tuple[Path, ...] = DEMO_KPIS) -> tuple[float, str, int] | None:
+    """Return (wall seconds, path, training runs) of the newest full-summer closed-loop demo run on record, if any."""
     for path in paths:
         try:
             kpis = json.loads(path.read_text())
@@ -123,7 +123,8 @@ def demo_wall(paths: tuple[Path, ...] = DEMO_KPIS) -> tuple[float, str] | None:
             continue
         cfg = kpis.get("config", {})
         if (cfg.get("start"), cfg.get("end")) == SUMMER and isinstance(kpis.get("wall_seconds"), int | float):
-            return float(kpis["wall_seconds"]), str(path.relative_to(REPO) if path.is_relative_to(REPO) else path)
+            where = str(path.relative_to(REPO) if path.is_relative_to(REPO) else path)
+            return float(kpis["wall_seconds"]), where, len(kpis.get("training_runs", []))
     return None
 
 
@@ -135,7 +136,7 @@ def _fmt(x: Any, digits: int = 1) -> str:
     return f"{x:.{digits}f}" if isinstance(x, float) else str(x)
 
 
-def render(results: dict[str, Any], demo: tuple[float, str] | None) -> str:
+def render(results: dict[str, Any], demo: tuple[float, str, int] | None) -> str:
     """Return the Markdown of the benchmark table (what goes between the README markers)."""
     la = results.get("load_average", {})
     lines = [
@@ -170,10 +171,13 @@ def render(results: dict[str, Any], demo: tuple[float, str] | None) -> str:
         row(f"| training, EnergyPlus Denver summer, default settings, 1 thread | {what} | {value} |")
     eplus = results.get("energyplus_summer_baseline_process_s")
     if eplus is not None:
-        row(f"| EnergyPlus summer alone (bridge, baseline, 8832 steps) | whole process s | {_fmt(eplus)} |")
+        inner = results.get("energyplus_summer_baseline_eplus_s")
+        row(f"| EnergyPlus summer alone (bridge, baseline, 8832 steps) | whole process s (EnergyPlus run s) | "
+            f"{_fmt(eplus)} ({_fmt(inner)}) |")
     if demo is not None and eplus:
         row(f"| closed-loop summer through the service (`make demo`) | wall s (x EnergyPlus alone) | "
-            f"{_fmt(demo[0])} (x{demo[0] / eplus:.0f}; from {demo[1]}) |")
+            f"{_fmt(demo[0])} (x{demo[0] / eplus:.0f}; the whole demo, its {demo[2]} training runs included; "
+            f"from {demo[1]}) |")
     else:
         row("| closed-loop summer through the service (`make demo`) | wall s | not measured |")
     fleet = results.get("fleet")
