@@ -29,7 +29,7 @@ from typing import Any
 from zoneinfo import ZoneInfo
 
 import numpy as np
-from sqlalchemy import select
+from sqlalchemy import bindparam, select
 from sqlalchemy.dialects.postgresql import insert as postgresql_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
@@ -47,7 +47,7 @@ from service.domain.errors import ErrorDetail, InvalidInputError
 from service.domain.frames import frame_for_building
 from service.storage.base import utcnow
 from service.storage.db import begin_write
-from service.storage.models import Building, Decision, Reading
+from service.storage.models import Building, Decision, ModelVersion, Reading
 
 logger = logging.getLogger(__name__)
 
@@ -66,6 +66,13 @@ _READING_COLUMNS = (
     Reading.supply_airflow_m3s,
 )
 ReadingRow = Any  # a Row of _READING_COLUMNS (or a Reading): .ts, .zone_temp_c, ... as in the table
+# Built once with bound parameters (SQLAlchemy's statement construction is ~0.1 ms per request).
+_RECENT_READINGS = (
+    select(*_READING_COLUMNS)
+    .where(Reading.building_id == bindparam("building_id"), Reading.ts > bindparam("since"),
+           Reading.ts <= bindparam("at"))
+    .order_by(Reading.ts)
+)
 
 
 class FallbackReason:
@@ -371,11 +378,7 @@ def decide(
     """Decide the interval starting at ``at`` (UTC), falling back to the on-off rule when needed."""
     deadline = time.monotonic() + budget_s  # loading the champion and inference share the budget
     since = at - RECENT
-    rows = session.execute(
-        select(*_READING_COLUMNS)
-        .where(Reading.building_id == building.id, Reading.ts > since, Reading.ts <= at)
-        .order_by(Reading.ts)
-    ).all()
+    rows = session.execute(_RECENT_READINGS, {"building_id": building.id, "since": since, "at": at}).all()
     latest = rows[-1] if rows else None
     setpoint = _active_setpoint(building, latest)
 
@@ -528,14 +531,13 @@ def get_all(
 
 def champion_ref(session: Session, building_id: str) -> tuple[int, int] | None:
     """Return (model_version id, version number) of the building's champion, or None (one indexed row)."""
-    from service.storage.models import ModelVersion  # the registry's table
-
-    row = session.execute(
-        select(ModelVersion.id, ModelVersion.version).where(
-            ModelVersion.building_id == building_id, ModelVersion.status == "champion"
-        )
-    ).first()
+    row = session.execute(_CHAMPION_REF, {"building_id": building_id}).first()
     return None if row is None else (int(row[0]), int(row[1]))
+
+
+_CHAMPION_REF = select(ModelVersion.id, ModelVersion.version).where(
+    ModelVersion.building_id == bindparam("building_id"), ModelVersion.status == "champion"
+)
 
 
 def load_controller(session: Session, model_version_id: int) -> Controller:
@@ -543,7 +545,6 @@ def load_controller(session: Session, model_version_id: int) -> Controller:
     import torch
 
     from service.ml.policy import load_policy
-    from service.storage.models import ModelVersion
 
     # One intra-op thread: a batch-1 plan is a chain of tiny ops that a second thread does not speed up,
     # the inference pool already runs two plans at once, and an op waiting for its second OpenMP thread
