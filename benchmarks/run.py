@@ -136,6 +136,16 @@ def _fmt(x: Any, digits: int = 1) -> str:
     return f"{x:.{digits}f}" if isinstance(x, float) else str(x)
 
 
+def _decision_extra(r: dict[str, Any]) -> str:
+    """The fallback count and load average a decision_bench row carries (newer runs record them)."""
+    extra = ""
+    if r.get("fallbacks") is not None:
+        extra += f"; {r['fallbacks']} of {r.get('requests', '?')} fallback"
+    if r.get("load_avg_1m") is not None:
+        extra += f"; load {r['load_avg_1m']}"
+    return extra
+
+
 def render(results: dict[str, Any], demo: tuple[float, str, int] | None) -> str:
     """Return the Markdown of the benchmark table (what goes between the README markers)."""
     la = results.get("load_average", {})
@@ -161,7 +171,7 @@ def render(results: dict[str, Any], demo: tuple[float, str, int] | None) -> str:
             if r:
                 row(f"| decision latency, {clients} client{'s' if clients > 1 else ''} | {label}: p50 / p99 ms "
                     f"(x /healthz p50) | {_fmt(r['decision_p50_ms'])} / {_fmt(r['decision_p99_ms'])} "
-                    f"(x{_fmt(r['ratio_p50'])}) |")
+                    f"(x{_fmt(r['ratio_p50'])}{_decision_extra(r)}) |")
     for r in results.get("training", {}).get("rows", []):
         what = f"{r['days']} days: {'ModNN' if r['kind'] == 'modnn' else r['kind'].upper()} s ({r['epochs']} epochs)"
         value = _fmt(r["seconds"])
