@@ -232,9 +232,10 @@ def test_a_killed_worker_s_run_is_finished_by_the_other(deployment: Deployment) 
         again = api2.post(f"/v1/buildings/{dep.buildings['a']['id']}/training-runs", json={}, headers=ADMIN)
         assert again.status_code == 409, again.text
         assert again.json()["error"]["details"][0]["reason"] == run_a
-    # Kill A's worker while its child trains (progress "training modnn"): SIGKILL, no clean-up at all.
+    # Kill A's worker once its training child is at work (it wrote a stage past "starting": loading,
+    # training, ...): SIGKILL, no clean-up at all.
     _wait_run(dep, run_a, lambda r: r["status"] == "running"
-              and str((r["progress"] or {}).get("stage", "")).startswith("training"), "trained")
+              and (r["progress"] or {}).get("stage") not in (None, "starting"), "started its child")
     engine = create_engine(dep.db_url)
     try:
         with engine.connect() as conn:
