@@ -29,7 +29,7 @@ from typing import Any
 from zoneinfo import ZoneInfo
 
 import numpy as np
-from sqlalchemy import bindparam, select
+from sqlalchemy import bindparam, select, text
 from sqlalchemy.dialects.postgresql import insert as postgresql_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
@@ -492,7 +492,14 @@ def record(session: Session, *, decision: DecisionResult) -> None:
         "hvac_power_w": decision.hvac_power_w,
         "reason": decision.reason[:500],
     }
-    session.execute(_upsert_statement(session.get_bind().dialect.name), values)
+    dialect = session.get_bind().dialect.name
+    if dialect == "postgresql":
+        # This transaction only: the commit does not wait for the WAL flush (3.2 ms of a 5.6 ms decision
+        # on this machine's disk, measured). The same durability as the SQLite default (WAL with
+        # synchronous=NORMAL): a server crash or power loss may lose the last few hundred ms of decision
+        # records (the building got its answer), never corrupt; every other write stays synchronous.
+        session.execute(_ASYNC_COMMIT)
+    session.execute(_upsert_statement(dialect), values)
     session.commit()
 
 
@@ -501,6 +508,7 @@ _DECISION_VALUES = (
     "reason",
 )
 _UPSERTS: dict[str, Any] = {}
+_ASYNC_COMMIT = text("SET LOCAL synchronous_commit = off")
 
 
 def _upsert_statement(dialect: str) -> Any:
