@@ -512,6 +512,18 @@ def _fmt(v: Any, nd: int = 2) -> str:
     return str(v)
 
 
+def _less(pct: float | None) -> str:
+    """A reduction in percent as words: "20.0 % less", or "37.5 % more" when it went up."""
+    if pct is None:
+        return "-"
+    return f"{pct:.1f} % less" if pct >= 0 else f"{-pct:.1f} % more"
+
+
+def _more(pct: float | None) -> str:
+    """A change in percent as words: "+55.8 %" / "-3.0 %"."""
+    return "-" if pct is None else f"{pct:+.1f} %"
+
+
 def _report_md(args: argparse.Namespace, r: dict[str, Any], state: dict[str, Any]) -> str:
     m, lstm = r["models"]["modnn"] or {}, r["models"]["lstm"] or {}
     b, c, red = r["baseline"], r["modnn"], r["reduction"]
@@ -545,18 +557,18 @@ def _report_md(args: argparse.Namespace, r: dict[str, Any], state: dict[str, Any
         "| KPI | baseline on-off | ModNN control law | change | full airflow always (reference) |",
         "| --- | --- | --- | --- | --- |",
         f"| occupied violation, degC*h | {_fmt(b['occupied_violation_ch'], 1)} | {_fmt(c['occupied_violation_ch'], 1)} "
-        f"| {_fmt(red['occupied_violation_pct'], 1)} % less | {_fmt(f.get('occupied_violation_ch'), 1)} |",
+        f"| {_less(red['occupied_violation_pct'])} | {_fmt(f.get('occupied_violation_ch'), 1)} |",
         f"| per day: mean / median / max, degC*h | {_fmt(b['occupied_violation_ch_per_day_mean'])} / "
         f"{_fmt(b['occupied_violation_ch_daily_median'])} / {_fmt(b['occupied_violation_ch_daily_max'])} | "
         f"{_fmt(c['occupied_violation_ch_per_day_mean'])} / {_fmt(c['occupied_violation_ch_daily_median'])} / "
         f"{_fmt(c['occupied_violation_ch_daily_max'])} | | {_fmt(f.get('occupied_violation_ch_per_day_mean'))} / "
         f"{_fmt(f.get('occupied_violation_ch_daily_median'))} / {_fmt(f.get('occupied_violation_ch_daily_max'))} |",
         f"| cooling energy, kWh | {_fmt(b['cooling_energy_kwh'], 0)} | {_fmt(c['cooling_energy_kwh'], 0)} | "
-        f"{_fmt(red['cooling_energy_change_pct'], 1)} % | {_fmt(f.get('cooling_energy_kwh'), 0)} |",
+        f"{_more(red['cooling_energy_change_pct'])} | {_fmt(f.get('cooling_energy_kwh'), 0)} |",
         f"| peak 15-min cooling in 15:00-18:00, W | {_fmt(b['peak_15_18_w'], 0)} | {_fmt(c['peak_15_18_w'], 0)} | "
-        f"{_fmt(red['peak_15_18_pct'], 1)} % less | {_fmt(f.get('peak_15_18_w'), 0)} |",
+        f"{_less(red['peak_15_18_pct'])} | {_fmt(f.get('peak_15_18_w'), 0)} |",
         f"| mean daily peak in 15:00-18:00, W | {_fmt(b['mean_daily_peak_15_18_w'], 0)} | "
-        f"{_fmt(c['mean_daily_peak_15_18_w'], 0)} | {_fmt(red['mean_daily_peak_15_18_pct'], 1)} % less | "
+        f"{_fmt(c['mean_daily_peak_15_18_w'], 0)} | {_less(red['mean_daily_peak_15_18_pct'])} | "
         f"{_fmt(f.get('mean_daily_peak_15_18_w'), 0)} |",
         "",
         "Full airflow always is not a controller to use: it is the most comfort this air system can give "
