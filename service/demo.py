@@ -76,8 +76,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--max-epochs", type=int, default=None, help="cap training epochs (default: the service's)")
     # Twelve runs over a summer: the per-run budgets keep the whole job near 15 minutes on 2 cores.
-    parser.add_argument("--max-train-seconds", type=float, default=30.0,
-                        help="training wall-time budget per model, s (default 30)")
+    # 20 s: on 56 days of the summer ModNN reached MAE 0.195 / MMD 0.013 in 20 s (18 epochs) and
+    # 0.213 / 0.014 in 15 s, and 30 s was spent in every run from 21 days on (measured, load ~2).
+    parser.add_argument("--max-train-seconds", type=float, default=20.0,
+                        help="training wall-time budget per model, s (default 20)")
     # The control law's epochs (60) bound it; the wall budget is only a guard, so a loaded machine does
     # not cut its training short and change the result (a 90-day run takes ~10-30 s).
     parser.add_argument("--policy-max-seconds", type=float, default=90.0,
