@@ -20,7 +20,6 @@ Faults:
 
 from __future__ import annotations
 
-import os
 import socket
 import subprocess
 import sys
@@ -29,16 +28,9 @@ import time
 from collections.abc import Mapping
 from pathlib import Path
 
-import httpx
+from tests.procs import free_port, service_env, stop_process, wait_answering  # noqa: F401 (re-exported)
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def free_port() -> int:
-    """Return a port that is free on 127.0.0.1 right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class FaultProxy:
@@ -174,17 +166,13 @@ def _close(s: socket.socket) -> None:
 
 
 def serve_env(database_url: str, admin_token: str, **extra: str) -> dict[str, str]:
-    """Return the environment of a `modnn serve` child: this one without MODNN_*, plus these."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MODNN_")}
-    env.update(
-        MODNN_DATABASE_URL=database_url,
-        MODNN_ADMIN_TOKEN=admin_token,
-        MODNN_ENV="production",
-        MODNN_SCHEDULER_IN_PROCESS="false",  # no retraining behind the test's back
-        MODNN_FIRST_TRAINING_DAYS="3650",
-    )
-    env.update(extra)
-    return env
+    """Return the environment of a `modnn serve` child: tests.procs.service_env, with no scheduler or
+    retraining behind the test's back, plus ``extra``."""
+    return service_env(database_url, admin_token, **{
+        "MODNN_SCHEDULER_IN_PROCESS": "false",
+        "MODNN_FIRST_TRAINING_DAYS": "3650",
+        **extra,
+    })
 
 
 def start_serve(
@@ -201,25 +189,4 @@ def start_serve(
 
 def wait_ready(base: str, proc: subprocess.Popen[bytes], log_path: Path, timeout_s: float = 60.0) -> float:
     """Wait until ``/readyz`` answers 200; return the seconds it took."""
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout_s:
-        if proc.poll() is not None:
-            raise AssertionError(f"modnn serve exited with {proc.returncode}:\n{log_path.read_text()[-3000:]}")
-        try:
-            if httpx.get(f"{base}/readyz", timeout=2.0).status_code == 200:
-                return time.monotonic() - t0
-        except httpx.TransportError:
-            pass
-        time.sleep(0.05)
-    raise AssertionError(f"modnn serve was not ready in {timeout_s} s:\n{log_path.read_text()[-3000:]}")
-
-
-def stop_process(proc: subprocess.Popen[bytes], timeout_s: float = 10.0) -> None:
-    """Terminate a child process (SIGTERM, then SIGKILL) and reap it."""
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+    return wait_answering(base, proc, log_path, path="/readyz", timeout_s=timeout_s)
