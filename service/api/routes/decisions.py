@@ -2,24 +2,35 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import logging
 from datetime import timedelta
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, Query, Request, Response
+from pydantic_core import to_json
+from starlette.concurrency import run_in_threadpool
 
-from service.api.deps import BuildingAccessDep, MetricsDep, SessionDep, SettingsDep
+from service.api.deps import (
+    BuildingAccessDep,
+    DecisionAccess,
+    DecisionAccessDep,
+    MetricsDep,
+    SessionDep,
+    SettingsDep,
+)
 from service.api.errors import is_database_unavailable
 from service.api.schemas.common import Timestamp
 from service.api.schemas.decisions import (
     DecisionPublic,
     DecisionsPublic,
-    PlanStepPublic,
     StoredDecisionPublic,
 )
 from service.api.schemas.errors import error_responses
+from service.config import Settings
 from service.domain import decisions
 from service.domain.errors import ErrorDetail, InvalidInputError
+from service.domain.metrics import Metrics
 
 logger = logging.getLogger(__name__)
 
@@ -28,47 +39,96 @@ router = APIRouter(prefix="/v1/buildings/{building_id}", tags=["decisions"])
 MAX_PAGE_ROWS = 10_000
 
 
-@router.get("/decision", response_model=DecisionPublic, responses=error_responses(401, 403, 404, 422, 503))
-def get_decision(
+@router.get(
+    "/decision",
+    response_model=DecisionPublic,  # documents the body in OpenAPI; the route builds the JSON itself
+    responses=error_responses(401, 403, 404, 422, 503),
+)
+async def get_decision(
     request: Request,
-    building: BuildingAccessDep,
+    access: DecisionAccessDep,
     at: Annotated[Timestamp, Query(description="start of the interval to control, on the 15-minute grid")],
-    session: SessionDep,
     settings: SettingsDep,
     metrics: MetricsDep,
-) -> DecisionPublic:
+) -> Response:
     """Decide the interval starting at ``at``: the champion's control law, else the on-off fallback."""
-    at_utc = decisions.check_decision_time(at)
-    result = decisions.decide(
-        session,
-        building=building,
-        at=at_utc,
-        cache=request.app.state.champions,
-        typical_days=request.app.state.typical_days,
-        max_reading_age=timedelta(minutes=settings.decision_max_reading_age_min),
-        budget_s=settings.decision_budget_ms / 1000.0,
+    # The whole decision (reads, control law, record, JSON) is one thread-pool call: the access
+    # dependency is the only other one (each call cost ~0.08 ms; the old route made six).
+    body = await run_in_threadpool(
+        serve_decision, access, at, champions=request.app.state.champions,
+        typical_days=request.app.state.typical_days, settings=settings, metrics=metrics,
     )
+    return Response(body, media_type="application/json")
+
+
+def serve_decision(
+    access: DecisionAccess,
+    at: dt.datetime,
+    *,
+    champions: decisions.ChampionCache,
+    typical_days: decisions.TypicalDayCache,
+    settings: Settings,
+    metrics: Metrics,
+) -> bytes:
+    """Decide, record and count one decision; return its JSON body. Closes the request's session."""
     try:
-        decisions.record(session, decision=result)
-    except Exception as exc:
-        if not is_database_unavailable(exc):
-            raise
-        # The database reads but does not take writes (read-only, disk full, unwritable file): the
-        # building still gets its decision; only the record of it is lost (docs/reliability.md).
-        session.rollback()
-        logger.warning("decision for building %s at %s served but not recorded: %s", building.id, at_utc, exc)
+        session, building = access.session, access.building
+        at_utc = decisions.check_decision_time(at)
+        result = decisions.decide(
+            session,
+            building=building,
+            at=at_utc,
+            cache=champions,
+            typical_days=typical_days,
+            max_reading_age=timedelta(minutes=settings.decision_max_reading_age_min),
+            budget_s=settings.decision_budget_ms / 1000.0,
+        )
+        try:
+            decisions.record(session, decision=result)
+        except Exception as exc:
+            if not is_database_unavailable(exc):
+                raise
+            # The database reads but does not take writes (read-only, disk full, unwritable file): the
+            # building still gets its decision; only the record of it is lost (docs/reliability.md).
+            session.rollback()
+            logger.warning("decision for building %s at %s served but not recorded: %s", building.id, at_utc, exc)
+    finally:
+        access.close()
     metrics.decisions.inc(source=result.source)
-    return DecisionPublic(
-        building_id=result.building_id,
-        timestamp=result.timestamp,
-        valid_until=result.valid_until,
-        supply_airflow_m3s=result.supply_airflow_m3s,
-        setpoint_c=result.setpoint_c,
-        hvac_power_w=result.hvac_power_w,
-        source=result.source,  # type: ignore[arg-type]
-        model_version=result.model_version,
-        reason=result.reason,
-        plan=[PlanStepPublic(**vars(step)) for step in result.plan],
+    return decision_json(result)
+
+
+def decision_json(result: decisions.DecisionResult) -> bytes:
+    """The ``DecisionPublic`` JSON of a decision, without building and validating the pydantic model.
+
+    The same bytes as ``DecisionPublic(...).model_dump_json()`` (pydantic's serializer: datetimes as
+    ``...Z``, a non-finite float as null; tests/decisions/test_decision_api.py compares them): the
+    model build, validation and FastAPI's response serialisation cost ~1 ms of a decision.
+    """
+    return to_json(
+        {
+            "building_id": result.building_id,
+            "timestamp": result.timestamp,
+            "valid_until": result.valid_until,
+            "supply_airflow_m3s": float(result.supply_airflow_m3s),
+            "setpoint_c": float(result.setpoint_c),
+            "hvac_power_w": float(result.hvac_power_w),
+            "source": result.source,
+            "model_version": None if result.model_version is None else int(result.model_version),
+            "reason": result.reason,
+            "plan": [
+                {
+                    "timestamp": step.timestamp,
+                    "supply_airflow_m3s": float(step.supply_airflow_m3s),
+                    "hvac_power_w": float(step.hvac_power_w),
+                    "predicted_zone_temp_c": (
+                        None if step.predicted_zone_temp_c is None else float(step.predicted_zone_temp_c)
+                    ),
+                }
+                for step in result.plan
+            ],
+        },
+        inf_nan_mode="null",
     )
 
 
