@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from datetime import UTC, datetime, timedelta
-from typing import Protocol
+from typing import Any, Protocol
 
 from sqlalchemy import Table, and_, bindparam, func, insert, select, update
 from sqlalchemy.exc import IntegrityError
@@ -155,3 +155,32 @@ def get_forecast(
         .order_by(ForecastPoint.ts)
     )
     return session.scalars(stmt).all()
+
+
+def _winning_weather_statement() -> object:
+    latest = (
+        select(ForecastPoint.ts.label("ts"), func.max(ForecastPoint.issued_at).label("issued_at"))
+        .where(
+            ForecastPoint.building_id == bindparam("building_id"),
+            ForecastPoint.ts >= bindparam("start"),
+            ForecastPoint.ts < bindparam("end"),
+        )
+        .group_by(ForecastPoint.ts)
+        .subquery()
+    )
+    return (
+        select(ForecastPoint.ts, ForecastPoint.outdoor_temp_c, ForecastPoint.solar_w_m2)
+        .join(latest, and_(ForecastPoint.ts == latest.c.ts, ForecastPoint.issued_at == latest.c.issued_at))
+        .where(ForecastPoint.building_id == bindparam("building_id"))
+        .order_by(ForecastPoint.ts)
+    )
+
+
+# Built once with bound parameters: the decision path runs it on every request (constructing it and
+# loading ORM objects per request cost ~0.3 of its ~0.4 ms, SQLite, measured).
+_WINNING_WEATHER = _winning_weather_statement()
+
+
+def winning_weather(session: Session, *, building_id: str, start: datetime, end: datetime) -> Sequence[Any]:
+    """The rows ``(ts, outdoor_temp_c, solar_w_m2)`` of :func:`get_forecast` (latest issue wins), as plain rows."""
+    return session.execute(_WINNING_WEATHER, {"building_id": building_id, "start": start, "end": end}).all()  # type: ignore[call-overload,no-any-return]

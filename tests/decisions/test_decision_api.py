@@ -192,6 +192,36 @@ def test_forecasts_are_used_when_posted(client, make_building, app) -> None:
     assert seen["temp"][0] == pytest.approx(30.0) and seen["temp"][95] == pytest.approx(39.5)
 
 
+def test_the_latest_forecast_issue_wins_and_a_partial_one_is_mixed(client, make_building, app) -> None:
+    seen = {}
+
+    def plan(inputs):
+        seen["inputs"] = inputs
+        return np.zeros(96), np.full(96, 24.0)
+
+    app.state.champions = _cache(plan)
+    b = make_building()
+    _post_day(client, b, outdoor_temp_c=21.0)
+
+    def post(issued_at, temp, steps):
+        points = [
+            {"timestamp": (AT + timedelta(minutes=15 * (k + 1))).isoformat(), "outdoor_temp_c": temp, "solar_w_m2": 1.0}
+            for k in steps
+        ]
+        r = client.post(b.url("/forecasts"), json={"issued_at": issued_at.isoformat(), "points": points}, headers=b.headers)
+        assert r.status_code in (200, 201), r.text
+
+    post(AT - timedelta(hours=2), 30.0, range(10))
+    post(AT - timedelta(hours=1), 35.0, range(5))  # later issue: wins for the first five steps only
+    post(AT + timedelta(days=2), 40.0, range(96, 100))  # outside the horizon: ignored
+    body = _decide(client, b).json()
+    temp = seen["inputs"].outdoor_temp_c
+    assert list(temp[:5]) == [35.0] * 5 and list(temp[5:10]) == [30.0] * 5
+    assert (temp[10:] == 21.0).all()  # persistence: yesterday's reading
+    assert seen["inputs"].forecast_source == "mixed"
+    assert body["reason"].endswith("(weather: mixed)")
+
+
 def test_decisions_are_recorded_once_per_interval(client, make_building, app) -> None:
     app.state.champions = ChampionCache(lookup=lambda _s, _b: None, loader=lambda _id: None)
     b = make_building()
