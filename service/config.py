@@ -93,6 +93,10 @@ class Settings(BaseSettings):
     # --- decisions -------------------------------------------------------------------------
     decision_max_reading_age_min: float = Field(default=30.0, gt=0)  # older latest reading -> fallback
     decision_budget_ms: float = Field(default=500.0, gt=0)  # policy inference budget -> fallback
+    # Loaded champions (control laws) kept per process, least recently used dropped. Each costs a few
+    # MB and seconds to load (decisions fall back with model_loading meanwhile), so keep it at least
+    # the number of buildings one replica serves.
+    champion_cache_size: int = Field(default=64, gt=0)
 
     @field_validator("cors_origins", mode="before")
     @classmethod

@@ -99,7 +99,8 @@ def create_app(settings: Settings, *, engine: Engine | None = None) -> FastAPI:
     app.state.sessionmaker = make_sessionmaker(engine)
     app.state.metrics = metrics
     app.state.head_revision = migrate.head_revision()
-    app.state.champions = decisions_domain.make_champion_cache(app.state.sessionmaker)  # loaded control laws, by model version
+    # loaded control laws, by model version; MODNN_CHAMPION_CACHE_SIZE of them
+    app.state.champions = decisions_domain.make_champion_cache(app.state.sessionmaker, max_entries=settings.champion_cache_size)
     app.state.typical_days = decisions_domain.TypicalDayCache()
     app.state.model_cache = ModelCache()  # dashboard views: loaded model versions, by (building, version)
 

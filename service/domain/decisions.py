@@ -634,11 +634,14 @@ def make_controller(policy: Any, *, version: int, planner: Any = None) -> Contro
     )
 
 
-def make_champion_cache(sessionmaker: Callable[[], Session]) -> ChampionCache:
-    """Create the process's champion cache backed by the registry's tables (loads use their own session)."""
+def make_champion_cache(sessionmaker: Callable[[], Session], *, max_entries: int = 64) -> ChampionCache:
+    """Create the process's champion cache backed by the registry's tables (loads use their own session).
+
+    ``max_entries``: loaded champions kept (MODNN_CHAMPION_CACHE_SIZE).
+    """
 
     def loader(model_version_id: int) -> Controller:
         with sessionmaker() as session:
             return load_controller(session, model_version_id)
 
-    return ChampionCache(lookup=champion_ref, loader=loader)
+    return ChampionCache(lookup=champion_ref, loader=loader, max_entries=max_entries)

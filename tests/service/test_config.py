@@ -25,6 +25,7 @@ def test_defaults() -> None:
     assert (s.retrain_every_days, s.first_training_days) == (7, 14)
     assert s.scheduler_in_process is True  # SQLite: one process owns the file
     assert (s.decision_max_reading_age_min, s.decision_budget_ms) == (30, 500)
+    assert s.champion_cache_size == 64
     assert s.max_batch_rows == 10_000
     assert s.max_past_days == 0  # off: the testbed and demo post simulated 2017 timestamps
     assert s.cors_origins == []
@@ -62,3 +63,11 @@ def test_production_accepts_a_real_token_and_development_a_placeholder() -> None
 def test_unknown_env_is_refused() -> None:
     with pytest.raises(ValidationError):
         Settings(_env_file=None, env="staging")  # type: ignore[call-arg]
+
+
+def test_champion_cache_size_is_read_and_must_be_positive(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("MODNN_CHAMPION_CACHE_SIZE", "3")
+    assert Settings(_env_file=None).champion_cache_size == 3  # type: ignore[call-arg]
+    monkeypatch.setenv("MODNN_CHAMPION_CACHE_SIZE", "0")
+    with pytest.raises(ValidationError, match="champion_cache_size"):
+        Settings(_env_file=None)  # type: ignore[call-arg]
