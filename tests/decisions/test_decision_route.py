@@ -1,0 +1,133 @@
+"""The decision route's fast path keeps the contract: the body, auth before validation, the session.
+
+The route builds its JSON itself (no response-model validation) and runs the whole decision in
+one thread-pool call after one for authorisation: the bytes must equal the pydantic model's, 401 /
+403 / 404 must come before a 422 for ``at`` as with the other building routes, and the request's
+database session must be given back on every path.
+"""
+
+from __future__ import annotations
+
+import math
+from datetime import timedelta
+
+import anyio.to_thread
+import numpy as np
+import pytest
+
+from service.api.routes.decisions import decision_json
+from service.api.schemas.decisions import DecisionPublic, PlanStepPublic
+from service.domain import decisions
+from service.domain.decisions import ChampionCache, Controller, DecisionResult, PlanStep
+from tests.conftest import T0, readings_series
+
+AT = T0 + timedelta(days=1)
+
+
+def _model_json(r: DecisionResult) -> bytes:
+    return DecisionPublic(
+        building_id=r.building_id, timestamp=r.timestamp, valid_until=r.valid_until,
+        supply_airflow_m3s=r.supply_airflow_m3s, setpoint_c=r.setpoint_c, hvac_power_w=r.hvac_power_w,
+        source=r.source, model_version=r.model_version, reason=r.reason,  # type: ignore[arg-type]
+        plan=[PlanStepPublic(**vars(s)) for s in r.plan],
+    ).model_dump_json().encode()
+
+
+@pytest.mark.parametrize("source", ["policy", "fallback"])
+def test_decision_json_is_the_response_models_json(source) -> None:
+    steps = [
+        PlanStep(timestamp=AT + decisions.STEP * (k + 1), supply_airflow_m3s=np.float64(0.01 * k),
+                 hvac_power_w=-1e-5 * k - 0.1, predicted_zone_temp_c=None if source == "fallback" else 24.0 + k / 3)
+        for k in range(96 if source == "policy" else 1)
+    ]
+    r = DecisionResult(building_id="b-1", timestamp=AT.astimezone(decisions.dt.UTC), valid_until=AT + decisions.STEP,
+                       supply_airflow_m3s=0.1234567890123, setpoint_c=24.0, hvac_power_w=-2170.5, source=source,
+                       model_version=7 if source == "policy" else None, reason="why \"quoted\" \u00b0C", plan=steps)
+    assert decision_json(r) == _model_json(r)
+
+
+def test_a_non_finite_value_is_null_as_in_the_response_model() -> None:
+    r = DecisionResult(building_id="b", timestamp=AT, valid_until=AT + decisions.STEP, supply_airflow_m3s=0.0,
+                       setpoint_c=24.0, hvac_power_w=math.nan, source="fallback", model_version=None, reason="x",
+                       plan=[PlanStep(timestamp=AT, supply_airflow_m3s=0.0, hvac_power_w=math.inf,
+                                      predicted_zone_temp_c=None)])
+    assert decision_json(r) == _model_json(r)
+    assert b'"hvac_power_w":null' in decision_json(r)
+
+
+def _decide(client, building_id, headers, at="2024-06-02T00:00:00Z"):
+    return client.get(f"/v1/buildings/{building_id}/decision", params={"at": at}, headers=headers)
+
+
+@pytest.mark.parametrize("at", ["not-a-time", "2024-06-02T00:07:00Z", "2024-06-02T00:00:00"])
+def test_auth_is_answered_before_the_query_is_validated(client, make_building, admin_headers, at) -> None:
+    a, b = make_building(), make_building()
+    r = _decide(client, a.id, {}, at)
+    assert r.status_code == 401 and r.json()["error"]["code"] == "unauthorized"
+    assert r.headers["www-authenticate"] == "Bearer"
+    r = _decide(client, a.id, {"Authorization": "Bearer mgw_not-a-real-token"}, at)
+    assert r.status_code == 403 and r.json()["error"]["message"] == "unknown token"
+    for target in (a.id, "no-such-building"):  # the same 403 whether or not the building exists
+        r = _decide(client, target, b.headers, at)
+        assert r.status_code == 403
+        assert r.json()["error"]["message"] == "this token does not grant access to this building"
+    r = _decide(client, "no-such-building", admin_headers, at)
+    assert r.status_code == 404 and r.json()["error"]["code"] == "not_found"
+    r = _decide(client, a.id, a.headers, at)
+    assert r.status_code == 422 and r.json()["error"]["code"] == "validation_error"
+    assert r.json()["error"]["details"][0]["field"] == "at"
+
+
+def test_admin_and_own_gateway_get_the_decision(client, make_building, admin_headers) -> None:
+    b = make_building()
+    for headers in (admin_headers, b.headers):
+        r = _decide(client, b.id, headers)
+        assert r.status_code == 200 and r.headers["content-type"] == "application/json"
+        body = r.json()
+        assert body["building_id"] == b.id and body["source"] == "fallback"
+        assert body["reason"].startswith("no_readings")
+
+
+def test_the_session_is_given_back_on_every_path(client, make_building, engine, app) -> None:
+    pool = engine.pool
+    if not hasattr(pool, "checkedout"):
+        pytest.skip(f"{type(pool).__name__} does not count connections")
+    b, other = make_building(), make_building()
+
+    def boom(_inputs):
+        raise RuntimeError("inference bug")
+
+    app.state.champions = ChampionCache(
+        lookup=lambda _s, _b: (1, 1),
+        loader=lambda _id: Controller(version=1, history_steps=48, horizon_steps=96, plan=boom),
+    )
+    rows = readings_series(96, start=T0 + timedelta(minutes=15))
+    assert client.post(b.url("/readings"), json={"readings": rows}, headers=b.headers).status_code == 200
+    cases = [
+        (b.headers, AT.isoformat(), 200),  # the policy path: inference_error fallback
+        (b.headers, "2024-06-02T00:07:00Z", 422),  # refused by the route (off the grid)
+        (b.headers, "garbage", 422),  # refused by FastAPI before the route ran
+        (other.headers, AT.isoformat(), 403),
+        ({"Authorization": "Bearer nope"}, AT.isoformat(), 403),
+    ]
+    for headers, at, status in cases:
+        r = _decide(client, b.id, headers, at)
+        assert r.status_code == status, r.text
+        assert pool.checkedout() == 0, (at, status)
+    assert _decide(client, b.id, b.headers, AT.isoformat()).json()["reason"].startswith("inference_error")
+
+
+def test_a_decision_costs_two_thread_pool_calls(client, make_building, monkeypatch) -> None:
+    b = make_building()
+    _decide(client, b.id, b.headers)  # warm
+    calls = []
+    real = anyio.to_thread.run_sync
+
+    async def counting(func, *args, **kwargs):
+        calls.append(getattr(func, "__name__", repr(func)))
+        return await real(func, *args, **kwargs)
+
+    monkeypatch.setattr(anyio.to_thread, "run_sync", counting)
+    r = _decide(client, b.id, b.headers)
+    assert r.status_code == 200
+    assert len(calls) == 2, calls  # authorisation, then the decision (the old route made six)
