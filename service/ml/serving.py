@@ -13,7 +13,10 @@ decision, faster:
   48 (dispatch overhead, about 9 us per step, measured), so 4 recurrent passes over 47 + 96 steps
   become 2 -- and the envelope's impulse-response matrices (A^k in a Python loop on every call in
   ``forward``) built once per model by ``ModNN.response_matrices``;
-- the dtype of the ModNN copy is a choice (``dtype``, default float32).
+- the merged GRUs run as ``NumpyGRU``: float64 numpy with the input projection of all steps in one
+  product and one small product and seven ufuncs per step (~6 us a step against ~10 us for torch's
+  batch-1 GRU; the recurrences are 1.4 of the ModNN's 1.6 ms with torch);
+- the dtype of the rest of the ModNN copy (heads, integration) is a choice (``dtype``, default float32).
 
 The monotonicity argument of service.ml.models still holds for the fast ModNN: u enters only
 through ``q = q_ext + q_int + u * W_h`` (W_h > 0), ``dT = sum(q * b)`` (b > 0) and products with the
@@ -115,6 +118,65 @@ def merge_grus(a: nn.GRU | nn.GRUCell, b: nn.GRU | nn.GRUCell, cols_a, cols_b, n
     return merged
 
 
+class NumpyGRU:
+    """A batch-first ``nn.GRU`` (one layer) or ``nn.GRUCell``, evaluated in float64 numpy.
+
+    The same equations as torch's (gate order r, z, n; ``n = tanh(W_in x + b_in + r * (W_hn h + b_hn))``,
+    ``h' = n + z * (h - n)``), arranged for a batch-1 recurrence: the input projection of all steps is
+    one matrix product, the recurrent bias rides in the hidden state (a constant 1 appended to it), and
+    sigmoid(x) = (1 + tanh(x / 2)) / 2 with the halving folded into the r and z weights. A step is one
+    (B, 2h+1) x (2h+1, 6h) product and seven ufuncs: ~6 us against ~10 us for a step of torch's GRU
+    (dispatch-bound at batch 1; measured, 96 steps at width 48: 0.59 vs 0.95 ms), and float64.
+    """
+
+    def __init__(self, gru: nn.GRU | nn.GRUCell) -> None:
+        suffix = "_l0" if isinstance(gru, nn.GRU) else ""
+        h = self.h = gru.hidden_size
+        w_ih = getattr(gru, "weight_ih" + suffix).detach().double().numpy()
+        w_hh = getattr(gru, "weight_hh" + suffix).detach().double().numpy()
+        b_ih = getattr(gru, "bias_ih" + suffix).detach().double().numpy()
+        b_hh = getattr(gru, "bias_hh" + suffix).detach().double().numpy()
+        scale = np.concatenate([np.full(2 * h, 0.5), np.ones(h)])  # r, z halved for the tanh form
+        self.w_ih_t = np.ascontiguousarray(w_ih.T * scale)  # (in, 3h)
+        self.b_ih = b_ih * scale
+        self.w_hh_t = np.ascontiguousarray(np.vstack([w_hh.T, b_hh[None, :]]) * scale)  # (h + 1, 3h)
+
+    def __call__(self, x: np.ndarray, h0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(outputs (B, T, h), last hidden (B, h)) for inputs ``x`` (B, T, in) from ``h0`` (B, h) or zeros."""
+        b, steps, _ = x.shape
+        hh, h2 = self.h, 2 * self.h
+        if b == 1:  # a decision: 1-D rows are ~15 % cheaper per step than (1, n) ones
+            gi = x[0] @ self.w_ih_t + self.b_ih  # (T, 3h)
+            hb = np.ones(hh + 1)
+            hb[:hh] = 0.0 if h0 is None else h0[0]
+            rz, n = np.empty(h2), np.empty(hh)
+        else:
+            gi = np.moveaxis(x @ self.w_ih_t + self.b_ih, 1, 0)  # (T, B, 3h)
+            hb = np.ones((b, hh + 1))
+            hb[:, :hh] = 0.0 if h0 is None else h0
+            rz, n = np.empty((b, h2)), np.empty((b, hh))
+        h = hb[..., :hh]  # a view: updated in place, so hb is always [h, 1]
+        out = np.empty((steps, *h.shape))
+        gi_rz, gi_n = gi[..., :h2], gi[..., h2:]
+        w_hh_t, tanh, add, mul = self.w_hh_t, np.tanh, np.add, np.multiply
+        for t in range(steps):
+            gh = hb @ w_hh_t
+            add(gi_rz[t], gh[..., :h2], out=rz)
+            tanh(rz, out=rz)
+            rz *= 0.5
+            rz += 0.5  # [r, z]
+            mul(rz[..., :hh], gh[..., h2:], out=n)
+            n += gi_n[t]
+            tanh(n, out=n)
+            h -= n
+            h *= rz[..., hh:]
+            h += n  # n + z * (h - n)
+            out[t] = h
+        if b == 1:
+            return out[None], h[None].copy()
+        return np.moveaxis(out, 0, 1), h.copy()
+
+
 class FastModNN:
     """Evaluation-only ModNN with merged GRUs and cached envelope responses (same math as forward).
 
@@ -128,10 +190,10 @@ class FastModNN:
         self.cfg, self.horizon, self.dtype = cfg, horizon, dtype
         self.h = cfg.hidden_size
         n_enc = N_EXT + N_INT + 2
-        self.enc = _frozen(merge_grus(model.enc_ext, model.enc_int, _ENC_EXT_COLS, _ENC_INT_COLS, n_enc), dtype)
-        self.cur = _frozen(merge_grus(model.cur_ext, model.cur_int, _ENC_EXT_COLS, _ENC_INT_COLS, n_enc), dtype)
-        self.dec = _frozen(merge_grus(model.dec_ext, model.dec_int, _DEC_EXT_COLS, _DEC_INT_COLS, N_EXT + N_INT),
-                           dtype)
+        # The merged GRUs (float64 weights), run as NumpyGRUs in float64 whatever ``dtype`` is.
+        self.enc_np = NumpyGRU(merge_grus(model.enc_ext, model.enc_int, _ENC_EXT_COLS, _ENC_INT_COLS, n_enc))
+        self.cur_np = NumpyGRU(merge_grus(model.cur_ext, model.cur_int, _ENC_EXT_COLS, _ENC_INT_COLS, n_enc))
+        self.dec_np = NumpyGRU(merge_grus(model.dec_ext, model.dec_int, _DEC_EXT_COLS, _DEC_INT_COLS, N_EXT + N_INT))
         self.head_ext = _frozen(copy.deepcopy(model.head_ext), dtype)
         self.head_int = _frozen(copy.deepcopy(model.head_int), dtype)
         self.mass0 = self.head_mass = None
@@ -154,9 +216,13 @@ class FastModNN:
     def __call__(self, hist_ext, hist_int, hist_temp, hist_u, fut_ext, fut_int, fut_u) -> torch.Tensor:
         h = self.h
         hx = torch.cat([hist_ext, hist_int, hist_temp[..., None], hist_u[..., None]], dim=-1)  # (B, H, 9)
-        _, hc = self.enc(hx[:, :-1])  # (1, B, 2h)
-        hc = self.cur(hx[:, -1], hc[0])  # (B, 2h) = [he, hn]
-        o, _ = self.dec(torch.cat([fut_ext, fut_int], dim=-1), hc[None])  # (B, F, 2h) = [oe, on]
+        hx64 = hx.double().numpy()
+        # The recurrences in float64 numpy (NumpyGRU): they do not see the planned u (fut_u enters below).
+        _, hc64 = self.enc_np(hx64[:, :-1])  # (B, 2h)
+        _, hc64 = self.cur_np(hx64[:, -1:], hc64)  # (B, 2h) = [he, hn]
+        o64, _ = self.dec_np(torch.cat([fut_ext, fut_int], dim=-1).double().numpy(), hc64)  # (B, F, 2h) = [oe, on]
+        hc = torch.from_numpy(hc64).to(self.dtype)
+        o = torch.from_numpy(o64).to(self.dtype)
         oe = o[..., :h]
         q_ext, q_int = self.head_ext(oe), self.head_int(o[..., h:])
         if self.cfg.nonnegative_gains:

@@ -94,3 +94,30 @@ def test_non_finite_model_output_falls_back(client, make_building, app, poison) 
     assert body["source"] == "fallback"
     assert body["reason"].startswith("invalid_output"), body["reason"]
     assert 0.0 <= body["supply_airflow_m3s"] <= 0.16
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+@pytest.mark.parametrize("cell", [False, True])
+@pytest.mark.parametrize("with_h0", [False, True])
+def test_numpy_gru_is_torchs_gru(batch, cell, with_h0) -> None:
+    from service.ml.serving import NumpyGRU
+
+    torch.manual_seed(batch + 2 * cell)
+    gru = (torch.nn.GRUCell(9, 48) if cell else torch.nn.GRU(9, 48, batch_first=True)).double()
+    with torch.no_grad():
+        for p in gru.parameters():
+            p.mul_(3.0)  # saturating gates too, not only the linear region
+    steps = 1 if cell else 47
+    x = torch.randn(batch, steps, 9, dtype=torch.float64)
+    h0 = torch.randn(batch, 48, dtype=torch.float64) if with_h0 else None
+    with torch.inference_mode():
+        if cell:
+            want_h = gru(x[:, 0], h0)
+            want_out = want_h[:, None]
+        else:
+            want_out, want_h = gru(x, None if h0 is None else h0[None])
+            want_h = want_h[0]
+    got_out, got_h = NumpyGRU(gru)(x.numpy(), None if h0 is None else h0.numpy())
+    assert got_out.shape == (batch, steps, 48) and got_h.shape == (batch, 48)
+    np.testing.assert_allclose(got_out, want_out.numpy(), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got_h, want_h.numpy(), rtol=0, atol=1e-12)
