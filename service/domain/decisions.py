@@ -37,7 +37,7 @@ from sqlalchemy.orm import Session
 from service.control import forecast as fc
 from service.control.rules import (
     DEFAULT_AIR_HEAT_CAPACITY_J_M3K,
-    airflow_for_power_m3s,
+    MIN_SUPPLY_DELTA_C,
     baseline_on,
     power_for_airflow_w,
 )
@@ -347,6 +347,28 @@ def calendar_of(ends: list[dt.datetime], tz: ZoneInfo, peak: buildings_domain.Pe
     return slots, price
 
 
+def airflows_for_powers_m3s(
+    power_w: np.ndarray,
+    zone_temp_c: np.ndarray,
+    *,
+    supply_temp_c: float,
+    airflow_min_m3s: float,
+    airflow_max_m3s: float,
+    heat_capacity_j_m3k: float,
+) -> np.ndarray:
+    """``service.control.rules.airflow_for_power_m3s`` of each step at once (the same floats; tested).
+
+    The minimum airflow for a non-negative or non-finite power request or a zone no warmer than the
+    supply air (within MIN_SUPPLY_DELTA_C); else ``-P / (rho*cp * dT)`` clipped to the limits.
+    """
+    delta_c = zone_temp_c - supply_temp_c
+    usable = np.isfinite(power_w) & np.isfinite(delta_c) & (power_w < 0) & (delta_c >= MIN_SUPPLY_DELTA_C)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        airflow = -power_w / (heat_capacity_j_m3k * delta_c)
+    airflow = np.minimum(np.maximum(airflow, airflow_min_m3s), airflow_max_m3s)
+    return np.where(usable, airflow, airflow_min_m3s)
+
+
 def _horizon_inputs(
     session: Session,
     *,
@@ -471,24 +493,18 @@ def decide(
 
     ends = fc.horizon_timestamps(at, k)
     zone_before = np.concatenate([[latest.zone_temp_c], temp_c[:-1]])  # zone temp at each step's start
-    plan = []
-    for i, end in enumerate(ends):
-        airflow = airflow_for_power_m3s(
-            hvac_power_w=float(power_w[i]),
-            zone_temp_c=float(zone_before[i]),
-            supply_temp_c=hvac.supply_air_temp_c,
-            airflow_min_m3s=hvac.airflow_min_m3s,
-            airflow_max_m3s=hvac.airflow_max_m3s,
-            heat_capacity_j_m3k=controller.air_heat_capacity_j_m3k,
-        )
-        plan.append(
-            PlanStep(
-                timestamp=end,
-                supply_airflow_m3s=airflow,
-                hvac_power_w=float(power_w[i]),
-                predicted_zone_temp_c=float(temp_c[i]),
-            )
-        )
+    airflow = airflows_for_powers_m3s(
+        power_w,
+        zone_before,
+        supply_temp_c=hvac.supply_air_temp_c,
+        airflow_min_m3s=hvac.airflow_min_m3s,
+        airflow_max_m3s=hvac.airflow_max_m3s,
+        heat_capacity_j_m3k=controller.air_heat_capacity_j_m3k,
+    )
+    plan = [
+        PlanStep(timestamp=end, supply_airflow_m3s=q, hvac_power_w=p, predicted_zone_temp_c=t)
+        for end, q, p, t in zip(ends, airflow.tolist(), power_w.tolist(), temp_c.tolist(), strict=True)
+    ]
     first = plan[0]
     return DecisionResult(
         building_id=building.id,

@@ -70,3 +70,20 @@ def test_calendar_equals_the_reference(tz, at) -> None:
     np.testing.assert_array_equal(slots, [fc.slot_of_interval_end(e, zone) for e in ends])
     np.testing.assert_array_equal(price, fc.price_signal(ends, zone, peak_start=peak.start, peak_end=peak.end))
     assert (price == 3.0).any() and (price == 1.0).any()
+
+
+@pytest.mark.parametrize(("lo", "hi"), [(0.0, 0.16), (0.02, 0.16), (0.05, 0.05)])
+def test_vectorised_airflow_equals_the_rule(lo, hi) -> None:
+    from service.control.rules import airflow_for_power_m3s
+
+    rng = np.random.default_rng(0)
+    power = np.concatenate([-rng.uniform(0, 5000, 200), [0.0, 10.0, -0.0, np.nan, -np.inf, np.inf, -1e-9, -3000.0]])
+    zone = np.concatenate([rng.uniform(5, 35, 200), [25.0, 25.0, 25.0, 25.0, 25.0, 25.0, 13.4, np.nan]])
+    zone[:8] = [13.0, 13.49, 13.5, 13.51, 12.0, 40.0, 60.0, -np.inf]  # around MIN_SUPPLY_DELTA_C
+    got = decisions.airflows_for_powers_m3s(power, zone, supply_temp_c=13.0, airflow_min_m3s=lo, airflow_max_m3s=hi,
+                                            heat_capacity_j_m3k=1150.0)
+    want = [airflow_for_power_m3s(hvac_power_w=float(p), zone_temp_c=float(z), supply_temp_c=13.0, airflow_min_m3s=lo,
+                                  airflow_max_m3s=hi, heat_capacity_j_m3k=1150.0) for p, z in zip(power, zone, strict=True)]
+    assert got.tolist() == want
+    assert lo in want and hi in want  # the minimum and the maximum branch are exercised
+    assert lo == hi or any(lo < w < hi for w in want)  # and the unclipped one
