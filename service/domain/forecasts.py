@@ -148,10 +148,12 @@ def get_forecast(
         .group_by(ForecastPoint.ts)
         .subquery()
     )
+    # The outer side repeats the time range: without it SQLite scans every point of the building to
+    # join the 96 winners (48 ms per decision on a summer of hourly issues, 212k points; 1.5 ms with it).
     stmt = (
         select(ForecastPoint)
         .join(latest, and_(ForecastPoint.ts == latest.c.ts, ForecastPoint.issued_at == latest.c.issued_at))
-        .where(ForecastPoint.building_id == building_id)
+        .where(ForecastPoint.building_id == building_id, ForecastPoint.ts >= start, ForecastPoint.ts < end)
         .order_by(ForecastPoint.ts)
     )
     return session.scalars(stmt).all()
@@ -171,7 +173,11 @@ def _winning_weather_statement() -> object:
     return (
         select(ForecastPoint.ts, ForecastPoint.outdoor_temp_c, ForecastPoint.solar_w_m2)
         .join(latest, and_(ForecastPoint.ts == latest.c.ts, ForecastPoint.issued_at == latest.c.issued_at))
-        .where(ForecastPoint.building_id == bindparam("building_id"))
+        .where(  # the range again on the outer side (see get_forecast)
+            ForecastPoint.building_id == bindparam("building_id"),
+            ForecastPoint.ts >= bindparam("start"),
+            ForecastPoint.ts < bindparam("end"),
+        )
         .order_by(ForecastPoint.ts)
     )
 

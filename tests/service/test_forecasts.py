@@ -167,3 +167,31 @@ def test_forecast_api_validation(client, make_building) -> None:  # type: ignore
         url, params={"start": "2024-06-01T00:00:00Z", "end": "2024-09-01T00:00:00Z"}, headers=b.headers
     )
     assert response.status_code == 422 and response.json()["error"]["details"][0]["field"] == "end"
+
+
+def test_winning_points_are_read_by_the_time_range_only(session: Session, building_id: str, backend: str) -> None:
+    """Hourly issues of a day ahead pile up (212k points over a summer): the lookup of a horizon's winners
+    must search the primary key by the time range on both sides of its join, never scan the building
+    (a decision paid 48 ms on SQLite for that scan)."""
+    for h in range(30):  # 30 hourly issues of 24 h each: 2880 points
+        forecasts.ingest(session, building_id=building_id, issued_at=T0 + h * H,
+                         points=issue(T0 + h * H, 24, 20.0 + h))
+    start, end = T0 + 10 * H, T0 + 34 * H
+    rows = forecasts.winning_weather(session, building_id=building_id, start=start, end=end)
+    assert len(rows) == 96
+    # a timestamp's winner is the latest issue that covers it: issue h covers [h, h + 24), so 10:00 is
+    # issue 10's and 29:00 onwards issue 29's
+    assert [r.outdoor_temp_c for r in rows[:4]] == [20.0 + 10] * 4
+    assert [r.outdoor_temp_c for r in rows[-4:]] == [20.0 + 29] * 4
+    assert rows == [(p.ts, p.outdoor_temp_c, p.solar_w_m2) for p in
+                    forecasts.get_forecast(session, building_id=building_id, start=start, end=end)]
+    if backend != "sqlite":
+        return
+    compiled = forecasts._WINNING_WEATHER.compile(dialect=session.get_bind().dialect)
+    params = compiled.construct_params({"building_id": building_id, "start": start, "end": end})
+    values = [params[k] for k in compiled.positiontup]
+    values = [v.strftime("%Y-%m-%d %H:%M:%S.%f") if isinstance(v, datetime) else v for v in values]
+    cursor = session.connection().connection.cursor()
+    plan = [row[3] for row in cursor.execute("EXPLAIN QUERY PLAN " + str(compiled), values)]
+    searches = [p for p in plan if "forecast_points" in p]
+    assert len(searches) == 2 and all("ts>? AND ts<?" in p for p in searches), plan
