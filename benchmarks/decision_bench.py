@@ -6,7 +6,10 @@
 Set-up (not timed): two weeks of EnergyPlus testbed readings (baseline on-off,
 Denver) are posted through the API; the data trigger queues the first training
 run, whose champion (tiny training settings and an open gate: this measures
-serving, not model quality) is waited for. Then ``GET /decision`` for the
+serving, not model quality) is waited for. Hourly weather forecasts of a
+day ahead are posted for every hour of the two weeks, as the bridge does
+(336 issues, 32k points: the forecast history a building really has when it
+asks, and what a forecast lookup must not scan). Then ``GET /decision`` for the
 interval after the last reading is asked ``--requests`` times per client over
 keep-alive connections, and ``GET /healthz`` of the same server the same way:
 the ratio says what the decision costs beyond the HTTP stack. Each decision
@@ -57,6 +60,27 @@ def _testbed_readings(tmp: Path) -> list[dict]:
         return [{k: (v if k == "timestamp" else float(v)) for k, v in row.items()} for row in csv.DictReader(f)]
 
 
+def _post_forecasts(http: httpx.Client, bid: str, gw: dict[str, str], rows: list[dict]) -> int:
+    """Post an issue of 96 points at every hour of ``rows`` (perfect forecasts from the readings, the last
+    day repeated past the end); return the number of points posted."""
+    import datetime as dt
+
+    ts = [dt.datetime.fromisoformat(r["timestamp"]) for r in rows]
+    n = 0
+    for i, t in enumerate(ts):
+        if t.minute != 0:
+            continue
+        points = []
+        for k in range(1, 97):
+            j = i + k if i + k < len(rows) else i + k - 96 * ((i + k - len(rows)) // 96 + 1)
+            points.append({"timestamp": (t + dt.timedelta(minutes=15 * k)).isoformat(),
+                           "outdoor_temp_c": rows[j]["outdoor_temp_c"], "solar_w_m2": rows[j]["solar_w_m2"]})
+        r = http.post(f"/v1/buildings/{bid}/forecasts", json={"issued_at": t.isoformat(), "points": points}, headers=gw)
+        r.raise_for_status()
+        n += len(points)
+    return n
+
+
 def _setup(http: httpx.Client, rows: list[dict]) -> tuple[str, dict[str, str], str]:
     b = http.post("/v1/buildings", json={"name": "bench", "timezone": "Etc/GMT+7"}, headers=ADMIN)
     b.raise_for_status()
@@ -68,6 +92,7 @@ def _setup(http: httpx.Client, rows: list[dict]) -> tuple[str, dict[str, str], s
         run = r.json().get("training_run") or run
     if run is None:
         raise SystemExit("the data trigger queued no training run")
+    print(f"  posted {_post_forecasts(http, bid, gw, rows)} forecast points", flush=True)
     deadline = time.monotonic() + 900
     while time.monotonic() < deadline:
         status = http.get(f"/v1/training-runs/{run['id']}", headers=ADMIN).json()["status"]
