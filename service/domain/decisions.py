@@ -25,11 +25,12 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from types import EllipsisType
 from typing import Any
 from zoneinfo import ZoneInfo
 
 import numpy as np
-from sqlalchemy import bindparam, select, text
+from sqlalchemy import bindparam, exists, select, text
 from sqlalchemy.dialects.postgresql import insert as postgresql_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
@@ -47,7 +48,7 @@ from service.domain.errors import ErrorDetail, InvalidInputError
 from service.domain.frames import frame_for_building
 from service.storage.base import utcnow
 from service.storage.db import begin_write
-from service.storage.models import Building, Decision, ModelVersion, Reading
+from service.storage.models import Building, Decision, ForecastPoint, ModelVersion, Reading
 
 logger = logging.getLogger(__name__)
 
@@ -66,9 +67,21 @@ _READING_COLUMNS = (
     Reading.supply_airflow_m3s,
 )
 ReadingRow = Any  # a Row of _READING_COLUMNS (or a Reading): .ts, .zone_temp_c, ... as in the table
+# Read with the readings, in the same round trip (each row carries them): the champion's model
+# version id and number (the row ChampionCache's registry lookup, champion_ref, reads: at most one
+# per building, a partial unique index), and whether the building has any forecast point after ``at``
+# (if not, the forecast query of the horizon is skipped: it could only find nothing). Separate
+# queries cost 0.06 + 0.06 ms on SQLite and ~0.15 + 0.3 ms on Postgres per decision (measured).
+_CHAMPION_WHERE = (ModelVersion.building_id == bindparam("building_id"), ModelVersion.status == "champion")
+_WITH_READINGS = (
+    select(ModelVersion.id).where(*_CHAMPION_WHERE).scalar_subquery().label("champion_id"),
+    select(ModelVersion.version).where(*_CHAMPION_WHERE).scalar_subquery().label("champion_version"),
+    exists().where(ForecastPoint.building_id == bindparam("building_id"), ForecastPoint.ts > bindparam("at"))
+    .label("has_forecast"),
+)
 # Built once with bound parameters (SQLAlchemy's statement construction is ~0.1 ms per request).
 _RECENT_READINGS = (
-    select(*_READING_COLUMNS)
+    select(*_READING_COLUMNS, *_WITH_READINGS)
     .where(Reading.building_id == bindparam("building_id"), Reading.ts > bindparam("since"),
            Reading.ts <= bindparam("at"))
     .order_by(Reading.ts)
@@ -179,12 +192,25 @@ class ChampionCache:
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="modnn-load")
         self._max = max_entries
         self._retry_s = retry_s
+        # The lookup is the registry's champion row: a caller that has read that row already (the
+        # decision, with its readings) may hand it over instead of a second query (``champion(found=)``).
+        self.reads_registry = lookup is champion_ref
 
     def champion(
-        self, session: Session, building_id: str, *, wait_s: float = 10.0
+        self,
+        session: Session,
+        building_id: str,
+        *,
+        wait_s: float = 10.0,
+        found: tuple[int, int] | None | EllipsisType = ...,
     ) -> tuple[Controller | None, str | None]:
-        """Return (controller, None), or (None, fallback reason) when there is none usable within ``wait_s``."""
-        found = self._lookup(session, building_id)
+        """Return (controller, None), or (None, fallback reason) when there is none usable within ``wait_s``.
+
+        ``found``: the champion's (model version id, version) or None, as ``champion_ref`` read it in
+        this transaction; only when :attr:`reads_registry` (otherwise, and by default, the lookup runs).
+        """
+        if found is ... or not self.reads_registry:
+            found = self._lookup(session, building_id)
         if found is None:
             return None, f"{FallbackReason.NO_CHAMPION}: no model has passed the gate for this building yet"
         mv_id, version = found
@@ -378,6 +404,7 @@ def _horizon_inputs(
     occupancy_prob: np.ndarray,
     history_steps: int,
     horizon_steps: int,
+    has_forecast: bool = True,
 ) -> HorizonInputs | str:
     """Assemble the control law's inputs, or return a fallback reason if something is missing."""
     tz = ZoneInfo(building.timezone)
@@ -391,10 +418,11 @@ def _horizon_inputs(
     ends = fc.horizon_timestamps(at, horizon_steps)
 
     # Weather: the latest forecast issue per step, else the documented persistence forecast.
+    # ``has_forecast`` False: the building has no forecast point after ``at`` at all (read with the readings).
     points = {
         p.ts: (p.outdoor_temp_c, p.solar_w_m2)
         for p in forecasts_domain.winning_weather(session, building_id=building.id, start=ends[0], end=ends[-1] + STEP)
-    }
+    } if has_forecast else {}
     temp, solar = persistence_weather(at, rows, horizon_steps)
     covered = 0
     if points:
@@ -451,7 +479,8 @@ def decide(
             f"{FallbackReason.STALE_READING}: the latest reading ({latest.ts.isoformat()}) is "
             f"{age.total_seconds() / 60:.0f} min old (limit {max_reading_age.total_seconds() / 60:.0f} min)"
         )
-    controller, why = cache.champion(session, building.id, wait_s=deadline - time.monotonic())
+    champion = (int(latest.champion_id), int(latest.champion_version)) if latest.champion_id is not None else None
+    controller, why = cache.champion(session, building.id, wait_s=deadline - time.monotonic(), found=champion)
     if controller is None:
         return fallback(why or FallbackReason.NO_CHAMPION)
     if latest.ts != at:
@@ -465,6 +494,7 @@ def decide(
         occupancy_prob=typical_days.get(session, building_id=building.id, tz=ZoneInfo(building.timezone), at=at),
         history_steps=controller.history_steps,
         horizon_steps=controller.horizon_steps,
+        has_forecast=bool(latest.has_forecast),
     )
     if isinstance(inputs, str):
         return fallback(inputs)

@@ -22,3 +22,78 @@ def test_the_champion_cache_keeps_modnn_champion_cache_size_controllers(settings
         controller, why = cache.champion(None, b)
         assert controller is not None, why
     assert loads == [1, 2, 3, 2]
+
+
+def _add_version(session, building_id: str, version: int, status: str, policy_artifact: bytes | None) -> int:
+    from service.storage.models import ModelVersion
+    from tests.conftest import T0
+
+    mv = ModelVersion(building_id=building_id, version=version, kind="modnn", data_start=T0, data_end=T0,
+                      data_digest="0" * 64, config={}, metrics={}, history=[], gate={"passed": True}, status=status,
+                      artifact=b"", policy_artifact=policy_artifact)
+    session.add(mv)
+    session.commit()
+    return mv.id
+
+
+def test_the_registry_champion_is_read_with_the_readings(client, make_building, app, engine, monkeypatch) -> None:
+    """The app's cache (registry lookup): the champion row comes with the readings query, no query of its own;
+    no champion -> no_champion, a champion -> its control law, a promotion -> the new version next decision."""
+    from datetime import timedelta
+
+    from sqlalchemy import event
+    from sqlalchemy.orm import Session
+
+    from service.domain import decisions
+    from tests.conftest import T0, readings_series
+    from tests.decisions.test_serving import _policy
+
+    cache = app.state.champions
+    assert cache.reads_registry
+    lookups = []
+    real_lookup = cache._lookup
+    cache._lookup = lambda s, b: lookups.append(b) or real_lookup(s, b)
+    statements: list[str] = []
+    listen = lambda *a: statements.append(a[2])  # noqa: E731  (conn, cursor, statement, ...)
+    b = make_building()
+    rows = readings_series(96, start=T0 + timedelta(minutes=15))
+    assert client.post(b.url("/readings"), json={"readings": rows}, headers=b.headers).status_code == 200
+    at = (T0 + timedelta(days=1)).isoformat()
+
+    def decide():
+        statements.clear()
+        event.listen(engine, "before_cursor_execute", listen)
+        try:
+            r = client.get(b.url("/decision"), params={"at": at}, headers=b.headers)
+        finally:
+            event.remove(engine, "before_cursor_execute", listen)
+        assert r.status_code == 200, r.text
+        return r.json()
+
+    assert decide()["reason"].startswith("no_champion")
+    artifact = _policy().to_bytes()
+    with Session(engine) as s:
+        v1 = _add_version(s, b.id, 1, "champion", artifact)
+    for _ in range(100):  # the first decision starts the load in the background
+        body = decide()
+        if body["source"] == "policy":
+            break
+    assert body["source"] == "policy" and body["model_version"] == 1, body["reason"]
+    decide()  # steady state: the champion is loaded
+    assert lookups == []  # never a separate champion query
+    reads = [st for st in statements if "FROM readings" in st and "model_versions" in st]
+    assert len(reads) == 1 and "forecast_points" in reads[0], statements
+    others = [st for st in statements if st is not reads[0]]
+    assert not any("model_versions" in st or "forecast_points" in st for st in others), others
+    with Session(engine) as s:  # a promotion (by another replica, say): the next decision serves v2
+        from service.storage.models import ModelVersion
+
+        s.get(ModelVersion, v1).status = "retired"
+        s.commit()
+        _add_version(s, b.id, 2, "champion", artifact)
+    for _ in range(100):
+        body = decide()
+        if body["model_version"] == 2:
+            break
+    assert body["source"] == "policy" and body["model_version"] == 2, body["reason"]
+    assert decisions.champion_ref is real_lookup
