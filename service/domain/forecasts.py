@@ -143,6 +143,14 @@ def get_forecast(
     conditions = [ForecastPoint.building_id == building_id, ForecastPoint.ts >= start, ForecastPoint.ts < end]
     if as_of is not None:
         conditions.append(ForecastPoint.issued_at <= as_of)
+    if session.get_bind().dialect.name == "postgresql":  # one pass, whatever the statistics (see below)
+        pg = (
+            select(ForecastPoint)
+            .where(*conditions)
+            .ext(postgresql_distinct_on(ForecastPoint.ts))
+            .order_by(ForecastPoint.ts, ForecastPoint.issued_at.desc())
+        )
+        return session.scalars(pg).all()
     latest = (
         select(ForecastPoint.ts.label("ts"), func.max(ForecastPoint.issued_at).label("issued_at"))
         .where(*conditions)
