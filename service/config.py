@@ -51,6 +51,10 @@ class Settings(BaseSettings):
     # testbed and the demo post simulated 2017 timestamps (and the tests' series 2024 ones): any
     # bound a real deployment would pick (e.g. 400) rejects them. Set it in production.
     max_past_days: float = Field(default=0.0, ge=0)
+    # Forecast retention, days: storing an issue deletes the building's points more than this before its
+    # latest reading (the measured data is the anchor, not the server clock: simulated time works); 0 keeps
+    # every issue forever (~170 MiB per building-year of hourly day-ahead issues on Postgres).
+    forecast_keep_days: float = Field(default=14.0, ge=0)
     # Ingestion rate limit per bearer token (POST readings/forecasts): a token bucket refilled at
     # rate_limit_per_s requests a second holding at most rate_limit_burst; past it 429 + Retry-After.
     # Generous defaults, so the simulated closed loop (faster than real time) and the benchmarks are

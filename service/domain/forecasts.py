@@ -4,7 +4,13 @@ A point at ``ts`` has the same meaning as a reading at ``ts``: the outdoor
 temperature and solar irradiance (global horizontal) of the 15-minute interval
 ending at ``ts``. Posting the same issue again is idempotent; a later issue
 supersedes earlier ones for the timestamps it covers, and older issues stay
-stored (``as_of`` replays what was known at a given time).
+stored (``as_of`` replays what was known at a given time) within the retention:
+when an issue is stored, the building's points more than ``keep_days``
+(MODNN_FORECAST_KEEP_DAYS) before its latest READING are deleted in the same
+transaction. The anchor is the measured data, not the issue or the server
+clock, so neither a bogus far-future issue nor simulated time (the testbed's
+2017) can wipe the forecasts a decision needs. Hourly day-ahead issues are
+~170 MiB per building-year on Postgres kept forever; 14 days keep ~32k points.
 """
 
 from __future__ import annotations
@@ -13,7 +19,7 @@ from collections.abc import Sequence
 from datetime import UTC, datetime, timedelta
 from typing import Any, Protocol
 
-from sqlalchemy import Table, and_, bindparam, func, insert, select, update
+from sqlalchemy import Table, and_, bindparam, delete, func, insert, select, update
 from sqlalchemy.dialects.postgresql import distinct_on as postgresql_distinct_on
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -23,7 +29,7 @@ from service.domain.errors import ErrorDetail, InvalidInputError
 from service.domain.readings import IngestResult, check_timestamps
 from service.storage.base import utcnow
 from service.storage.db import begin_write
-from service.storage.models import ForecastPoint
+from service.storage.models import ForecastPoint, Reading
 
 FORECAST_FIELDS: tuple[str, ...] = ("outdoor_temp_c", "solar_w_m2")
 MAX_RANGE = timedelta(days=31)  # longest range one GET may ask for (~3000 points)
@@ -45,8 +51,13 @@ def ingest(
     issued_at: datetime,
     points: Sequence[ForecastPointLike],
     values_checked: bool = False,
+    keep_days: float = 0.0,
 ) -> IngestResult:
-    """Store one forecast issue atomically and idempotently; return the counts."""
+    """Store one forecast issue atomically and idempotently; return the counts.
+
+    ``keep_days`` > 0: also delete the building's points older than its latest reading minus that many
+    days (module docstring); 0 keeps everything.
+    """
     if issued_at.tzinfo is None or issued_at.utcoffset() is None:
         raise InvalidInputError(
             "issued_at must be timezone-aware",
@@ -61,6 +72,8 @@ def ingest(
     for attempt in range(1, _MAX_ATTEMPTS + 1):
         try:
             result = _upsert(session, table, building_id, issued_at, incoming)
+            if keep_days > 0:
+                prune(session, building_id=building_id, keep_days=keep_days)
             session.commit()
             return result
         except IntegrityError:
@@ -68,6 +81,19 @@ def ingest(
             if attempt == _MAX_ATTEMPTS:
                 raise
     raise AssertionError("unreachable")
+
+
+def prune(session: Session, *, building_id: str, keep_days: float) -> int:
+    """Delete the building's forecast points with ``ts`` more than ``keep_days`` before its latest reading;
+    return how many (0 without readings). Runs in the caller's transaction: it does not commit."""
+    latest = session.scalar(select(func.max(Reading.ts)).where(Reading.building_id == building_id))
+    if latest is None:
+        return 0
+    cutoff = latest - timedelta(days=keep_days)
+    result = session.execute(
+        delete(ForecastPoint).where(ForecastPoint.building_id == building_id, ForecastPoint.ts < cutoff)
+    )
+    return int(result.rowcount or 0)  # type: ignore[attr-defined]
 
 
 def _check_values(points: Sequence[ForecastPointLike]) -> None:

@@ -28,6 +28,7 @@ def test_defaults() -> None:
     assert s.champion_cache_size == 64
     assert s.max_batch_rows == 10_000
     assert s.max_past_days == 0  # off: the testbed and demo post simulated 2017 timestamps
+    assert s.forecast_keep_days == 14
     assert s.cors_origins == []
 
 

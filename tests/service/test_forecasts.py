@@ -195,3 +195,64 @@ def test_winning_points_are_read_by_the_time_range_only(session: Session, buildi
     plan = [row[3] for row in cursor.execute("EXPLAIN QUERY PLAN " + str(compiled), values)]
     searches = [p for p in plan if "forecast_points" in p]
     assert len(searches) == 2 and all("ts>? AND ts<?" in p for p in searches), plan
+
+
+def test_retention_prunes_points_older_than_the_latest_reading_minus_keep_days(
+    session: Session, building_id: str
+) -> None:
+    from service.domain import readings as readings_domain
+    from tests.conftest import readings_series
+
+    day = timedelta(days=1)
+    for d in range(6):  # daily issues of 24 h, days 0..5
+        forecasts.ingest(session, building_id=building_id, issued_at=T0 + d * day, points=issue(T0 + d * day, 24, 20.0))
+    # no readings yet: nothing to anchor on, nothing pruned
+    forecasts.ingest(session, building_id=building_id, issued_at=T0 + 6 * day, points=issue(T0 + 6 * day, 24, 20.0),
+                     keep_days=2)
+    assert len(forecasts.get_forecast(session, building_id=building_id, start=T0, end=T0 + 7 * day)) == 7 * 96
+    # readings up to day 5 00:00 (the anchor); a far-future issue must not move it
+    from types import SimpleNamespace
+
+    rows = [SimpleNamespace(**{**r, "timestamp": datetime.fromisoformat(r["timestamp"])})
+            for r in readings_series(4 * 96, start=T0 + day + timedelta(minutes=15))]
+    readings_domain.ingest(session, building_id=building_id, readings=rows)
+    latest = T0 + day + 4 * 96 * timedelta(minutes=15)
+    forecasts.ingest(session, building_id=building_id, issued_at=T0 + 400 * day,
+                     points=issue(T0 + 400 * day, 1, 30.0), keep_days=2)
+    left = forecasts.get_forecast(session, building_id=building_id, start=T0, end=T0 + 7 * day)
+    assert left and min(p.ts for p in left) == latest - 2 * day  # exactly keep_days before the latest reading
+    assert len(left) == (T0 + 7 * day - (latest - 2 * day)) // timedelta(minutes=15)
+    # keep_days 0 keeps everything
+    n = len(left)
+    forecasts.ingest(session, building_id=building_id, issued_at=T0 + 401 * day, points=issue(T0 + 401 * day, 1, 30.0))
+    assert len(forecasts.get_forecast(session, building_id=building_id, start=T0, end=T0 + 7 * day)) == n
+
+
+def test_forecast_api_applies_the_default_retention(client, make_building) -> None:  # type: ignore[no-untyped-def]
+    """MODNN_FORECAST_KEEP_DAYS (default 14) through POST: an issue 20 days before the latest reading
+    is gone once the next issue is stored; one 10 days before stays."""
+    from tests.conftest import readings_series
+
+    b = make_building()
+    url = b.url("/forecasts")
+
+    def post_issue(at: datetime) -> None:
+        points = [{"timestamp": (at + timedelta(minutes=15 * (i + 1))).isoformat(), "outdoor_temp_c": 20,
+                   "solar_w_m2": 0} for i in range(4)]
+        r = client.post(url, json={"issued_at": at.isoformat(), "points": points}, headers=b.headers)
+        assert r.status_code == 200, r.text
+
+    post_issue(T0 - timedelta(days=20))
+    post_issue(T0 - timedelta(days=10))
+    r = client.post(b.url("/readings"), json={"readings": readings_series(4, start=T0)}, headers=b.headers)
+    assert r.status_code == 200, r.text
+    post_issue(T0)
+
+    def count(start: datetime) -> int:
+        got = client.get(url, params={"start": start.isoformat(), "end": (start + timedelta(days=1)).isoformat()},
+                         headers=b.headers)
+        return len(got.json()["points"])
+
+    assert count(T0 - timedelta(days=20)) == 0
+    assert count(T0 - timedelta(days=10)) == 4
+    assert count(T0) == 4

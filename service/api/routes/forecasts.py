@@ -6,7 +6,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query
 
-from service.api.deps import BuildingAccessDep, ForecastRowLimitDep, MetricsDep, SessionDep
+from service.api.deps import BuildingAccessDep, ForecastRowLimitDep, MetricsDep, SessionDep, SettingsDep
 from service.api.schemas.common import Timestamp
 from service.api.schemas.errors import error_responses
 from service.api.schemas.forecasts import (
@@ -30,10 +30,12 @@ def post_forecast(
     body: ForecastCreate,
     session: SessionDep,
     metrics: MetricsDep,
+    settings: SettingsDep,
 ) -> ForecastIngestPublic:
     """Store a forecast issue; for each timestamp the latest ``issued_at`` wins."""
     result = forecasts.ingest(
-        session, building_id=building.id, issued_at=body.issued_at, points=body.points, values_checked=True
+        session, building_id=building.id, issued_at=body.issued_at, points=body.points, values_checked=True,
+        keep_days=settings.forecast_keep_days,
     )
     for outcome in ("inserted", "updated", "unchanged"):
         metrics.forecast_points_ingested.inc(getattr(result, outcome), result=outcome)
