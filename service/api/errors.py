@@ -98,6 +98,9 @@ UNAVAILABLE_WRITE_MESSAGES: dict[tuple[str, str], str] = {
     ("POST", "/v1/buildings/{building_id}/rollback"): _UNCONFIRMED
     + "the rollback may have taken effect: check the champion (GET .../models) before retrying "
     "(a retry rolls back one step further)",
+    ("POST", "/v1/buildings/{building_id}/gateway-token"): _UNCONFIRMED
+    + "the token may have been replaced without the new one reaching you: retry (each retry issues a "
+    "new token and retires the one before; only the token of the answered request works)",
     ("POST", "/v1/buildings/{building_id}/training-runs"): _UNCONFIRMED
     + "the run may have been queued: check GET .../training-runs before retrying "
     "(a retry answers 409 while it is queued or running, else queues another run)",

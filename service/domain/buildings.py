@@ -93,6 +93,19 @@ def create(
     return building, token
 
 
+def rotate_gateway_token(session: Session, *, building_id: str) -> str:
+    """Give the building a new gateway token and return it (shown once, stored only as a hash).
+
+    The old token is refused from the next request on: tokens are looked up per request, nothing
+    caches them. There is no overlap period: update the gateway right after.
+    """
+    building = get(session, building_id=building_id)
+    token = new_gateway_token()
+    building.gateway_token_hash = hash_token(token)
+    session.commit()
+    return token
+
+
 def get(session: Session, *, building_id: str) -> Building:
     """Return the building, or raise NotFoundError."""
     building = session.get(Building, building_id)

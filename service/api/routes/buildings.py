@@ -7,7 +7,13 @@ from typing import Annotated
 from fastapi import APIRouter, Query, status
 
 from service.api.deps import AdminDep, BuildingAccessDep, PrincipalDep, SessionDep
-from service.api.schemas.buildings import BuildingCreate, BuildingCreated, BuildingPublic, BuildingsPublic
+from service.api.schemas.buildings import (
+    BuildingCreate,
+    BuildingCreated,
+    BuildingPublic,
+    BuildingsPublic,
+    GatewayTokenRotated,
+)
 from service.api.schemas.errors import error_responses
 from service.domain import buildings
 
@@ -53,3 +59,15 @@ def list_buildings(
 def get_building(building: BuildingAccessDep) -> BuildingPublic:
     """Retrieve a building."""
     return BuildingPublic.from_model(building)
+
+
+@router.post(
+    "/{building_id}/gateway-token",
+    response_model=GatewayTokenRotated,
+    responses=error_responses(401, 403, 404, 503),
+)
+def rotate_gateway_token(building_id: str, _admin: AdminDep, session: SessionDep) -> GatewayTokenRotated:
+    """Issue a new gateway token for the building (admin). The old one is refused from the next request
+    on; the new one is in this response only."""
+    token = buildings.rotate_gateway_token(session, building_id=building_id)
+    return GatewayTokenRotated(building_id=building_id, gateway_token=token)

@@ -158,6 +158,13 @@ class BuildingCreated(BuildingPublic):
         return cls(**_public_fields(building), gateway_token=token)
 
 
+class GatewayTokenRotated(BaseModel):
+    """A building's new gateway token: shown this once; the previous token no longer works."""
+
+    building_id: str
+    gateway_token: str = Field(description="The new bearer token for this building's gateway; not retrievable later")
+
+
 class BuildingsPublic(BaseModel):
     """The buildings the caller may see (all for the admin, its own for a gateway)."""
 
