@@ -85,15 +85,25 @@ def get_principal(
     settings: SettingsDep,
 ) -> Principal:
     """Resolve the bearer token to a principal (401 if missing, 403 if unknown)."""
-    if credentials is None or not credentials.credentials:
+    token = credentials.credentials if credentials is not None else ""
+    principal, _ = resolve_token(session, token=token, admin_token=settings.admin_token.get_secret_value())
+    return principal
+
+
+def resolve_token(session: Session, *, token: str, admin_token: str) -> tuple[Principal, Building | None]:
+    """The one statement of who a bearer token is: (the admin, None) or (a gateway, its building).
+
+    401 if missing, 403 if unknown (constant-time comparison with the admin token; a gateway token is
+    looked up by its hash, one indexed query).
+    """
+    if not token:
         raise AuthenticationRequiredError("missing bearer token: send 'Authorization: Bearer <token>'")
-    token = credentials.credentials
-    if tokens_equal(token, settings.admin_token.get_secret_value()):
-        return Principal(role="admin")
+    if tokens_equal(token, admin_token):
+        return Principal(role="admin"), None
     building = buildings.get_by_gateway_token(session, token=token)
     if building is None:
         raise PermissionDeniedError("unknown token")
-    return Principal(role="gateway", building_id=building.id)
+    return Principal(role="gateway", building_id=building.id), building
 
 
 PrincipalDep = Annotated[Principal, Depends(get_principal)]
@@ -111,14 +121,17 @@ AdminDep = Annotated[Principal, Depends(require_admin)]
 
 def get_accessible_building(
     building_id: Annotated[str, Path(description="Building id (uuid)")],
-    principal: PrincipalDep,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)],
     session: SessionDep,
+    settings: SettingsDep,
 ) -> Building:
-    """Return the path's building if the caller may use it (403 for another building's gateway)."""
-    if not principal.is_admin and principal.building_id != building_id:
-        # The same answer whether or not the building exists: a gateway learns nothing about others.
-        raise PermissionDeniedError("this token does not grant access to this building")
-    return buildings.get(session, building_id=building_id)
+    """Return the path's building if the caller may use it (:func:`authorize_building`)."""
+    return authorize_building(
+        session,
+        token=credentials.credentials if credentials is not None else "",
+        admin_token=settings.admin_token.get_secret_value(),
+        building_id=building_id,
+    )
 
 
 BuildingAccessDep = Annotated[Building, Depends(get_accessible_building)]
@@ -146,19 +159,17 @@ class DecisionAccess:
 
 
 def authorize_building(session: Session, *, token: str, admin_token: str, building_id: str) -> Building:
-    """Return the path building if ``token`` may use it: the semantics of :func:`get_accessible_building`.
+    """Return the path building if ``token`` may use it (every building route and the decision's).
 
-    401 and 403 as :func:`get_principal` (an unknown token is 403), 403 for another building's
-    gateway (whether or not the path building exists), 404 for the admin if it does not exist. A
-    gateway token costs one query: the building found by the token's hash IS the path building.
+    401 and 403 as :func:`resolve_token` (an unknown token is 403), 403 for another building's
+    gateway (the same answer whether or not the path building exists: a gateway learns nothing
+    about others), 404 for the admin if it does not exist. A gateway token costs one query: the
+    building found by the token's hash IS the path building.
     """
-    if not token:
-        raise AuthenticationRequiredError("missing bearer token: send 'Authorization: Bearer <token>'")
-    if tokens_equal(token, admin_token):
+    principal, building = resolve_token(session, token=token, admin_token=admin_token)
+    if principal.is_admin:
         return buildings.get(session, building_id=building_id)
-    building = buildings.get_by_gateway_token(session, token=token)
-    if building is None:
-        raise PermissionDeniedError("unknown token")
+    assert building is not None
     if building.id != building_id:
         raise PermissionDeniedError("this token does not grant access to this building")
     return building

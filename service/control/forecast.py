@@ -8,6 +8,8 @@ local time of day of the interval's start, ``0..95``.
 from __future__ import annotations
 
 import datetime as dt
+from collections.abc import Sequence
+from typing import Protocol
 from zoneinfo import ZoneInfo
 
 import numpy as np
@@ -65,7 +67,7 @@ def comfort_upper_c(mask: np.ndarray, *, occupied_upper_c: float, unoccupied_upp
     return np.where(mask, occupied_upper_c, unoccupied_upper_c).astype(float)
 
 
-def price_signal(
+def horizon_calendar(
     horizon_ends: list[dt.datetime],
     tz: ZoneInfo,
     *,
@@ -73,33 +75,43 @@ def price_signal(
     peak_end: dt.time,
     peak_price: float = 3.0,
     offpeak_price: float = 1.0,
-) -> np.ndarray:
-    """Return the relative energy price per horizon step (K,): high inside the peak window."""
-    out = np.empty(len(horizon_ends))
-    for i, end in enumerate(horizon_ends):
-        start_local = (end - STEP).astimezone(tz).time()
-        out[i] = peak_price if peak_start <= start_local < peak_end else offpeak_price
-    return out
-
-
-def persistence_weather(
-    horizon_ends: list[dt.datetime],
-    history: dict[dt.datetime, tuple[float, float]],
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Return (outdoor_temp_c, solar_w_m2) per horizon step from the measured day before.
+    """Return (local time-of-day slot (K,), relative energy price (K,)) of the horizon steps: the slot
+    as :func:`slot_of_interval_end`, the price high where the interval STARTS inside the peak window.
+    One local-time conversion per step for both."""
+    starts = [(end - STEP).astimezone(tz) for end in horizon_ends]
+    slots = np.array([(s.hour * 60 + s.minute) // 15 for s in starts], dtype=int)
+    price = np.array([peak_price if peak_start <= s.time() < peak_end else offpeak_price for s in starts],
+                     dtype=float)
+    return slots, price
 
-    The documented persistence forecast: step k takes the reading 24 h earlier
-    (same interval yesterday); where that is missing, the latest reading.
-    ``history`` maps interval-end timestamps (aware) to (outdoor_temp_c, solar_w_m2).
+
+class WeatherRow(Protocol):
+    """What the persistence forecast reads of a reading (a Reading, or a row of its columns)."""
+
+    ts: dt.datetime
+    outdoor_temp_c: float
+    solar_w_m2: float
+
+
+def persistence_weather(at: dt.datetime, rows: Sequence[WeatherRow], steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Return (outdoor_temp_c, solar_w_m2) for the ``steps`` intervals after ``at`` from the measured day.
+
+    The documented persistence forecast: step k takes the reading 24 h earlier (same interval
+    yesterday); where that is missing, the latest reading. ``rows`` are readings ordered by time
+    (interval-end timestamps, aware); one pass over them, no per-step lookup.
     """
-    if not history:
+    if not rows:
         raise ValueError("persistence forecast needs at least one reading")
-    latest = history[max(history)]
-    temp = np.empty(len(horizon_ends))
-    solar = np.empty(len(horizon_ends))
-    for i, end in enumerate(horizon_ends):
-        value = history.get(end - dt.timedelta(days=1))
-        if value is None:
-            value = latest
-        temp[i], solar[i] = value
+    latest = rows[-1]
+    temp = np.full(steps, latest.outdoor_temp_c, dtype=float)
+    solar = np.full(steps, latest.solar_w_m2, dtype=float)
+    # Step k (0-based) ends at at + (k + 1) * STEP; the same interval yesterday ends at yesterday + (k + 1) * STEP.
+    yesterday = at - dt.timedelta(days=1)
+    step_s = STEP.total_seconds()
+    for r in rows:
+        offset_s = (r.ts - yesterday).total_seconds()
+        k = int(offset_s // step_s) - 1
+        if 0 <= k < steps and offset_s == (k + 1) * step_s:
+            temp[k], solar[k] = r.outdoor_temp_c, r.solar_w_m2
     return temp, solar

@@ -8,8 +8,6 @@ delivered to the zone air, positive = heating, negative = cooling. Supply air at
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 RHO_AIR_KG_M3 = 1.2  # air density used for conversions in the service (DESIGN.md)
@@ -39,21 +37,40 @@ def power_for_airflow_w(*, airflow_m3s: float, zone_temp_c: float, supply_temp_c
     return heat_capacity_j_m3k * airflow_m3s * (supply_temp_c - zone_temp_c)
 
 
+def airflows_for_powers_m3s(
+    power_w: np.ndarray,
+    zone_temp_c: np.ndarray,
+    *,
+    supply_temp_c: float,
+    airflow_min_m3s: float,
+    airflow_max_m3s: float,
+    heat_capacity_j_m3k: float = DEFAULT_AIR_HEAT_CAPACITY_J_M3K,
+) -> np.ndarray:
+    """Return the supply airflow (m3/s) that delivers each ``power_w`` into a zone at ``zone_temp_c``,
+    clipped to the building's limits (arrays of the same shape).
+
+    Only cooling is possible with supply air colder than the zone: a non-negative power request, a
+    non-finite input, or a zone no warmer than the supply air (within MIN_SUPPLY_DELTA_C) gives the
+    minimum airflow; else ``-P / (rho*cp * dT)`` clipped to the limits.
+    """
+    power_w = np.asarray(power_w, dtype=float)
+    delta_c = np.asarray(zone_temp_c, dtype=float) - supply_temp_c
+    usable = np.isfinite(power_w) & np.isfinite(delta_c) & (power_w < 0) & (delta_c >= MIN_SUPPLY_DELTA_C)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        airflow = -power_w / (heat_capacity_j_m3k * delta_c)
+    airflow = np.minimum(np.maximum(airflow, airflow_min_m3s), airflow_max_m3s)
+    return np.where(usable, airflow, airflow_min_m3s)
+
+
 def airflow_for_power_m3s(
     *, hvac_power_w: float, zone_temp_c: float, supply_temp_c: float, airflow_min_m3s: float, airflow_max_m3s: float,
     heat_capacity_j_m3k: float = DEFAULT_AIR_HEAT_CAPACITY_J_M3K,
 ) -> float:
-    """Return the supply airflow (m3/s) that delivers ``hvac_power_w``, clipped to the building's limits.
-
-    Only cooling is possible with supply air colder than the zone: a non-negative
-    power request, a non-finite input, or a zone no warmer than the supply air
-    (within MIN_SUPPLY_DELTA_C) gives the minimum airflow.
-    """
-    delta_c = zone_temp_c - supply_temp_c
-    if not (math.isfinite(hvac_power_w) and math.isfinite(delta_c)) or hvac_power_w >= 0 or delta_c < MIN_SUPPLY_DELTA_C:
-        return airflow_min_m3s
-    airflow = -hvac_power_w / (heat_capacity_j_m3k * delta_c)
-    return min(max(airflow, airflow_min_m3s), airflow_max_m3s)
+    """:func:`airflows_for_powers_m3s` of one request."""
+    return float(airflows_for_powers_m3s(
+        np.array([hvac_power_w]), np.array([zone_temp_c]), supply_temp_c=supply_temp_c,
+        airflow_min_m3s=airflow_min_m3s, airflow_max_m3s=airflow_max_m3s, heat_capacity_j_m3k=heat_capacity_j_m3k,
+    )[0])
 
 
 def estimate_air_heat_capacity(zone_temp_c, supply_airflow_m3s, hvac_power_w, *, supply_temp_c: float,

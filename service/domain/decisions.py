@@ -38,7 +38,7 @@ from sqlalchemy.orm import Session
 from service.control import forecast as fc
 from service.control.rules import (
     DEFAULT_AIR_HEAT_CAPACITY_J_M3K,
-    MIN_SUPPLY_DELTA_C,
+    airflows_for_powers_m3s,
     baseline_on,
     power_for_airflow_w,
 )
@@ -338,63 +338,6 @@ def _active_setpoint(building: Building, latest: ReadingRow | None) -> float:
     return comfort.occupied_upper_c if occupied else comfort.unoccupied_upper_c
 
 
-def persistence_weather(at: dt.datetime, rows: list[ReadingRow], steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """``fc.persistence_weather`` for the ``steps`` intervals after ``at`` from ``rows`` (ordered by time).
-
-    The same answer (step k takes the reading 24 h before its end, else the latest reading;
-    tests/decisions/test_horizon.py compares them), without a dict of the day's readings and a
-    timestamp lookup per step (0.25 -> 0.05 ms a decision, measured).
-    """
-    if not rows:
-        raise ValueError("persistence forecast needs at least one reading")
-    latest = rows[-1]
-    temp = np.full(steps, latest.outdoor_temp_c, dtype=float)
-    solar = np.full(steps, latest.solar_w_m2, dtype=float)
-    # Step k (0-based) ends at at + (k + 1) * STEP; the same interval yesterday ends at yesterday + (k + 1) * STEP.
-    yesterday = at - dt.timedelta(days=1)
-    step_s = STEP.total_seconds()
-    for r in rows:
-        offset_s = (r.ts - yesterday).total_seconds()
-        k = int(offset_s // step_s) - 1
-        if 0 <= k < steps and offset_s == (k + 1) * step_s:
-            temp[k], solar[k] = r.outdoor_temp_c, r.solar_w_m2
-    return temp, solar
-
-
-def calendar_of(ends: list[dt.datetime], tz: ZoneInfo, peak: buildings_domain.PeakWindow) -> tuple[np.ndarray, np.ndarray]:
-    """(local time-of-day slot (K,), relative price (K,)) of the intervals ending at ``ends``.
-
-    ``fc.slot_of_interval_end`` and ``fc.price_signal`` (default prices) from one local-time
-    conversion per step instead of one in each (tests/decisions/test_horizon.py compares them).
-    """
-    starts = [(e - STEP).astimezone(tz) for e in ends]
-    slots = np.array([(s.hour * 60 + s.minute) // 15 for s in starts], dtype=int)
-    price = np.array([3.0 if peak.start <= s.time() < peak.end else 1.0 for s in starts])
-    return slots, price
-
-
-def airflows_for_powers_m3s(
-    power_w: np.ndarray,
-    zone_temp_c: np.ndarray,
-    *,
-    supply_temp_c: float,
-    airflow_min_m3s: float,
-    airflow_max_m3s: float,
-    heat_capacity_j_m3k: float,
-) -> np.ndarray:
-    """``service.control.rules.airflow_for_power_m3s`` of each step at once (the same floats; tested).
-
-    The minimum airflow for a non-negative or non-finite power request or a zone no warmer than the
-    supply air (within MIN_SUPPLY_DELTA_C); else ``-P / (rho*cp * dT)`` clipped to the limits.
-    """
-    delta_c = zone_temp_c - supply_temp_c
-    usable = np.isfinite(power_w) & np.isfinite(delta_c) & (power_w < 0) & (delta_c >= MIN_SUPPLY_DELTA_C)
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        airflow = -power_w / (heat_capacity_j_m3k * delta_c)
-    airflow = np.minimum(np.maximum(airflow, airflow_min_m3s), airflow_max_m3s)
-    return np.where(usable, airflow, airflow_min_m3s)
-
-
 def _horizon_inputs(
     session: Session,
     *,
@@ -423,7 +366,7 @@ def _horizon_inputs(
         p.ts: (p.outdoor_temp_c, p.solar_w_m2)
         for p in forecasts_domain.winning_weather(session, building_id=building.id, start=ends[0], end=ends[-1] + STEP)
     } if has_forecast else {}
-    temp, solar = persistence_weather(at, rows, horizon_steps)
+    temp, solar = fc.persistence_weather(at, rows, horizon_steps)
     covered = 0
     if points:
         for i, e in enumerate(ends):
@@ -435,7 +378,8 @@ def _horizon_inputs(
 
     # Occupancy: a learned typical day over the lookback, conservative about arrivals.
     prob = occupancy_prob
-    horizon_slots, price = calendar_of(ends, tz, buildings_domain.peak_of(building))
+    peak = buildings_domain.peak_of(building)
+    horizon_slots, price = fc.horizon_calendar(ends, tz, peak_start=peak.start, peak_end=peak.end)
     mask = fc.occupied_mask(prob, horizon_slots)
     comfort = buildings_domain.comfort_of(building)
     upper = fc.comfort_upper_c(mask, occupied_upper_c=comfort.occupied_upper_c, unoccupied_upper_c=comfort.unoccupied_upper_c)

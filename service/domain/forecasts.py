@@ -166,79 +166,68 @@ def get_forecast(
 
     With ``as_of``, only issues with ``issued_at <= as_of`` compete (what was known then).
     """
-    conditions = [ForecastPoint.building_id == building_id, ForecastPoint.ts >= start, ForecastPoint.ts < end]
-    if as_of is not None:
-        conditions.append(ForecastPoint.issued_at <= as_of)
-    if session.get_bind().dialect.name == "postgresql":  # one pass, whatever the statistics (see below)
-        pg = (
-            select(ForecastPoint)
-            .where(*conditions)
-            .ext(postgresql_distinct_on(ForecastPoint.ts))
-            .order_by(ForecastPoint.ts, ForecastPoint.issued_at.desc())
-        )
-        return session.scalars(pg).all()
-    latest = (
-        select(ForecastPoint.ts.label("ts"), func.max(ForecastPoint.issued_at).label("issued_at"))
-        .where(*conditions)
-        .group_by(ForecastPoint.ts)
-        .subquery()
-    )
-    # The outer side repeats the time range: without it SQLite scans every point of the building to
-    # join the 96 winners (48 ms per decision on a summer of hourly issues, 212k points; 1.5 ms with it).
-    stmt = (
-        select(ForecastPoint)
-        .join(latest, and_(ForecastPoint.ts == latest.c.ts, ForecastPoint.issued_at == latest.c.issued_at))
-        .where(ForecastPoint.building_id == building_id, ForecastPoint.ts >= start, ForecastPoint.ts < end)
-        .order_by(ForecastPoint.ts)
-    )
-    return session.scalars(stmt).all()
-
-
-def _winning_weather_statement() -> object:
-    latest = (
-        select(ForecastPoint.ts.label("ts"), func.max(ForecastPoint.issued_at).label("issued_at"))
-        .where(
-            ForecastPoint.building_id == bindparam("building_id"),
-            ForecastPoint.ts >= bindparam("start"),
-            ForecastPoint.ts < bindparam("end"),
-        )
-        .group_by(ForecastPoint.ts)
-        .subquery()
-    )
-    return (
-        select(ForecastPoint.ts, ForecastPoint.outdoor_temp_c, ForecastPoint.solar_w_m2)
-        .join(latest, and_(ForecastPoint.ts == latest.c.ts, ForecastPoint.issued_at == latest.c.issued_at))
-        .where(  # the range again on the outer side (see get_forecast)
-            ForecastPoint.building_id == bindparam("building_id"),
-            ForecastPoint.ts >= bindparam("start"),
-            ForecastPoint.ts < bindparam("end"),
-        )
-        .order_by(ForecastPoint.ts)
-    )
-
-
-# Built once with bound parameters: the decision path runs it on every request (constructing it and
-# loading ORM objects per request cost ~0.3 of its ~0.4 ms, SQLite, measured).
-_WINNING_WEATHER = _winning_weather_statement()
-# Postgres: one pass over the key range instead of the self-join, whose plan there depends on the
-# table's statistics: right after a forecast history was posted (no ANALYZE yet, rows estimated at 1)
-# the join ran as a nested loop re-aggregating the range per outer row, 380 ms for a day of hourly
-# issues (1200 points in range, measured); DISTINCT ON takes ~1.7 ms whatever the statistics say.
-# SQLite plans the join by the key range on both sides (0.9 ms there, the same as one pass).
-_WINNING_WEATHER_BY_DIALECT: dict[str, Any] = {
-    # per ts, the first row in (ts, issued_at DESC) order: the latest issue
-    "postgresql": select(ForecastPoint.ts, ForecastPoint.outdoor_temp_c, ForecastPoint.solar_w_m2)
-    .where(
-        ForecastPoint.building_id == bindparam("building_id"),
-        ForecastPoint.ts >= bindparam("start"),
-        ForecastPoint.ts < bindparam("end"),
-    )
-    .ext(postgresql_distinct_on(ForecastPoint.ts))
-    .order_by(ForecastPoint.ts, ForecastPoint.issued_at.desc()),
-}
+    stmt = winners_statement(session.get_bind().dialect.name, "points", as_of=as_of is not None)
+    params = {"building_id": building_id, "start": start, "end": end, "as_of": as_of}
+    return session.scalars(stmt, params).all()
 
 
 def winning_weather(session: Session, *, building_id: str, start: datetime, end: datetime) -> Sequence[Any]:
     """The rows ``(ts, outdoor_temp_c, solar_w_m2)`` of :func:`get_forecast` (latest issue wins), as plain rows."""
-    stmt = _WINNING_WEATHER_BY_DIALECT.get(session.get_bind().dialect.name, _WINNING_WEATHER)
+    stmt = winners_statement(session.get_bind().dialect.name, "weather", as_of=False)
     return session.execute(stmt, {"building_id": building_id, "start": start, "end": end}).all()  # type: ignore[no-any-return]
+
+
+_WINNERS: dict[tuple[str, str, bool], Any] = {}
+
+
+def winners_statement(dialect: str, what: str, *, as_of: bool) -> Any:
+    """The query of the winning point per timestamp, with bound parameters ``building_id``, ``start``,
+    ``end`` (and ``as_of``), built once per (dialect, ``what``, as_of): ``what`` "points" selects whole
+    ForecastPoint rows (the forecasts endpoint), "weather" the plain ``(ts, outdoor_temp_c, solar_w_m2)``
+    the decision path reads on every request (building the statement and ORM objects per request cost
+    ~0.3 of its ~0.4 ms, SQLite, measured).
+
+    Postgres: one pass over the key range, DISTINCT ON ts in (ts, issued_at DESC) order. The self-join's
+    plan there depends on the table's statistics: right after a forecast history was posted (no
+    ANALYZE yet, rows estimated at 1) it ran as a nested loop re-aggregating the range per outer row,
+    380 ms for a day of hourly issues (1200 points in range, measured); DISTINCT ON takes ~1.7 ms
+    whatever the statistics say. SQLite: the self-join with the time range on BOTH sides; without it
+    on the outer side SQLite scanned every point of the building to join the 96 winners (48 ms per
+    decision on a summer of hourly issues, 212k points; 0.9-1.5 ms with it).
+    """
+    key = (dialect, what, as_of)
+    stmt = _WINNERS.get(key)
+    if stmt is not None:
+        return stmt
+    entities: tuple[Any, ...] = (
+        (ForecastPoint,) if what == "points"
+        else (ForecastPoint.ts, ForecastPoint.outdoor_temp_c, ForecastPoint.solar_w_m2)
+    )
+    in_range = (
+        ForecastPoint.building_id == bindparam("building_id"),
+        ForecastPoint.ts >= bindparam("start"),
+        ForecastPoint.ts < bindparam("end"),
+    )
+    known = (ForecastPoint.issued_at <= bindparam("as_of"),) if as_of else ()
+    if dialect == "postgresql":
+        stmt = (
+            select(*entities)
+            .where(*in_range, *known)
+            .ext(postgresql_distinct_on(ForecastPoint.ts))
+            .order_by(ForecastPoint.ts, ForecastPoint.issued_at.desc())
+        )
+    else:
+        latest = (
+            select(ForecastPoint.ts.label("ts"), func.max(ForecastPoint.issued_at).label("issued_at"))
+            .where(*in_range, *known)
+            .group_by(ForecastPoint.ts)
+            .subquery()
+        )
+        stmt = (
+            select(*entities)
+            .join(latest, and_(ForecastPoint.ts == latest.c.ts, ForecastPoint.issued_at == latest.c.issued_at))
+            .where(*in_range)
+            .order_by(ForecastPoint.ts)
+        )
+    _WINNERS[key] = stmt
+    return stmt

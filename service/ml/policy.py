@@ -231,6 +231,26 @@ def policy_inputs(w: Windows, upper_c: np.ndarray, price: np.ndarray, cfg: Polic
     return np.concatenate(parts, axis=1)
 
 
+def plan_windows_with(w: Windows, cfg: PolicyConfig, sc, u_max_w: float, *, net: nn.Module,
+                      predict: Callable[[Windows], np.ndarray], upper_c=None, price=None,
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Plans (B, F) W of ``net`` for windows ``w`` and ``predict``'s temperatures (B, F) degC under them.
+
+    The one statement of serving a plan: the band and price per step (``upper_c`` / ``price``: optional
+    (F,) overrides), the policy's inputs, ``u = -u_max * fraction``. TrainedPolicy and the decision
+    path's ServingPlanner (service.ml.serving) differ only in ``net`` and ``predict``.
+    """
+    up, pr = comfort_and_price(w, cfg)
+    up = up if upper_c is None else np.broadcast_to(np.asarray(upper_c, float), up.shape)
+    pr = pr if price is None else np.broadcast_to(np.asarray(price, float), pr.shape)
+    x = policy_inputs(w, up, pr, cfg, sc.temp_center_c, sc.temp_scale_c)
+    dtype = next(net.parameters()).dtype
+    with torch.inference_mode():
+        frac = net(torch.as_tensor(x, dtype=dtype)).double().numpy()
+    u_w = -u_max_w * frac
+    return u_w, predict(w.with_u(sc.u(u_w)))
+
+
 @dataclass
 class TrainedPolicy:
     """A policy with its frozen model; ``plan`` serves decisions, ``to_bytes`` carries both."""
@@ -252,16 +272,8 @@ class TrainedPolicy:
 
     def plan_windows(self, w: Windows, upper_c=None, price=None) -> tuple[np.ndarray, np.ndarray]:
         """Plans (B, F) W and the model's predicted temperatures (B, F) degC for windows ``w``."""
-        up, pr = comfort_and_price(w, self.config)
-        up = up if upper_c is None else np.broadcast_to(np.asarray(upper_c, float), up.shape)
-        pr = pr if price is None else np.broadcast_to(np.asarray(price, float), pr.shape)
-        sc = self.model.scalers
-        x = torch.as_tensor(policy_inputs(w, up, pr, self.config, sc.temp_center_c, sc.temp_scale_c),
-                            dtype=torch.float32)
-        with torch.no_grad():
-            frac = self.net(x).double().numpy()
-        u_w = -self.u_max_w * frac
-        return u_w, self.model.predict_windows(w.with_u(sc.u(u_w)))
+        return plan_windows_with(w, self.config, self.model.scalers, self.u_max_w, net=self.net,
+                                 predict=self.model.predict_windows, upper_c=upper_c, price=price)
 
     def plan(self, history: ReadingsFrame, *, outdoor_temp_c, solar_w_m2, occupancy, upper_c=None,
              price=None) -> tuple[np.ndarray, np.ndarray]:

@@ -41,7 +41,7 @@ from torch import nn
 from service.ml import metrics as M
 from service.ml.data import ReadingsFrame, Windows
 from service.ml.models import N_EXT, N_INT, EnvelopeResponse, ModNN
-from service.ml.policy import TrainedPolicy, comfort_and_price, policy_inputs
+from service.ml.policy import TrainedPolicy, plan_windows_with
 
 log = logging.getLogger(__name__)
 
@@ -320,18 +320,9 @@ class ServingPlanner:
 
     def plan_windows(self, w: Windows, upper_c=None, price=None) -> tuple[np.ndarray, np.ndarray]:
         """(plans (B, F) W, predicted temperatures (B, F) degC), as TrainedPolicy.plan_windows."""
-        sc = self.scalers
-        if upper_c is None or price is None:
-            up, pr = comfort_and_price(w, self.config)
-        shape = w.fut_u.shape
-        up = up if upper_c is None else np.broadcast_to(np.asarray(upper_c, float), shape)
-        pr = pr if price is None else np.broadcast_to(np.asarray(price, float), shape)
-        x = policy_inputs(w, up, pr, self.config, sc.temp_center_c, sc.temp_scale_c)
         _use_serving_threads()
-        with torch.inference_mode():
-            frac = self.net(torch.as_tensor(x, dtype=self.net_dtype)).double().numpy()
-        u_w = -self.u_max_w * frac
-        return u_w, self.predict_windows(w.with_u(sc.u(u_w)))
+        return plan_windows_with(w, self.config, self.scalers, self.u_max_w, net=self.net,
+                                 predict=self.predict_windows, upper_c=upper_c, price=price)
 
     def plan(self, history: ReadingsFrame, *, outdoor_temp_c, solar_w_m2, occupancy, upper_c=None,
              price=None) -> tuple[np.ndarray, np.ndarray]:

@@ -55,7 +55,8 @@ def test_typical_day_and_conservative_mask():
 def test_price_peak_window_uses_interval_start():
     at = dt.datetime(2017, 6, 1, 14, 45, tzinfo=TZ)
     ends = fc.horizon_timestamps(at, 96)
-    price = fc.price_signal(ends, TZ, peak_start=dt.time(15), peak_end=dt.time(18))
+    slots, price = fc.horizon_calendar(ends, TZ, peak_start=dt.time(15), peak_end=dt.time(18))
+    assert slots.tolist() == [fc.slot_of_interval_end(e, TZ) for e in ends]
     assert price[0] == 1.0  # 14:45-15:00
     assert price[1] == 3.0  # 15:00-15:15
     assert price[12] == 3.0 and price[13] == 1.0  # 17:45-18:00 peak, 18:00-18:15 not
@@ -64,9 +65,11 @@ def test_price_peak_window_uses_interval_start():
 
 def test_persistence_weather_uses_yesterday_then_latest():
     at = dt.datetime(2017, 6, 2, 0, 0, tzinfo=TZ)
-    history = {at - dt.timedelta(minutes=15 * i): (20.0 + i, 100.0 * i) for i in range(0, 50)}
-    ends = fc.horizon_timestamps(at, 96)
-    temp, solar = fc.persistence_weather(ends, history)
+    from types import SimpleNamespace
+
+    history = [SimpleNamespace(ts=at - dt.timedelta(minutes=15 * i), outdoor_temp_c=20.0 + i, solar_w_m2=100.0 * i)
+               for i in reversed(range(0, 50))]  # oldest first, as the decision reads them
+    temp, solar = fc.persistence_weather(at, history, 96)
     # step 96 ends at at + 24 h: yesterday's value is the reading at `at` (i=0)
     assert temp[95] == 20.0
     # step 1 ends at at+15 min: yesterday is at-23h45 = i=95, missing -> latest (i=0)
@@ -74,7 +77,7 @@ def test_persistence_weather_uses_yesterday_then_latest():
     # step 50 ends at at + 12h30: yesterday at - 11h30 = i=46
     assert temp[49] == 20.0 + 46 and solar[49] == 4600.0
     with pytest.raises(ValueError):
-        fc.persistence_weather(ends, {})
+        fc.persistence_weather(at, [], 96)
 
 
 def test_air_heat_capacity_estimate_recovers_the_conversion_and_refuses_too_little_data():

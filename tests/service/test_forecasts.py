@@ -187,7 +187,7 @@ def test_winning_points_are_read_by_the_time_range_only(session: Session, buildi
                     forecasts.get_forecast(session, building_id=building_id, start=start, end=end)]
     if backend != "sqlite":
         return
-    compiled = forecasts._WINNING_WEATHER.compile(dialect=session.get_bind().dialect)
+    compiled = forecasts.winners_statement("sqlite", "weather", as_of=False).compile(dialect=session.get_bind().dialect)
     params = compiled.construct_params({"building_id": building_id, "start": start, "end": end})
     values = [params[k] for k in compiled.positiontup]
     values = [v.strftime("%Y-%m-%d %H:%M:%S.%f") if isinstance(v, datetime) else v for v in values]
