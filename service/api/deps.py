@@ -10,21 +10,19 @@ Later routers (decisions, training runs, models, audit) use these:
 - ``AdminDep``: the admin; 403 for a gateway token.
 - ``BuildingAccessDep``: the ``{building_id}`` path building, if the caller is the
   admin or that building's gateway (403 otherwise; 404 for the admin if it does not exist).
-- ``DecisionAccessDep``: the same check for the decision endpoint's hot path, in one thread-pool
-  call and one query for a gateway token (the token's building is the path building), with the
-  request's session left open for the route to use and close (:class:`DecisionAccess`).
+- :func:`authorize_building`: that check as a function; the decision route calls it inside its one
+  thread-pool call (the decision's hot path: no dependency hop).
 """
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
+from collections.abc import Awaitable, Callable, Iterator
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
 from fastapi import Depends, Path, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
-from starlette.concurrency import run_in_threadpool
 
 from service.config import Settings
 from service.domain import buildings
@@ -137,27 +135,6 @@ def get_accessible_building(
 BuildingAccessDep = Annotated[Building, Depends(get_accessible_building)]
 
 
-class DecisionAccess:
-    """The decision request's open session and its (authorised) path building.
-
-    The route runs its whole decision in one thread-pool call and closes the session there
-    (:meth:`close`); if the route never runs (a 422 for its query), the dependency closes it.
-    """
-
-    __slots__ = ("building", "closed", "session")
-
-    def __init__(self, session: Session, building: Building) -> None:
-        self.session = session
-        self.building = building
-        self.closed = False
-
-    def close(self) -> None:
-        """Close the session (uncommitted work rolled back); idempotent."""
-        if not self.closed:
-            self.closed = True
-            self.session.close()
-
-
 def authorize_building(session: Session, *, token: str, admin_token: str, building_id: str) -> Building:
     """Return the path building if ``token`` may use it (every building route and the decision's).
 
@@ -173,45 +150,6 @@ def authorize_building(session: Session, *, token: str, admin_token: str, buildi
     if building.id != building_id:
         raise PermissionDeniedError("this token does not grant access to this building")
     return building
-
-
-def _open_decision_access(request: Request, token: str, building_id: str) -> DecisionAccess:
-    session = request.app.state.sessionmaker()
-    try:
-        building = authorize_building(
-            session,
-            token=token,
-            admin_token=request.app.state.settings.admin_token.get_secret_value(),
-            building_id=building_id,
-        )
-    except BaseException:
-        session.close()
-        raise
-    return DecisionAccess(session, building)
-
-
-async def get_decision_access(
-    request: Request,
-    building_id: Annotated[str, Path(description="Building id (uuid)")],
-    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)],
-) -> AsyncIterator[DecisionAccess]:
-    """Authorise the caller for the path building (one thread-pool call) and hand over the open session.
-
-    A dependency, so it answers 401/403/404 before the route's query is validated (422), as
-    :data:`BuildingAccessDep` does. The route closes the session in its own thread-pool call;
-    only when the route did not run (or did not get to it) is it closed here.
-    """
-    if credentials is None or not credentials.credentials:  # no database needed for a 401
-        raise AuthenticationRequiredError("missing bearer token: send 'Authorization: Bearer <token>'")
-    access = await run_in_threadpool(_open_decision_access, request, credentials.credentials, building_id)
-    try:
-        yield access
-    finally:
-        if not access.closed:
-            await run_in_threadpool(access.close)
-
-
-DecisionAccessDep = Annotated[DecisionAccess, Depends(get_decision_access)]
 
 
 def batch_row_limit(key: str) -> Callable[..., Awaitable[None]]:

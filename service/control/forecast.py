@@ -67,6 +67,32 @@ def comfort_upper_c(mask: np.ndarray, *, occupied_upper_c: float, unoccupied_upp
     return np.where(mask, occupied_upper_c, unoccupied_upper_c).astype(float)
 
 
+def utc_offsets_s(secs: np.ndarray, tz: ZoneInfo) -> np.ndarray:
+    """Return the UTC offset (seconds east) of ``tz`` at each instant of ``secs`` (epoch seconds, ascending).
+
+    A decision's rows span a day or two: when the first and the last instant have the same offset and lie
+    at most two days apart, every instant between has it too (a zone's offset changes at most twice a
+    year, months apart), so one conversion per end stands for all. Otherwise (a DST change inside, a long
+    span) each instant is converted, exactly as ``datetime.astimezone`` does.
+    """
+    secs = np.asarray(secs, dtype=np.int64)
+    n = len(secs)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    first, last = _offset_s(int(secs[0]), tz), _offset_s(int(secs[-1]), tz)
+    if first == last and int(secs[-1]) - int(secs[0]) <= _SAME_OFFSET_SPAN_S:
+        return np.full(n, first, dtype=np.int64)
+    return np.fromiter((_offset_s(int(s), tz) for s in secs), dtype=np.int64, count=n)
+
+
+_SAME_OFFSET_SPAN_S = 2 * 86400
+
+
+def _offset_s(epoch_s: int, tz: ZoneInfo) -> int:
+    offset = dt.datetime.fromtimestamp(epoch_s, tz).utcoffset()
+    return 0 if offset is None else int(offset.total_seconds())
+
+
 def horizon_calendar(
     horizon_ends: list[dt.datetime],
     tz: ZoneInfo,
@@ -78,12 +104,18 @@ def horizon_calendar(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Return (local time-of-day slot (K,), relative energy price (K,)) of the horizon steps: the slot
     as :func:`slot_of_interval_end`, the price high where the interval STARTS inside the peak window.
-    One local-time conversion per step for both."""
-    starts = [(end - STEP).astimezone(tz) for end in horizon_ends]
-    slots = np.array([(s.hour * 60 + s.minute) // 15 for s in starts], dtype=int)
-    price = np.array([peak_price if peak_start <= s.time() < peak_end else offpeak_price for s in starts],
-                     dtype=float)
+    Array arithmetic on the local clock (offsets from :func:`utc_offsets_s`), no conversion per step."""
+    starts = np.fromiter((e.timestamp() for e in horizon_ends), dtype=np.float64, count=len(horizon_ends))
+    starts = starts.astype(np.int64) - int(STEP.total_seconds())
+    local_s = (starts + utc_offsets_s(starts, tz)) % 86400
+    slots = (local_s // int(STEP.total_seconds())).astype(int)
+    lo, hi = _seconds_of_day(peak_start), _seconds_of_day(peak_end)
+    price = np.where((local_s >= lo) & (local_s < hi), peak_price, offpeak_price).astype(float)
     return slots, price
+
+
+def _seconds_of_day(t: dt.time) -> float:
+    return t.hour * 3600 + t.minute * 60 + t.second + t.microsecond / 1e6
 
 
 class WeatherRow(Protocol):
@@ -99,19 +131,34 @@ def persistence_weather(at: dt.datetime, rows: Sequence[WeatherRow], steps: int)
 
     The documented persistence forecast: step k takes the reading 24 h earlier (same interval
     yesterday); where that is missing, the latest reading. ``rows`` are readings ordered by time
-    (interval-end timestamps, aware); one pass over them, no per-step lookup.
+    (interval-end timestamps, aware). :func:`persistence_from_arrays` is the rule, on columns.
     """
     if not rows:
         raise ValueError("persistence forecast needs at least one reading")
-    latest = rows[-1]
-    temp = np.full(steps, latest.outdoor_temp_c, dtype=float)
-    solar = np.full(steps, latest.solar_w_m2, dtype=float)
+    secs = np.fromiter((r.ts.timestamp() for r in rows), dtype=np.float64, count=len(rows))
+    return persistence_from_arrays(
+        at.timestamp(), secs,
+        np.fromiter((r.outdoor_temp_c for r in rows), dtype=np.float64, count=len(rows)),
+        np.fromiter((r.solar_w_m2 for r in rows), dtype=np.float64, count=len(rows)),
+        steps,
+    )
+
+
+def persistence_from_arrays(
+    at_s: float, secs: np.ndarray, outdoor_temp_c: np.ndarray, solar_w_m2: np.ndarray, steps: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The persistence forecast of :func:`persistence_weather` from columns: ``secs`` the readings'
+    interval-end epoch seconds (ascending), the two weather columns beside them."""
+    if len(secs) == 0:
+        raise ValueError("persistence forecast needs at least one reading")
+    temp = np.full(steps, outdoor_temp_c[-1], dtype=float)
+    solar = np.full(steps, solar_w_m2[-1], dtype=float)
     # Step k (0-based) ends at at + (k + 1) * STEP; the same interval yesterday ends at yesterday + (k + 1) * STEP.
-    yesterday = at - dt.timedelta(days=1)
     step_s = STEP.total_seconds()
-    for r in rows:
-        offset_s = (r.ts - yesterday).total_seconds()
-        k = int(offset_s // step_s) - 1
-        if 0 <= k < steps and offset_s == (k + 1) * step_s:
-            temp[k], solar[k] = r.outdoor_temp_c, r.solar_w_m2
+    offset_s = np.asarray(secs, dtype=np.float64) - (at_s - 86400.0)
+    k = np.floor_divide(offset_s, step_s).astype(np.int64) - 1
+    hit = (k >= 0) & (k < steps) & (offset_s == (k + 1) * step_s)
+    # An exact grid match per step: distinct timestamps never share a step.
+    temp[k[hit]] = outdoor_temp_c[hit]
+    solar[k[hit]] = solar_w_m2[hit]
     return temp, solar

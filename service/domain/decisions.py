@@ -23,10 +23,10 @@ import math
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from types import EllipsisType
-from typing import Any
+from typing import Any, NamedTuple
 from zoneinfo import ZoneInfo
 
 import numpy as np
@@ -45,7 +45,7 @@ from service.control.rules import (
 from service.domain import buildings as buildings_domain
 from service.domain import forecasts as forecasts_domain
 from service.domain.errors import ErrorDetail, InvalidInputError
-from service.domain.frames import frame_for_building
+from service.domain.frames import frame_from_columns
 from service.storage.base import utcnow
 from service.storage.db import begin_write
 from service.storage.models import Building, Decision, ForecastPoint, ModelVersion, Reading
@@ -66,6 +66,7 @@ _READING_COLUMNS = (
     Reading.hvac_power_w,
     Reading.supply_airflow_m3s,
 )
+_NUMERIC = tuple(c.key for c in _READING_COLUMNS[1:])  # the frame's numeric columns, in the query's order
 ReadingRow = Any  # a Row of _READING_COLUMNS (or a Reading): .ts, .zone_temp_c, ... as in the table
 # Read with the readings, in the same round trip (each row carries them): the champion's model
 # version id and number (the row ChampionCache's registry lookup, champion_ref, reads: at most one
@@ -102,9 +103,9 @@ class FallbackReason:
     INVALID_OUTPUT = "invalid_output"
 
 
-@dataclass(frozen=True)
-class PlanStep:
-    """One step of the plan: the interval ending at ``timestamp``."""
+class PlanStep(NamedTuple):
+    """One step of the plan: the interval ending at ``timestamp`` (a tuple: 96 per decision, and a
+    frozen dataclass's construction cost 0.4 ms of them, measured)."""
 
     timestamp: dt.datetime
     supply_airflow_m3s: float
@@ -139,6 +140,7 @@ class HorizonInputs:
     comfort_upper_c: np.ndarray  # active upper bound per step, degC
     price: np.ndarray  # relative energy price per step
     forecast_source: str  # "forecast" | "persistence" | "mixed"
+    ends: list[dt.datetime] = field(default_factory=list)  # the steps' interval ends (fc.horizon_timestamps)
 
 
 class Controller:
@@ -283,8 +285,62 @@ class TypicalDayCache:
         return prob
 
 
-# One small pool for all inference: a request waits at most the budget, then falls back.
-_INFERENCE_POOL = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="modnn-infer")
+class DecisionRace:
+    """The hand-over between the thread that decides and the event loop that holds the budget.
+
+    A decision runs in ONE thread-pool call, the control law included: handing the plan to an
+    inference pool and waiting for it there cost ~3 ms of a ~8 ms decision on a 2-core VM (waking a
+    thread on an idle vCPU; measured: 8.2 ms with the hop, 5.2 ms without, same process). So the
+    budget is kept from outside: the route waits at most ``decision_budget_ms`` for the thread, then
+    :meth:`expire`s the race. The thread :meth:`offer`s the fallback it would serve as soon as it has
+    the latest reading. Expired after the offer: the loop answers with that fallback at once. Expired
+    before it (the thread still reading the database, which has no budget): the loop waits, and the
+    thread, at its offer, learns the budget is gone and answers with the fallback without planning.
+    When done, the thread :meth:`finish`es and gets back what was served (its own result, or the
+    fallback the loop took), which is what it records. Exactly one answer is served, and stored.
+    """
+
+    __slots__ = ("_fallback", "_lock", "_state")
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._fallback: DecisionResult | None = None
+        self._state = "running"  # -> "done" (the thread answered) | "expired" (the budget ran out)
+
+    def offer(self, fallback: DecisionResult) -> bool:
+        """The deciding thread: the answer if the budget runs out from now on. False: it already has,
+        so ``fallback`` is the answer now (the loop is waiting for it)."""
+        with self._lock:
+            if self._fallback is None:
+                self._fallback = fallback
+            return self._state == "running"
+
+    def expire(self) -> DecisionResult | None:
+        """The loop, at the budget: the offered fallback, now the answer; None if the thread has
+        answered or has not offered one yet (then the loop waits for the thread's answer)."""
+        with self._lock:
+            if self._state != "running":
+                return None
+            self._state = "expired"
+            return self._fallback
+
+    def finish(self, result: DecisionResult) -> DecisionResult:
+        """The deciding thread, done: return what was served, ``result`` or the fallback the loop took."""
+        with self._lock:
+            if self._state == "expired" and self._fallback is not None:
+                return self._fallback
+            self._state = "done"
+            return result
+
+    @property
+    def expired(self) -> bool:
+        """Whether the budget has run out (the fallback is, or is about to be, the answer)."""
+        return self._state == "expired"
+
+
+# The share of the budget the deciding thread may wait for a champion that is loading: it answers
+# ``model_loading`` itself, before the loop's budget would answer ``inference_timeout``.
+_LOAD_WAIT_SHARE = 0.8
 
 
 def check_decision_time(at: dt.datetime) -> dt.datetime:
@@ -343,7 +399,7 @@ def _horizon_inputs(
     *,
     building: Building,
     at: dt.datetime,
-    rows: list[ReadingRow],
+    rows: Sequence[ReadingRow],
     occupancy_prob: np.ndarray,
     history_steps: int,
     horizon_steps: int,
@@ -351,29 +407,35 @@ def _horizon_inputs(
 ) -> HorizonInputs | str:
     """Assemble the control law's inputs, or return a fallback reason if something is missing."""
     tz = ZoneInfo(building.timezone)
-    hist_rows = rows[-history_steps:]
-    if len(hist_rows) < history_steps or (hist_rows[-1].ts - hist_rows[0].ts) != STEP * (history_steps - 1):
+    n_hist = min(history_steps, len(rows))
+    # The rows as columns, once: epoch seconds and the numeric columns (in _READING_COLUMNS order).
+    columns = list(zip(*rows, strict=True))
+    secs = np.array([ts.timestamp() for ts in columns[0]], dtype=np.float64).astype(np.int64)
+    values = dict(zip(_NUMERIC, np.array(columns[1 : 1 + len(_NUMERIC)], dtype=np.float64), strict=True))
+    step_s = int(STEP.total_seconds())
+    if n_hist < history_steps or int(secs[-1] - secs[-n_hist]) != step_s * (history_steps - 1):
         return (
             f"{FallbackReason.MISSING_INPUTS}: the model needs {history_steps} contiguous readings "
             f"ending at {at.isoformat()}"
         )
-    history = frame_for_building(hist_rows, tz)
+    history = frame_from_columns(secs[-n_hist:], tz, {c: v[-n_hist:] for c, v in values.items()})
     ends = fc.horizon_timestamps(at, horizon_steps)
+    at_s = int(at.timestamp())
 
     # Weather: the latest forecast issue per step, else the documented persistence forecast.
     # ``has_forecast`` False: the building has no forecast point after ``at`` at all (read with the readings).
-    points = {
-        p.ts: (p.outdoor_temp_c, p.solar_w_m2)
-        for p in forecasts_domain.winning_weather(session, building_id=building.id, start=ends[0], end=ends[-1] + STEP)
-    } if has_forecast else {}
-    temp, solar = fc.persistence_weather(at, rows, horizon_steps)
+    temp, solar = fc.persistence_from_arrays(at_s, secs, values["outdoor_temp_c"], values["solar_w_m2"], horizon_steps)
     covered = 0
-    if points:
-        for i, e in enumerate(ends):
-            point = points.get(e)
-            if point is not None:
-                temp[i], solar[i] = point
-                covered += 1
+    if has_forecast:
+        points = forecasts_domain.winning_weather(session, building_id=building.id, start=ends[0], end=ends[-1] + STEP)
+        if points:
+            p_ts, p_temp, p_solar = zip(*points, strict=True)
+            offset = np.array([ts.timestamp() for ts in p_ts], dtype=np.float64) - at_s
+            k = (offset // step_s).astype(np.int64) - 1
+            hit = (k >= 0) & (k < horizon_steps) & (offset == (k + 1) * step_s)
+            temp[k[hit]] = np.asarray(p_temp, dtype=np.float64)[hit]
+            solar[k[hit]] = np.asarray(p_solar, dtype=np.float64)[hit]
+            covered = int(hit.sum())
     source = "forecast" if covered == len(ends) else ("persistence" if covered == 0 else "mixed")
 
     # Occupancy: a learned typical day over the lookback, conservative about arrivals.
@@ -392,6 +454,7 @@ def _horizon_inputs(
         comfort_upper_c=upper,
         price=price,
         forecast_source=source,
+        ends=ends,
     )
 
 
@@ -404,11 +467,19 @@ def decide(
     typical_days: TypicalDayCache,
     max_reading_age: dt.timedelta,
     budget_s: float,
+    race: DecisionRace | None = None,
 ) -> DecisionResult:
-    """Decide the interval starting at ``at`` (UTC), falling back to the on-off rule when needed."""
-    deadline = time.monotonic() + budget_s  # loading the champion and inference share the budget
+    """Decide the interval starting at ``at`` (UTC), falling back to the on-off rule when needed.
+
+    The control law runs in the calling thread. The budget is the caller's to hold (``race``: the
+    API route answers with the offered fallback when it runs out); ``budget_s`` bounds the wait for a
+    champion that is loading, to ``_LOAD_WAIT_SHARE`` of it.
+    """
+    deadline = time.monotonic() + budget_s * _LOAD_WAIT_SHARE
     since = at - RECENT
-    rows = session.execute(_RECENT_READINGS, {"building_id": building.id, "since": since, "at": at}).all()
+    # Core, not the ORM session: plain rows either way, without the ORM's statement handling
+    # (0.85 -> 0.64 ms for the day's 96 rows on SQLite, measured).
+    rows = session.connection().execute(_RECENT_READINGS, {"building_id": building.id, "since": since, "at": at}).all()
     latest = rows[-1] if rows else None
     setpoint = _active_setpoint(building, latest)
 
@@ -417,6 +488,10 @@ def decide(
 
     if latest is None:
         return fallback(f"{FallbackReason.NO_READINGS}: no reading in the day before {at.isoformat()}")
+    if race is not None:
+        timeout = fallback(f"{FallbackReason.INFERENCE_TIMEOUT}: no plan of the control law within {budget_s * 1000:.0f} ms")
+        if not race.offer(timeout):
+            return timeout  # the budget ran out while the database was read: no plan now
     age = at - latest.ts
     if age > max_reading_age:
         return fallback(
@@ -443,11 +518,10 @@ def decide(
     if isinstance(inputs, str):
         return fallback(inputs)
 
-    future = _INFERENCE_POOL.submit(controller.plan, inputs)
+    if race is not None and race.expired:
+        return fallback(FallbackReason.INFERENCE_TIMEOUT)  # the loop has answered (race.finish gives its answer)
     try:
-        power_w, temp_c = future.result(timeout=max(deadline - time.monotonic(), 0.0))
-    except concurrent.futures.TimeoutError:
-        return fallback(f"{FallbackReason.INFERENCE_TIMEOUT}: the control law took longer than {budget_s * 1000:.0f} ms")
+        power_w, temp_c = controller.plan(inputs)
     except Exception as exc:
         logger.exception("inference failed for building %s", building.id)
         return fallback(f"{FallbackReason.INFERENCE_ERROR}: {type(exc).__name__}: {exc}")
@@ -465,7 +539,7 @@ def decide(
     if (power_w > 1e-6).any() or (power_w < -max_cooling_w * 1.5).any():
         return fallback(f"{FallbackReason.INVALID_OUTPUT}: planned power outside the actuator's range")
 
-    ends = fc.horizon_timestamps(at, k)
+    ends = inputs.ends if len(inputs.ends) == k else fc.horizon_timestamps(at, k)
     zone_before = np.concatenate([[latest.zone_temp_c], temp_c[:-1]])  # zone temp at each step's start
     airflow = airflows_for_powers_m3s(
         power_w,

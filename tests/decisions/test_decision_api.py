@@ -282,3 +282,56 @@ def test_concurrent_requests_for_one_interval_store_one_decision(client, make_bu
     assert codes == [200] * 48
     rows = client.get(b.url("/decisions"), headers=b.headers).json()["decisions"]
     assert len(rows) == 1
+
+
+def test_the_budget_answers_with_the_fallback_and_that_is_what_is_stored(client, make_building, app, settings) -> None:
+    """The plan runs in the request's thread; past the budget the route serves the offered fallback at
+    once, and the thread stores that fallback, not a late plan (it skips the plan if the budget ran out
+    before it started; else the plan's result is dropped when it ends)."""
+    settings.decision_budget_ms = 100.0
+    plans = []
+
+    def slow_plan(_inputs):
+        plans.append("started")
+        time.sleep(0.6)
+        plans.append("ended")
+        return np.full(96, -500.0), np.full(96, 24.0)
+
+    app.state.champions = _cache(slow_plan)
+    b = make_building()
+    _post_day(client, b)
+    for at in (AT, AT + timedelta(minutes=15)):
+        if at != AT:
+            client.post(b.url("/readings"), json={"readings": readings_series(1, start=at)}, headers=b.headers)
+        started = time.monotonic()
+        body = _decide(client, b, at=at).json()
+        assert time.monotonic() - started < 0.5  # the budget's answer, not the plan's
+        assert body["source"] == "fallback" and body["reason"].startswith("inference_timeout"), body["reason"]
+    time.sleep(1.5)  # any plan still running ends and its thread records
+    assert plans.count("started") == plans.count("ended")
+    stored = client.get(b.url("/decisions"), headers=b.headers).json()["decisions"]
+    assert len(stored) == 2
+    for row in stored:
+        assert row["source"] == "fallback" and row["reason"].startswith("inference_timeout")
+        assert row["model_version"] is None
+
+
+def test_race_serves_exactly_one_answer() -> None:
+    from service.domain.decisions import DecisionRace
+
+    policy, fallback = object(), object()
+    race = DecisionRace()
+    assert race.offer(fallback) is True  # type: ignore[arg-type]
+    assert race.finish(policy) is policy  # type: ignore[arg-type]  # the thread was first
+    assert race.expire() is None and not race.expired
+    race = DecisionRace()
+    race.offer(fallback)  # type: ignore[arg-type]
+    assert race.expire() is fallback and race.expired  # the budget was first
+    assert race.finish(policy) is fallback  # type: ignore[arg-type]  # the thread records what was served
+    race = DecisionRace()
+    assert race.expire() is None and race.expired  # the budget ran out before the offer: the loop waits
+    assert race.offer(fallback) is False  # type: ignore[arg-type]  # so the thread answers with it, no plan
+    assert race.finish(fallback) is fallback  # type: ignore[arg-type]
+    race = DecisionRace()
+    assert race.expire() is None
+    assert race.finish(policy) is policy  # type: ignore[arg-type]  # an earlier fallback (stale reading...) stands

@@ -1,9 +1,9 @@
 """The decision route's fast path keeps the contract: the body, auth before validation, the session.
 
-The route builds its JSON itself (no response-model validation) and runs the whole decision in
-one thread-pool call after one for authorisation: the bytes must equal the pydantic model's, 401 /
-403 / 404 must come before a 422 for ``at`` as with the other building routes, and the request's
-database session must be given back on every path.
+The route builds its JSON itself (no response-model validation) and runs the whole decision,
+authorisation included, in ONE thread-pool call: the bytes must equal the pydantic model's, 401 /
+403 / 404 must come before a 422 for ``at`` as with the other building routes (the route validates
+``at`` itself, after authorising), and the request's database session must be given back on every path.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ def _model_json(r: DecisionResult) -> bytes:
         building_id=r.building_id, timestamp=r.timestamp, valid_until=r.valid_until,
         supply_airflow_m3s=r.supply_airflow_m3s, setpoint_c=r.setpoint_c, hvac_power_w=r.hvac_power_w,
         source=r.source, model_version=r.model_version, reason=r.reason,  # type: ignore[arg-type]
-        plan=[PlanStepPublic(**vars(s)) for s in r.plan],
+        plan=[PlanStepPublic(**s._asdict()) for s in r.plan],
     ).model_dump_json().encode()
 
 
@@ -106,7 +106,7 @@ def test_the_session_is_given_back_on_every_path(client, make_building, engine, 
     cases = [
         (b.headers, AT.isoformat(), 200),  # the policy path: inference_error fallback
         (b.headers, "2024-06-02T00:07:00Z", 422),  # refused by the route (off the grid)
-        (b.headers, "garbage", 422),  # refused by FastAPI before the route ran
+        (b.headers, "garbage", 422),  # refused by the route's parse of ``at``, after authorising
         (other.headers, AT.isoformat(), 403),
         ({"Authorization": "Bearer nope"}, AT.isoformat(), 403),
     ]
@@ -117,7 +117,7 @@ def test_the_session_is_given_back_on_every_path(client, make_building, engine, 
     assert _decide(client, b.id, b.headers, AT.isoformat()).json()["reason"].startswith("inference_error")
 
 
-def test_a_decision_costs_two_thread_pool_calls(client, make_building, monkeypatch) -> None:
+def test_a_decision_costs_one_thread_pool_call(client, make_building, monkeypatch) -> None:
     b = make_building()
     _decide(client, b.id, b.headers)  # warm
     calls = []
@@ -130,4 +130,4 @@ def test_a_decision_costs_two_thread_pool_calls(client, make_building, monkeypat
     monkeypatch.setattr(anyio.to_thread, "run_sync", counting)
     r = _decide(client, b.id, b.headers)
     assert r.status_code == 200
-    assert len(calls) == 2, calls  # authorisation, then the decision (the old route made six)
+    assert len(calls) == 1, calls  # authorisation and the decision (the old route made six, then two)

@@ -108,3 +108,30 @@ def test_vectorised_airflow_equals_the_rule(lo, hi) -> None:
     assert got.tolist() == want
     assert lo in want and hi in want  # the minimum and the maximum branch are exercised
     assert lo == hi or any(lo < w < hi for w in want)  # and the unclipped one
+
+
+@pytest.mark.parametrize(
+    ("tz", "start", "hours"),
+    [("America/Denver", dt.datetime(2024, 3, 9, 20, 0, tzinfo=dt.UTC), 24),  # spring forward inside
+     ("America/Denver", dt.datetime(2024, 11, 2, 20, 0, tzinfo=dt.UTC), 30),  # fall back inside
+     ("America/Denver", dt.datetime(2024, 6, 1, 0, 0, tzinfo=dt.UTC), 24),  # no change: one offset for all
+     ("America/Denver", dt.datetime(2024, 1, 1, 0, 0, tzinfo=dt.UTC), 24 * 200),  # a training span, both changes
+     ("Europe/London", dt.datetime(2024, 10, 26, 12, 0, tzinfo=dt.UTC), 36),
+     ("Asia/Kolkata", dt.datetime(2024, 6, 15, 3, 45, tzinfo=dt.UTC), 24),
+     ("Etc/GMT+7", dt.datetime(2024, 6, 15, 0, 0, tzinfo=dt.UTC), 48)],
+)
+def test_offsets_and_frames_equal_one_conversion_per_row(tz, start, hours) -> None:
+    """utc_offsets_s (one conversion per end when they agree over a short span) and the frame built on
+    it equal astimezone on every row, across DST changes."""
+    from service.domain.frames import frame_for_building
+
+    zone = ZoneInfo(tz)
+    stamps = [start + STEP * i for i in range(hours * 4)]
+    want = [int(t.astimezone(zone).utcoffset().total_seconds()) for t in stamps]
+    secs = np.array([int(t.timestamp()) for t in stamps])
+    np.testing.assert_array_equal(fc.utc_offsets_s(secs, zone), want)
+    rows = [SimpleNamespace(ts=t, zone_temp_c=24.0, outdoor_temp_c=30.0, solar_w_m2=0.0, occupancy=1.0,
+                            hvac_power_w=0.0, supply_airflow_m3s=0.0) for t in stamps]
+    frame = frame_for_building(rows, zone)
+    np.testing.assert_array_equal(frame.utc_offset_min, np.array(want) // 60)
+    np.testing.assert_array_equal(frame.timestamps_utc.astype(np.int64), secs)

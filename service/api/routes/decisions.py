@@ -2,22 +2,28 @@
 
 from __future__ import annotations
 
+import asyncio
 import datetime as dt
 import logging
+from collections.abc import Callable
 from datetime import timedelta
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Request, Response
+from fastapi import APIRouter, Depends, Path, Query, Request, Response
+from fastapi.exceptions import RequestValidationError
+from fastapi.security import HTTPAuthorizationCredentials
+from pydantic import TypeAdapter, ValidationError
 from pydantic_core import to_json
+from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import (
     BuildingAccessDep,
-    DecisionAccess,
-    DecisionAccessDep,
     MetricsDep,
     SessionDep,
     SettingsDep,
+    authorize_building,
+    bearer_scheme,
 )
 from service.api.errors import is_database_unavailable
 from service.api.schemas.common import Timestamp
@@ -29,7 +35,7 @@ from service.api.schemas.decisions import (
 from service.api.schemas.errors import error_responses
 from service.config import Settings
 from service.domain import decisions
-from service.domain.errors import ErrorDetail, InvalidInputError
+from service.domain.errors import AuthenticationRequiredError, ErrorDetail, InvalidInputError
 from service.domain.metrics import Metrics
 
 logger = logging.getLogger(__name__)
@@ -46,34 +52,83 @@ MAX_PAGE_ROWS = 10_000
 )
 async def get_decision(
     request: Request,
-    access: DecisionAccessDep,
-    at: Annotated[Timestamp, Query(description="start of the interval to control, on the 15-minute grid")],
+    building_id: Annotated[str, Path(description="Building id (uuid)")],
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)],
+    at: Annotated[
+        str,
+        Query(
+            description="start of the interval to control, on the 15-minute grid: ISO 8601 with a UTC offset",
+            examples=["2024-06-01T15:00:00-07:00"],
+            json_schema_extra={"format": "date-time"},
+        ),
+    ],
     settings: SettingsDep,
     metrics: MetricsDep,
 ) -> Response:
     """Decide the interval starting at ``at``: the champion's control law, else the on-off fallback."""
-    # The whole decision (reads, control law, record, JSON) is one thread-pool call: the access
-    # dependency is the only other one (each call cost ~0.08 ms; the old route made six).
-    body = await run_in_threadpool(
-        serve_decision, access, at, champions=request.app.state.champions,
-        typical_days=request.app.state.typical_days, settings=settings, metrics=metrics,
-    )
-    return Response(body, media_type="application/json")
+    # ONE thread-pool call: authorisation, then ``at`` (so 401/403/404 come before a 422 for it, as on
+    # the other building routes, which validate in a dependency), the reads, the control law, the
+    # record and the JSON. The loop holds the budget (decisions.DecisionRace): past it, the fallback
+    # the thread offered is the answer, and the thread stores that one.
+    if credentials is None or not credentials.credentials:  # no database needed for a 401
+        raise AuthenticationRequiredError("missing bearer token: send 'Authorization: Bearer <token>'")
+    race = decisions.DecisionRace()
+    state = request.app.state
+    task = asyncio.ensure_future(run_in_threadpool(
+        serve_decision, state.sessionmaker, token=credentials.credentials, building_id=building_id, at=at,
+        champions=state.champions, typical_days=state.typical_days, settings=settings, metrics=metrics, race=race,
+    ))
+    done, _ = await asyncio.wait({task}, timeout=settings.decision_budget_ms / 1000.0)
+    if not done:
+        fallback = race.expire()
+        if fallback is not None:
+            task.add_done_callback(_log_late_failure)
+            return Response(decision_json(fallback), media_type="application/json")
+    # Answered in time, or still before the model (reading the database has no budget: a 503 if it fails).
+    return Response(await task, media_type="application/json")
+
+
+def _log_late_failure(task: asyncio.Future[bytes]) -> None:
+    """A decision answered by the loop's fallback went on in its thread: log what it raised, if anything."""
+    if not task.cancelled() and task.exception() is not None:
+        logger.warning("decision thread failed after the budget's fallback was served: %r", task.exception())
+
+
+_TIMESTAMP = TypeAdapter(Timestamp)
+
+
+def parse_at(at: str) -> dt.datetime:
+    """``at`` validated as the Timestamp query parameter FastAPI would validate: the same 422 body."""
+    try:
+        return _TIMESTAMP.validate_python(at)
+    except ValidationError as exc:
+        raise RequestValidationError(
+            [{**e, "loc": ("query", "at", *e["loc"])} for e in exc.errors(include_url=False)]
+        ) from None
 
 
 def serve_decision(
-    access: DecisionAccess,
-    at: dt.datetime,
+    sessionmaker: Callable[[], Session],
     *,
+    token: str,
+    building_id: str,
+    at: str,
     champions: decisions.ChampionCache,
     typical_days: decisions.TypicalDayCache,
     settings: Settings,
     metrics: Metrics,
+    race: decisions.DecisionRace | None = None,
 ) -> bytes:
-    """Decide, record and count one decision; return its JSON body. Closes the request's session."""
-    try:
-        session, building = access.session, access.building
-        at_utc = decisions.check_decision_time(at)
+    """Authorise, decide, record and count one decision; return its JSON body.
+
+    With ``race``, what is recorded and counted is what was served: this thread's decision, or the
+    fallback the route answered with when the budget ran out (``race.finish``).
+    """
+    with sessionmaker() as session:
+        building = authorize_building(
+            session, token=token, admin_token=settings.admin_token.get_secret_value(), building_id=building_id
+        )
+        at_utc = decisions.check_decision_time(parse_at(at))
         result = decisions.decide(
             session,
             building=building,
@@ -82,7 +137,10 @@ def serve_decision(
             typical_days=typical_days,
             max_reading_age=timedelta(minutes=settings.decision_max_reading_age_min),
             budget_s=settings.decision_budget_ms / 1000.0,
+            race=race,
         )
+        if race is not None:
+            result = race.finish(result)
         try:
             decisions.record(session, decision=result)
         except Exception as exc:
@@ -92,8 +150,6 @@ def serve_decision(
             # building still gets its decision; only the record of it is lost (docs/reliability.md).
             session.rollback()
             logger.warning("decision for building %s at %s served but not recorded: %s", building.id, at_utc, exc)
-    finally:
-        access.close()
     metrics.decisions.inc(source=result.source)
     return decision_json(result)
 
