@@ -40,10 +40,15 @@ RUN pip install --no-deps . \
 FROM ${PYTHON_IMAGE} AS runtime
 LABEL org.opencontainers.image.title="modnn-service" \
       org.opencontainers.image.description="ModNN building-control service and EnergyPlus virtual testbed"
+# NUMBA_CACHE_DIR: the decision's compiled GRU kernel (service/ml/serving.py) is cached there. The venv
+# is root's and read-only to the service user, whose home is the data volume: without it numba would
+# write its cache into /data. /tmp is the container's own: the first champion load of a container
+# compiles (~2 s), later processes of the container load the cache.
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
     MPLCONFIGDIR=/tmp/matplotlib \
+    NUMBA_CACHE_DIR=/tmp/numba \
     MODNN_DATABASE_URL=sqlite:////data/modnn.db
 RUN groupadd --system --gid 10001 modnn \
     && useradd --system --uid 10001 --gid modnn --home-dir /data --shell /usr/sbin/nologin modnn \

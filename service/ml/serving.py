@@ -9,19 +9,43 @@ decision, faster:
 - the ModNN runs as ``FastModNN``: the same equations as ``ModNN.forward`` (service.ml.models), with
   the external and internal modules' GRUs merged into ONE GRU per stage (encoder, current cell,
   decoder) with block-diagonal weights -- two independent GRUs are exactly one GRU of twice the
-  width whose gates see only their own block, and a batch-1 GRU step costs the same at width 24 or
-  48 (dispatch overhead, about 9 us per step, measured), so 4 recurrent passes over 47 + 96 steps
-  become 2 -- and the envelope's impulse-response matrices (A^k in a Python loop on every call in
-  ``forward``) built once per model by ``ModNN.response_matrices``;
-- the merged GRUs run as ``NumpyGRU``: float64 numpy with the input projection of all steps in one
-  product and one small product and seven ufuncs per step (~6 us a step against ~10 us for torch's
-  batch-1 GRU; the recurrences are 1.4 of the ModNN's 1.6 ms with torch);
-- the dtype of the rest of the ModNN copy (heads, integration) is a choice (``dtype``, default float32).
+  width whose gates see only their own block, and a batch-1 GRU step in torch or numpy costs the
+  same at width 24 or 48 (dispatch overhead, about 9 us per step, measured), so 4 recurrent passes
+  over 47 + 96 steps become 2 -- and the envelope's impulse-response matrices (A^k in a Python loop
+  on every call in ``forward``) built once per model by ``ModNN.response_matrices``. (The compiled
+  kernel below is not dispatch-bound: half of its recurrent products are by the off-diagonal blocks'
+  zeros, and two width-24 runs of the decoder took 0.31 ms against 0.39 ms merged, measured);
+- the merged GRUs run as ``NumpyGRU``, float64: a numba kernel (``_gru_steps``, compiled with
+  ``nogil`` -- the API's event loop and other requests run while a plan computes -- and without
+  fastmath) when numba imports, else a numpy loop (the input projection of all steps in one product,
+  then one small product and seven ufuncs per step; it is also the kernel's oracle in the tests).
+  ``MODNN_NO_NUMBA=1`` (read at import) forces the numpy loop. The kernel is compiled, or loaded
+  from numba's on-disk cache, once per process when the first champion is loaded (``kernel_ready``,
+  called by NumpyGRU's constructor), so no decision pays the JIT. The cache goes where numba puts
+  it: ``NUMBA_CACHE_DIR`` if set (the Docker image sets /tmp/numba: its venv is read-only to the
+  service user), else the package's ``__pycache__`` if writable, else the user's cache directory;
+  with none writable the kernel compiles in every process (a warning in the log), and if it cannot
+  compile at all the numpy loop serves;
+- the rest of the ModNN (heads, softplus, HVAC term, the envelope integration with the cached
+  matrices) is float64 numpy as well: no torch op and no tensor conversion on the ModNN's path.
+
+Measured on this 2-core machine, shared with other sessions (load average ~2), medians of 500 calls
+of each path in turn in one process, untrained default-size champion: ``plan`` 4.3-4.4 ms before
+this kernel (numpy GRU loop, torch float32 heads and integration) and 1.9-2.0 ms after (3.7-3.8 ms
+with the numpy fallback); the 143 GRU steps (encoder 47, current cell 1, decoder 96) 2.6 ms (~18 us
+a step) with the numpy loop and 0.61 ms (~4.3 us) with the kernel; the heads and integration 0.67 ms
+in torch float32 and 0.21 ms in float64 numpy. What remains of a plan: the GRUs 0.61, the policy
+network 0.32 (torch, float32 as in the reference), ``future_windows`` 0.36, the rest of the ModNN
+0.21, band, price and policy inputs ~0.1 ms. The kernel's first call in a process: 1.8-3.0 s
+compiling into an empty cache, 0.4-0.6 s loading it from the cache (numba's LLVM set-up included),
+plus 0.3 s to import numba.
 
 The monotonicity argument of service.ml.models still holds for the fast ModNN: u enters only
 through ``q = q_ext + q_int + u * W_h`` (W_h > 0), ``dT = sum(q * b)`` (b > 0) and products with the
 response matrices, whose entries are >= 0; every one of these is non-decreasing in u in floating
-point too, so raising any planned u never lowers any predicted temperature (tests/ml/test_serving.py).
+point too (numpy's float64 sums and products, in an order fixed by the shapes), and the recurrences,
+compiled or not, never see u, so raising any planned u never lowers any predicted temperature
+(tests/ml/test_serving.py).
 
 At construction the fast ModNN is compared with the reference float64 model on a few random
 windows; if they disagree by more than ``SELF_CHECK_TOL_C`` (a model this module does not know how
@@ -32,7 +56,11 @@ from __future__ import annotations
 
 import copy
 import logging
+import math
+import os
 import threading
+import time
+from typing import Any
 
 import numpy as np
 import torch
@@ -40,10 +68,21 @@ from torch import nn
 
 from service.ml import metrics as M
 from service.ml.data import ReadingsFrame, Windows
-from service.ml.models import N_EXT, N_INT, EnvelopeResponse, ModNN
+from service.ml.models import N_EXT, N_INT, ModNN
 from service.ml.policy import TrainedPolicy, plan_windows_with
 
 log = logging.getLogger(__name__)
+
+# MODNN_NO_NUMBA=1 (read at import): NumpyGRU runs its numpy loop, never the numba kernel (the fallback
+# when numba does not import is the same loop).
+NO_NUMBA_ENV = "MODNN_NO_NUMBA"
+try:
+    if os.environ.get(NO_NUMBA_ENV, "").strip().lower() not in ("", "0", "false", "no"):
+        raise ImportError(f"{NO_NUMBA_ENV} is set")
+    import numba
+except ImportError:
+    numba = None  # type: ignore[assignment]
+USE_NUMBA = numba is not None  # NumpyGRU's default; a test may set it False before building a planner
 
 # Intra-op threads of the thread that runs a plan. torch.set_num_threads acts on the calling thread and
 # on threads that have not run a torch op yet (OpenMP keeps a per-thread setting; measured: a thread
@@ -118,18 +157,122 @@ def merge_grus(a: nn.GRU | nn.GRUCell, b: nn.GRU | nn.GRUCell, cols_a, cols_b, n
     return merged
 
 
+def _gru_steps(x, h0, w_ih_t, b_ih, w_hh_t):
+    """NumpyGRU's recurrence as one loop nest, compiled by numba (``_gru_kernel``); plain Python otherwise.
+
+    ``x`` (B, T, in), ``h0`` (B, h) and NumpyGRU's prepared arrays, all float64 and C-ordered; returns
+    (outputs (B, T, h), last hidden (B, h)). The same equations as the numpy loop, with the r and z
+    pre-activations already halved (a): ``sigmoid(2 a) = 1 / (1 + exp(-2 a))``, and
+    ``tanh(y) = sign(y) (1 - e) / (1 + e)`` with ``e = exp(-2 |y|)`` (never overflows): one libm exp
+    (~8 ns) per gate instead of a libm tanh (~23 ns; numba calls the scalar one, numpy a SIMD one). The
+    recurrent product adds four rows of ``w_hh_t`` per pass over the gates (vectorised by LLVM over the
+    3h gates; no reassociation by the compiler: fastmath off). Differs from the numpy loop by summation
+    order and libm rounding only: ~1e-15 (tests/decisions/test_serving.py: 1e-12).
+    """
+    bsz, steps, n_in = x.shape
+    hh = h0.shape[1]
+    h2, h3 = 2 * hh, 3 * hh
+    k4 = hh - hh % 4
+    out = np.empty((bsz, steps, hh))
+    h_last = np.empty((bsz, hh))
+    h = np.empty(hh)
+    gi = np.empty((steps, h3))
+    gh = np.empty(h3)
+    for b in range(bsz):
+        for t in range(steps):  # input projection of all steps: gi[t] = x[b, t] @ w_ih_t + b_ih
+            for j in range(h3):
+                gi[t, j] = 0.0
+            for k in range(n_in):
+                xk = x[b, t, k]
+                for j in range(h3):
+                    gi[t, j] += xk * w_ih_t[k, j]
+            for j in range(h3):
+                gi[t, j] += b_ih[j]
+        for j in range(hh):
+            h[j] = h0[b, j]
+        for t in range(steps):
+            for j in range(h3):  # gh = [h, 1] @ w_hh_t: the recurrent bias is the last row
+                gh[j] = w_hh_t[hh, j]
+            for k in range(0, k4, 4):
+                a0, a1, a2, a3 = h[k], h[k + 1], h[k + 2], h[k + 3]
+                for j in range(h3):
+                    gh[j] += (a0 * w_hh_t[k, j] + a1 * w_hh_t[k + 1, j]) + (a2 * w_hh_t[k + 2, j] + a3 * w_hh_t[k + 3, j])
+            for k in range(k4, hh):
+                a0 = h[k]
+                for j in range(h3):
+                    gh[j] += a0 * w_hh_t[k, j]
+            for j in range(h2):  # [r, z]
+                gh[j] = 1.0 / (1.0 + math.exp(-2.0 * (gi[t, j] + gh[j])))
+            for j in range(hh):
+                y = gh[j] * gh[h2 + j] + gi[t, h2 + j]  # W_in x + b_in + r * (W_hn h + b_hn)
+                e = math.exp(-2.0 * abs(y))
+                n = math.copysign((1.0 - e) / (1.0 + e), y)
+                h[j] = (h[j] - n) * gh[hh + j] + n  # n + z * (h - n)
+                out[b, t, j] = h[j]
+        for j in range(hh):
+            h_last[b, j] = h[j]
+    return out, h_last
+
+
+def _jit(fn):
+    """``fn`` compiled without the GIL, cached on disk (numba's cache: NUMBA_CACHE_DIR, else the package's
+    __pycache__ if writable, else the user's cache directory); without a writable one, compiled per process."""
+    try:
+        return numba.njit(cache=True, nogil=True, fastmath=False)(fn)
+    except RuntimeError as err:  # "cannot cache function ...: no locator available" (no writable directory)
+        log.warning("numba cannot cache the GRU kernel (%s); it compiles at each process start", err)
+        return numba.njit(cache=False, nogil=True, fastmath=False)(fn)
+
+
+_gru_kernel = _jit(_gru_steps) if numba is not None else None
+_kernel_lock = threading.Lock()
+_kernel_state: dict[str, Any] = {}  # "ok" (bool), "seconds" (first call: compile or cache load), "error"
+
+
+def kernel_ready() -> bool:
+    """Compile (or load from numba's cache) the GRU kernel once per process; False if it cannot run.
+
+    Called when a NumpyGRU is built (a champion load), so no decision pays the JIT. One signature
+    (float64, C-ordered arrays: NumpyGRU.__call__ passes nothing else), so one compilation.
+    """
+    if _gru_kernel is None:
+        return False
+    with _kernel_lock:
+        if "ok" not in _kernel_state:
+            t0 = time.perf_counter()
+            try:
+                x, h0 = np.zeros((1, 2, 1)), np.zeros((1, 1))
+                _gru_kernel(x, h0, np.zeros((1, 3)), np.zeros(3), np.zeros((2, 3)))
+                _kernel_state["ok"] = True
+            except Exception as err:  # a compiler or cache failure: the numpy loop serves instead
+                _kernel_state.update(ok=False, error=f"{type(err).__name__}: {err}")
+                log.warning("numba GRU kernel unavailable (%s); NumpyGRU runs its numpy loop", _kernel_state["error"])
+            _kernel_state["seconds"] = time.perf_counter() - t0
+            if _kernel_state["ok"]:
+                log.info("numba GRU kernel ready in %.0f ms", 1e3 * _kernel_state["seconds"])
+        return bool(_kernel_state["ok"])
+
+
+def _c64(a: np.ndarray) -> np.ndarray:
+    """``a`` as a writable C-ordered float64 array (the kernel's one compiled signature), copied only if needed."""
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    return a if a.flags.writeable else a.copy()
+
+
 class NumpyGRU:
-    """A batch-first ``nn.GRU`` (one layer) or ``nn.GRUCell``, evaluated in float64 numpy.
+    """A batch-first ``nn.GRU`` (one layer) or ``nn.GRUCell``, evaluated in float64 without torch.
 
     The same equations as torch's (gate order r, z, n; ``n = tanh(W_in x + b_in + r * (W_hn h + b_hn))``,
-    ``h' = n + z * (h - n)``), arranged for a batch-1 recurrence: the input projection of all steps is
-    one matrix product, the recurrent bias rides in the hidden state (a constant 1 appended to it), and
-    sigmoid(x) = (1 + tanh(x / 2)) / 2 with the halving folded into the r and z weights. A step is one
-    (B, 2h+1) x (2h+1, 6h) product and seven ufuncs: ~6 us against ~10 us for a step of torch's GRU
-    (dispatch-bound at batch 1; measured, 96 steps at width 48: 0.59 vs 0.95 ms), and float64.
+    ``h' = n + z * (h - n)``), arranged for a batch-1 recurrence: the recurrent bias rides in the hidden
+    state (a constant 1 appended to it) and sigmoid(x) = (1 + tanh(x / 2)) / 2 with the halving folded
+    into the r and z weights. ``__call__`` runs the numba kernel ``_gru_steps`` (``compiled``: the module
+    default ``USE_NUMBA`` unless given, and only if the kernel compiles) or ``numpy_call``, the numpy loop:
+    the input projection of all steps in one product, then one (B, 2h+1) x (2h+1, 6h) product and
+    seven ufuncs per step. Measured at width 48 on this 2-core machine (load ~2): ~18 us a step with
+    the numpy loop, ~4 us with the kernel; both equal torch's GRU and GRUCell within 1e-12.
     """
 
-    def __init__(self, gru: nn.GRU | nn.GRUCell) -> None:
+    def __init__(self, gru: nn.GRU | nn.GRUCell, *, compiled: bool | None = None) -> None:
         suffix = "_l0" if isinstance(gru, nn.GRU) else ""
         h = self.h = gru.hidden_size
         w_ih = getattr(gru, "weight_ih" + suffix).detach().double().numpy()
@@ -140,9 +283,19 @@ class NumpyGRU:
         self.w_ih_t = np.ascontiguousarray(w_ih.T * scale)  # (in, 3h)
         self.b_ih = b_ih * scale
         self.w_hh_t = np.ascontiguousarray(np.vstack([w_hh.T, b_hh[None, :]]) * scale)  # (h + 1, 3h)
+        # The numba kernel (_gru_steps) when it compiles, else the numpy loop (numpy_call, also its oracle).
+        self.compiled = (USE_NUMBA if compiled is None else compiled) and kernel_ready()
 
     def __call__(self, x: np.ndarray, h0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(outputs (B, T, h), last hidden (B, h)) for inputs ``x`` (B, T, in) from ``h0`` (B, h) or zeros."""
+        if not self.compiled:
+            return self.numpy_call(x, h0)
+        x = _c64(x)
+        h0 = np.zeros((x.shape[0], self.h)) if h0 is None else _c64(h0)
+        return _gru_kernel(x, h0, self.w_ih_t, self.b_ih, self.w_hh_t)
+
+    def numpy_call(self, x: np.ndarray, h0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``__call__`` as a numpy loop (the fallback without numba, and the kernel's oracle in the tests)."""
         b, steps, _ = x.shape
         hh, h2 = self.h, 2 * self.h
         if b == 1:  # a decision: 1-D rows are ~15 % cheaper per step than (1, n) ones
@@ -177,67 +330,93 @@ class NumpyGRU:
         return np.moveaxis(out, 0, 1), h.copy()
 
 
-class FastModNN:
-    """Evaluation-only ModNN with merged GRUs and cached envelope responses (same math as forward).
+class _Linear:
+    """``nn.Linear`` in float64 numpy: ``x @ weight_t + bias``."""
 
-    ``__call__`` takes the tensors of ModNN.forward (batch B, any B) in ``dtype`` and returns (B, F)
-    scaled temperatures; it must be called under ``torch.inference_mode`` or ``torch.no_grad``.
+    def __init__(self, lin: nn.Linear) -> None:
+        self.weight_t = np.ascontiguousarray(lin.weight.detach().double().numpy().T)  # (in, out)
+        self.bias = lin.bias.detach().double().numpy().copy()  # (out,)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return x @ self.weight_t + self.bias
+
+
+def _softplus(x: np.ndarray) -> np.ndarray:
+    """torch's softplus (beta 1, threshold 20): x above 20, else log1p(exp(x)); NaN stays NaN."""
+    return np.where(x > 20.0, x, np.log1p(np.exp(np.minimum(x, 20.0))))
+
+
+class FastModNN:
+    """Evaluation-only ModNN in float64 numpy: merged GRUs, cached envelope responses (same math as forward).
+
+    ``predict`` takes the arrays of ModNN.forward (batch B, any B; float64) and returns (B, F) scaled
+    temperatures; ``__call__`` is the same on tensors (returns a float64 tensor), as the reference is called.
     """
 
-    def __init__(self, model: ModNN, horizon: int, dtype: torch.dtype = torch.float32) -> None:
+    dtype = torch.float64
+
+    def __init__(self, model: ModNN, horizon: int, *, compiled: bool | None = None) -> None:
         model = copy.deepcopy(model).double().eval()  # derived quantities (exp, sigmoid, A^k) in float64
         cfg = model.cfg
-        self.cfg, self.horizon, self.dtype = cfg, horizon, dtype
+        self.cfg, self.horizon = cfg, horizon
         self.h = cfg.hidden_size
         n_enc = N_EXT + N_INT + 2
-        # The merged GRUs (float64 weights), run as NumpyGRUs in float64 whatever ``dtype`` is.
-        self.enc_np = NumpyGRU(merge_grus(model.enc_ext, model.enc_int, _ENC_EXT_COLS, _ENC_INT_COLS, n_enc))
-        self.cur_np = NumpyGRU(merge_grus(model.cur_ext, model.cur_int, _ENC_EXT_COLS, _ENC_INT_COLS, n_enc))
-        self.dec_np = NumpyGRU(merge_grus(model.dec_ext, model.dec_int, _DEC_EXT_COLS, _DEC_INT_COLS, N_EXT + N_INT))
-        self.head_ext = _frozen(copy.deepcopy(model.head_ext), dtype)
-        self.head_int = _frozen(copy.deepcopy(model.head_int), dtype)
+        # The merged GRUs (NumpyGRU: the numba kernel, or the numpy loop with ``compiled=False`` / no numba).
+        self.enc_np = NumpyGRU(merge_grus(model.enc_ext, model.enc_int, _ENC_EXT_COLS, _ENC_INT_COLS, n_enc),
+                               compiled=compiled)
+        self.cur_np = NumpyGRU(merge_grus(model.cur_ext, model.cur_int, _ENC_EXT_COLS, _ENC_INT_COLS, n_enc),
+                               compiled=compiled)
+        self.dec_np = NumpyGRU(merge_grus(model.dec_ext, model.dec_int, _DEC_EXT_COLS, _DEC_INT_COLS, N_EXT + N_INT),
+                               compiled=compiled)
+        self.compiled = self.enc_np.compiled and self.cur_np.compiled and self.dec_np.compiled
+        self.head_ext, self.head_int = _Linear(model.head_ext), _Linear(model.head_int)
         self.mass0 = self.head_mass = None
         if cfg.envelope_nodes == 2:
-            self.mass0 = _frozen(copy.deepcopy(model.mass0), dtype)
-            self.head_mass = _frozen(copy.deepcopy(model.head_mass), dtype)
+            self.mass0, self.head_mass = _Linear(model.mass0), _Linear(model.head_mass)
         with torch.no_grad():
-            self.hvac_w = model.hvac_w().detach().to(dtype)  # (L,) > 0
-            self.balance_b = model.balance_b().detach().to(dtype)  # (L,) > 0
-            r = model.response_matrices(horizon, torch.float64)  # built in float64 once, then cast
-        self.response = EnvelopeResponse(
-            m_air=r.m_air.detach().to(dtype).contiguous(),
-            m_mass=None if r.m_mass is None else r.m_mass.detach().to(dtype).contiguous(),
-            free=r.free.detach().to(dtype).contiguous(),
-            a_out=r.a_out.detach().to(dtype),
-            a_mo=r.a_mo.detach().to(dtype),
-        )
-        self._integrate = model._integrate  # the reference integration (no weights of its own), fed the cached matrices
+            self.hvac_w = model.hvac_w().numpy().copy()  # (L,) > 0
+            self.balance_b = model.balance_b().numpy().copy()  # (L,) > 0
+            r = model.response_matrices(horizon, torch.float64)  # built once per model
+        # The envelope as right-hand matrices: T = x0 @ free_t + air_drive @ m_air_t + mass_drive @ m_mass_t.
+        self.m_air_t = np.ascontiguousarray(r.m_air.numpy().T)  # (F, F) upper triangular, >= 0
+        self.m_mass_t = None if r.m_mass is None else np.ascontiguousarray(r.m_mass.numpy().T)
+        self.free_t = np.ascontiguousarray(r.free.numpy().T)  # (n, F)
+        self.a_out, self.a_mo = float(r.a_out), float(r.a_mo)
 
     def __call__(self, hist_ext, hist_int, hist_temp, hist_u, fut_ext, fut_int, fut_u) -> torch.Tensor:
+        args = (hist_ext, hist_int, hist_temp, hist_u, fut_ext, fut_int, fut_u)
+        return torch.from_numpy(self.predict(*(np.asarray(a, dtype=np.float64) for a in args)))
+
+    def predict(self, hist_ext, hist_int, hist_temp, hist_u, fut_ext, fut_int, fut_u) -> np.ndarray:
+        """ModNN.forward's (B, F) scaled temperatures, float64 numpy in and out."""
+        hx = np.concatenate([hist_ext, hist_int, hist_temp[..., None], hist_u[..., None]], axis=-1)  # (B, H, 9)
+        # The recurrences: they do not see the planned u (fut_u enters below).
+        _, hc = self.enc_np(hx[:, :-1])  # (B, 2h)
+        _, hc = self.cur_np(hx[:, -1:], hc)  # (B, 2h) = [he, hn]
+        o, _ = self.dec_np(np.concatenate([fut_ext, fut_int], axis=-1), hc)  # (B, F, 2h) = [oe, on]
+        # A non-finite value (a poisoned model) reaches the output silently, as in torch; the caller judges it
+        # (service.domain.decisions: the invalid_output fallback).
+        with np.errstate(invalid="ignore", over="ignore"):
+            return self._heads_and_envelope(o, hc, hist_temp[:, -1], fut_ext[..., 0], fut_u)
+
+    def _heads_and_envelope(self, o, hc, temp0, tout, fut_u) -> np.ndarray:
+        """ModNN.forward after the decoder: the heat fluxes, the HVAC term and the cached envelope responses."""
         h = self.h
-        hx = torch.cat([hist_ext, hist_int, hist_temp[..., None], hist_u[..., None]], dim=-1)  # (B, H, 9)
-        hx64 = hx.double().numpy()
-        # The recurrences in float64 numpy (NumpyGRU): they do not see the planned u (fut_u enters below).
-        _, hc64 = self.enc_np(hx64[:, :-1])  # (B, 2h)
-        _, hc64 = self.cur_np(hx64[:, -1:], hc64)  # (B, 2h) = [he, hn]
-        o64, _ = self.dec_np(torch.cat([fut_ext, fut_int], dim=-1).double().numpy(), hc64)  # (B, F, 2h) = [oe, on]
-        hc = torch.from_numpy(hc64).to(self.dtype)
-        o = torch.from_numpy(o64).to(self.dtype)
         oe = o[..., :h]
-        q_ext, q_int = self.head_ext(oe), self.head_int(o[..., h:])
+        q_ext, q_int = self.head_ext(oe), self.head_int(o[..., h:])  # (B, F, L)
         if self.cfg.nonnegative_gains:
-            q_ext, q_int = nn.functional.softplus(q_ext), nn.functional.softplus(q_int)
+            q_ext, q_int = _softplus(q_ext), _softplus(q_int)
         q = q_ext + q_int + fut_u[..., None] * self.hvac_w  # (B, F, L)
         d_temp = (q * self.balance_b).sum(-1)  # (B, F), the only path from u
-        temp0 = hist_temp[:, -1]
-        tout = fut_ext[..., 0]
-        mass = mass_drive = None
-        if self.cfg.envelope_nodes == 2:
-            mass = self.mass0(hc[:, :h])[:, 0] + temp0
-            mass_drive = self.head_mass(oe)[..., 0]
-            if self.cfg.nonnegative_gains:
-                mass_drive = nn.functional.softplus(mass_drive)
-        return self._integrate(temp0, tout, d_temp, mass, mass_drive, response=self.response)
+        air = (self.a_out * tout + d_temp) @ self.m_air_t  # (B, F)
+        if self.m_mass_t is None:
+            return temp0[:, None] * self.free_t[0] + air
+        mass = self.mass0(hc[:, :h])[:, 0] + temp0  # (B,) from history only
+        mass_drive = self.head_mass(oe)[..., 0]  # (B, F)
+        if self.cfg.nonnegative_gains:
+            mass_drive = _softplus(mass_drive)
+        x0 = np.stack([temp0, mass], axis=1)  # (B, 2)
+        return x0 @ self.free_t + air + (self.a_mo * tout + mass_drive) @ self.m_mass_t
 
 
 class _Reference:
@@ -278,7 +457,7 @@ def _use_serving_threads() -> None:
 class ServingPlanner:
     """The champion's control law for one decision: ``plan`` = ``TrainedPolicy.plan``, faster (see module doc)."""
 
-    def __init__(self, policy: TrainedPolicy, *, dtype: torch.dtype = torch.float32, self_check: bool = True) -> None:
+    def __init__(self, policy: TrainedPolicy, *, self_check: bool = True, compiled: bool | None = None) -> None:
         self.policy = policy
         tm = policy.model
         self.scalers, self.config = tm.scalers, policy.config
@@ -291,7 +470,7 @@ class ServingPlanner:
         self.model: FastModNN | _Reference
         self.fast = isinstance(tm.model, ModNN)
         if self.fast:
-            self.model = FastModNN(tm.model, self.horizon_steps, dtype)
+            self.model = FastModNN(tm.model, self.horizon_steps, compiled=compiled)  # compiles the kernel once
             if self_check:
                 err = self.self_check()
                 if not err <= SELF_CHECK_TOL_C:  # also catches NaN
@@ -299,6 +478,11 @@ class ServingPlanner:
                     self.model, self.fast = _Reference(tm.eval_model64()), False
         else:
             self.model = _Reference(tm.eval_model64())
+
+    @property
+    def compiled(self) -> bool:
+        """True if the plan's GRUs run as the numba kernel (False: the numpy loop, or the reference model)."""
+        return isinstance(self.model, FastModNN) and self.model.compiled
 
     def self_check(self) -> float:
         """Largest |fast - reference| predicted temperature (degC) on a few random windows."""
@@ -313,9 +497,11 @@ class ServingPlanner:
     def predict_windows(self, w: Windows) -> np.ndarray:
         """(B, F) predicted zone temperatures in degC for windows ``w`` (TrainedModel.predict_windows)."""
         _use_serving_threads()
-        t = M._tensors(w, self.model.dtype)
-        with torch.inference_mode():
-            out = self.model(**t).double().numpy()
+        if isinstance(self.model, FastModNN):
+            out = self.model.predict(*(np.asarray(getattr(w, k), dtype=np.float64) for k in M._INPUTS))
+        else:
+            with torch.inference_mode():
+                out = self.model(**M._tensors(w, self.model.dtype)).double().numpy()
         return self.scalers.t_inv(out)
 
     def plan_windows(self, w: Windows, upper_c=None, price=None) -> tuple[np.ndarray, np.ndarray]:

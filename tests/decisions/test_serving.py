@@ -87,8 +87,7 @@ def test_non_finite_model_output_falls_back(client, make_building, app, poison) 
     policy = _policy()
     planner = ServingPlanner(policy)
     assert planner.fast
-    with torch.no_grad():
-        planner.model.head_ext.bias.fill_(poison)  # the loaded fast model now predicts non-finite temperatures
+    planner.model.head_ext.bias.fill(poison)  # the loaded fast model now predicts non-finite temperatures
     _serve(app, make_controller(policy, version=6, planner=planner))
     body = _decide(client, make_building())
     assert body["source"] == "fallback"
@@ -96,13 +95,9 @@ def test_non_finite_model_output_falls_back(client, make_building, app, poison) 
     assert 0.0 <= body["supply_airflow_m3s"] <= 0.16
 
 
-@pytest.mark.parametrize("batch", [1, 3])
-@pytest.mark.parametrize("cell", [False, True])
-@pytest.mark.parametrize("with_h0", [False, True])
-def test_numpy_gru_is_torchs_gru(batch, cell, with_h0) -> None:
-    from service.ml.serving import NumpyGRU
-
-    torch.manual_seed(batch + 2 * cell)
+def _gru(batch: int, cell: bool, with_h0: bool):
+    """A float64 GRU (or GRUCell) of the merged width 48 with saturating gates, inputs and h0."""
+    torch.manual_seed(batch + 2 * cell + 4 * with_h0)
     gru = (torch.nn.GRUCell(9, 48) if cell else torch.nn.GRU(9, 48, batch_first=True)).double()
     with torch.no_grad():
         for p in gru.parameters():
@@ -110,6 +105,26 @@ def test_numpy_gru_is_torchs_gru(batch, cell, with_h0) -> None:
     steps = 1 if cell else 47
     x = torch.randn(batch, steps, 9, dtype=torch.float64)
     h0 = torch.randn(batch, 48, dtype=torch.float64) if with_h0 else None
+    return gru, x, h0
+
+
+def _numba_on() -> bool:
+    from service.ml import serving
+
+    return serving.USE_NUMBA and serving.kernel_ready()
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["numba", "numpy"])
+@pytest.mark.parametrize("batch", [1, 3])
+@pytest.mark.parametrize("cell", [False, True])
+@pytest.mark.parametrize("with_h0", [False, True])
+def test_numpy_gru_is_torchs_gru(batch, cell, with_h0, compiled) -> None:
+    from service.ml.serving import NumpyGRU
+
+    if compiled and not _numba_on():
+        pytest.skip("numba switched off (MODNN_NO_NUMBA) or not importable")
+    gru, x, h0 = _gru(batch, cell, with_h0)
+    steps = x.shape[1]
     with torch.inference_mode():
         if cell:
             want_h = gru(x[:, 0], h0)
@@ -117,7 +132,52 @@ def test_numpy_gru_is_torchs_gru(batch, cell, with_h0) -> None:
         else:
             want_out, want_h = gru(x, None if h0 is None else h0[None])
             want_h = want_h[0]
-    got_out, got_h = NumpyGRU(gru)(x.numpy(), None if h0 is None else h0.numpy())
+    g = NumpyGRU(gru, compiled=compiled)
+    assert g.compiled is compiled
+    got_out, got_h = g(x.numpy(), None if h0 is None else h0.numpy())
     assert got_out.shape == (batch, steps, 48) and got_h.shape == (batch, 48)
     np.testing.assert_allclose(got_out, want_out.numpy(), rtol=0, atol=1e-12)
     np.testing.assert_allclose(got_h, want_h.numpy(), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+@pytest.mark.parametrize("steps", [1, 47, 96])
+@pytest.mark.parametrize("with_h0", [False, True])
+def test_numba_kernel_is_the_numpy_loop(batch, steps, with_h0) -> None:
+    """The compiled kernel against its oracle, the numpy loop: random weights, batch 1 (a decision) and 3."""
+    from service.ml.serving import NumpyGRU
+
+    if not _numba_on():
+        pytest.skip("numba switched off (MODNN_NO_NUMBA) or not importable")
+    gru, _, h0 = _gru(batch, False, with_h0)
+    x = np.random.default_rng(steps).normal(0.0, 2.0, (batch, steps, 9))
+    g = NumpyGRU(gru)  # compiled by default when numba imports
+    assert g.compiled
+    h0 = None if h0 is None else h0.numpy()
+    got_out, got_h = g(x, h0)
+    want_out, want_h = g.numpy_call(x, h0)
+    assert got_out.shape == want_out.shape == (batch, steps, 48) and got_h.shape == want_h.shape == (batch, 48)
+    np.testing.assert_allclose(got_out, want_out, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got_h, want_h, rtol=0, atol=1e-12)
+    # Non-contiguous, float32 and read-only inputs take the same (only) compiled signature.
+    x_odd = np.asarray(np.concatenate([x, x], axis=-1)[..., ::2], dtype=np.float32)
+    x_odd.flags.writeable = False
+    np.testing.assert_allclose(g(x_odd, h0)[0], g.numpy_call(x_odd.astype(np.float64), h0)[0], rtol=0, atol=1e-12)
+
+
+def test_numba_kernel_propagates_non_finite_values() -> None:
+    from service.ml.serving import NumpyGRU
+
+    if not _numba_on():
+        pytest.skip("numba switched off (MODNN_NO_NUMBA) or not importable")
+    gru, _, _ = _gru(1, False, False)
+    x = np.zeros((1, 5, 9))
+    x[0, 2, 0] = np.nan
+    out, h = NumpyGRU(gru)(x)
+    assert np.isfinite(out[0, :2]).all() and np.isnan(out[0, 2:]).all() and np.isnan(h).all()
+    # Pre-activations of +-1e4: exp overflows to inf or underflows to 0, the gates saturate as in the numpy loop.
+    big = np.random.default_rng(0).choice([-1e3, 1e3], (3, 20, 9))
+    got, want = NumpyGRU(gru)(big), NumpyGRU(gru, compiled=False)(big)
+    for a, b in zip(got, want, strict=True):
+        assert np.isfinite(a).all()
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)

@@ -1,7 +1,8 @@
 """The decision's fast path (service.ml.serving) against the reference TrainedPolicy.plan (float64).
 
 Tolerances: plans within 1 W and predicted temperatures within 1e-3 degC of the reference (measured:
-0 W and ~1e-6 degC on the RC fake's windows). Monotonicity of the fast ModNN is checked exactly (no
+0 W and ~1e-14 degC on the RC fake's windows, the fast model being float64 throughout; ~1e-6 degC
+when its heads were float32 torch). Monotonicity of the fast ModNN is checked exactly (no
 tolerance): raising any planned u never lowers any predicted temperature. Each check is also run on
 something that must fail it (a wrongly merged model, an unconstrained LSTM), so the checks can fail.
 """
@@ -9,11 +10,16 @@ something that must fail it (a wrongly merged model, an unconstrained LSTM), so 
 from __future__ import annotations
 
 import copy
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+import service.ml.serving as serving
 from service.ml.data import build_features, make_windows, window_starts
 from service.ml.models import ModelConfig, ModNN, Seq2SeqLSTM
 from service.ml.policy import PolicyConfig, TrainedPolicy, _build_net, comfort_and_price
@@ -88,24 +94,78 @@ def _inputs(seed: int, b: int, dtype) -> dict[str, torch.Tensor]:
     return {k: torch.as_tensor(v, dtype=dtype) for k, v in x.items()}
 
 
+@pytest.mark.parametrize("compiled", [True, False], ids=["numba", "numpy"])
 @pytest.mark.parametrize("seed, scale, nodes", [(0, 0.3, 2), (1, 1.0, 2), (2, 1.0, 1), (3, 1.0, 0)])
-def test_fast_model_equals_forward_for_random_weights(seed, scale, nodes):
-    # The merge itself is exact: in float64 the fast model is the forward up to summation order.
-    # In float32 the error is relative (random weights predict up to ~1000 degC): 1e-3 of the largest value.
+def test_fast_model_equals_forward_for_random_weights(seed, scale, nodes, compiled):
+    # The merge itself is exact and the fast model is float64 throughout: it is the forward up to
+    # summation order and libm rounding (relative: random weights predict up to ~1000 degC).
+    if compiled:
+        _require_numba()
     model = _random_model(seed, scale, nodes)
     ref = copy.deepcopy(model).double()
+    fast = FastModNN(model, 96, compiled=compiled)
+    assert fast.compiled is compiled
     with torch.inference_mode():
         want = ref(**_inputs(seed, 3, torch.float64)).numpy()
-        got64 = FastModNN(model, 96, torch.float64)(**_inputs(seed, 3, torch.float64)).numpy()
-        got32 = FastModNN(model, 96, torch.float32)(**_inputs(seed, 3, torch.float32)).double().numpy()
-    assert np.abs(got64 - want).max() <= 1e-9 * max(1.0, np.abs(want).max())
-    assert np.abs(got32 - want).max() <= 1e-3 * max(1.0, np.abs(want).max())
+        got = fast(**_inputs(seed, 3, torch.float64)).numpy()
+        got_from_float32 = fast(**_inputs(seed, 3, torch.float32)).numpy()  # inputs rounded to float32
+    assert got.dtype == np.float64
+    assert np.abs(got - want).max() <= 1e-9 * max(1.0, np.abs(want).max())
+    assert np.abs(got_from_float32 - want).max() <= 1e-3 * max(1.0, np.abs(want).max())
+
+
+def _require_numba() -> None:
+    """Skip when numba is switched off (MODNN_NO_NUMBA); fail when it is missing: it is a dependency."""
+    if os.environ.get(serving.NO_NUMBA_ENV, "").strip().lower() not in ("", "0", "false", "no"):
+        pytest.skip(f"{serving.NO_NUMBA_ENV} is set")
+    assert serving.USE_NUMBA and serving.kernel_ready(), "numba (a declared dependency) must import and compile"
+
+
+def test_the_planner_uses_the_compiled_kernel(planner):
+    _require_numba()
+    assert planner.fast and planner.compiled
+    for gru in (planner.model.enc_np, planner.model.cur_np, planner.model.dec_np):
+        assert gru.compiled
+    assert serving._gru_kernel.targetoptions["nogil"]  # plans run in a thread pool beside the event loop
+    assert not serving._gru_kernel.targetoptions.get("fastmath")
+    # compiled at load: the decision's signature is already there (one signature: float64, C order)
+    assert len(serving._gru_kernel.signatures) == 1
+
+
+@pytest.mark.parametrize("how", ["flag", "argument"])
+def test_the_numpy_fallback_plans_the_reference_plan(policy, planner, rc_frame, monkeypatch, how):
+    if how == "flag":
+        monkeypatch.setattr(serving, "USE_NUMBA", False)  # what MODNN_NO_NUMBA=1 or a missing numba sets
+        slow = ServingPlanner(policy)
+    else:
+        slow = ServingPlanner(policy, compiled=False)
+    assert slow.fast and not slow.compiled
+    assert not any(g.compiled for g in (slow.model.enc_np, slow.model.cur_np, slow.model.dec_np))
+    t0 = 400
+    fut = slice(t0 + 1, t0 + 97)
+    kw = dict(outdoor_temp_c=rc_frame.outdoor_temp_c[fut], solar_w_m2=rc_frame.solar_w_m2[fut],
+              occupancy=rc_frame.occupancy[fut], upper_c=np.full(96, 24.0), price=np.ones(96))
+    u_ref, t_ref = policy.plan(rc_frame.slice(0, t0 + 1), **kw)
+    u, t = slow.plan(rc_frame.slice(0, t0 + 1), **kw)
+    assert np.abs(u - u_ref).max() <= PLAN_TOL_W
+    assert np.abs(t - t_ref).max() <= TEMP_TOL_C
+    u_fast, t_fast = planner.plan(rc_frame.slice(0, t0 + 1), **kw)
+    assert np.abs(u_fast - u).max() == 0.0  # the same policy net on the same inputs
+    assert np.abs(t_fast - t).max() <= 1e-9  # kernel and numpy loop: summation order and libm rounding
+
+
+def test_modnn_no_numba_env_switches_the_kernel_off():
+    code = ("import service.ml.serving as s, torch; "
+            "g = s.NumpyGRU(torch.nn.GRU(3, 4, batch_first=True)); "
+            "print(s.USE_NUMBA, s._gru_kernel is None, g.compiled)")
+    env = {**os.environ, serving.NO_NUMBA_ENV: "1"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300,
+                         cwd=Path(__file__).resolve().parents[2], check=True).stdout.split()
+    assert out == ["False", "True", "False"]
 
 
 def test_a_wrong_merge_is_caught_by_the_comparison_and_the_self_check(policy, monkeypatch):
     # Swap the external and internal modules' input columns: the comparison must see it.
-    import service.ml.serving as serving
-
     monkeypatch.setattr(serving, "_DEC_EXT_COLS", list(range(3, 7)))
     monkeypatch.setattr(serving, "_DEC_INT_COLS", list(range(0, 3)))
     bad = ServingPlanner(policy, self_check=False)
@@ -140,7 +200,7 @@ def test_fast_model_is_monotone_in_u(planner, windows):
         def predict(u, w=w):
             return planner.predict_windows(w.with_u(u[None]))[0]
 
-        for delta in (1e-6, 0.3):  # down to ~16 float32 ulps of u
+        for delta in (1e-6, 0.3):  # down to ~16 float32 ulps of u (the float64 model: ~1e10 ulps)
             down, rise = _monotone_violations(predict, u0, delta)
             assert down == 0
             assert rise > 0  # the harness sees a response at all
@@ -148,7 +208,7 @@ def test_fast_model_is_monotone_in_u(planner, windows):
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_fast_model_is_monotone_for_random_weights_and_an_lstm_is_not(seed):
-    fast = FastModNN(_random_model(seed, 1.0, 2), 96, torch.float32)
+    fast = FastModNN(_random_model(seed, 1.0, 2), 96)
     lstm = Seq2SeqLSTM(ModelConfig()).eval()
     with torch.no_grad():
         for p in lstm.parameters():
