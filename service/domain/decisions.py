@@ -655,9 +655,9 @@ def load_controller(session: Session, model_version_id: int) -> Controller:
     from service.ml.policy import load_policy
 
     # One intra-op thread: a batch-1 plan is a chain of tiny ops that a second thread does not speed up,
-    # the inference pool already runs two plans at once, and an op waiting for its second OpenMP thread
+    # concurrent decisions already run plans side by side, and an op waiting for its second OpenMP thread
     # on a loaded 2-core machine stalls (the fast plan at load average ~4: p50 2.1 ms with 1 thread,
-    # 12-28 ms with 2, measured). The planner also sets it in each inference thread (service.ml.serving:
+    # 12-28 ms with 2, measured). The planner also sets it in each thread that plans (service.ml.serving:
     # torch's setting does not reach threads that already ran an op); this sets the process default.
     torch.set_num_threads(1)
     mv = session.get(ModelVersion, model_version_id)
