@@ -11,6 +11,13 @@ transaction. The anchor is the measured data, not the issue or the server
 clock, so neither a bogus far-future issue nor simulated time (the testbed's
 2017) can wipe the forecasts a decision needs. Hourly day-ahead issues are
 ~170 MiB per building-year on Postgres kept forever; 14 days keep ~32k points.
+
+The winners are also kept in ``forecast_latest`` (one row per building and ``ts``: the point of the
+latest ``issued_at``), exact in the same transaction as every write to ``forecast_points``: storing an
+issue upserts its new or changed points there unless a later issue already holds the timestamp, the
+retention deletes the same ``ts`` range, and deleting a building cascades to both. The decision path
+(:func:`winning_weather`) reads its horizon from it: one primary-key range of 96 rows, whatever number
+of overlapping issues is stored.
 """
 
 from __future__ import annotations
@@ -20,8 +27,9 @@ from datetime import UTC, datetime, timedelta
 from typing import Any, Protocol
 
 from sqlalchemy import Table, and_, bindparam, delete, func, insert, select, update
+from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.dialects.postgresql import distinct_on as postgresql_distinct_on
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import DBAPIError, IntegrityError
 from sqlalchemy.orm import Session
 
 from service.domain import readings
@@ -29,11 +37,15 @@ from service.domain.errors import ErrorDetail, InvalidInputError
 from service.domain.readings import IngestResult, check_timestamps
 from service.storage.base import utcnow
 from service.storage.db import begin_write
-from service.storage.models import ForecastPoint, Reading
+from service.storage.models import ForecastLatest, ForecastPoint, Reading
 
 FORECAST_FIELDS: tuple[str, ...] = ("outdoor_temp_c", "solar_w_m2")
 MAX_RANGE = timedelta(days=31)  # longest range one GET may ask for (~3000 points)
 _MAX_ATTEMPTS = 3
+# Postgres deadlock_detected, serialization_failure: the transaction is rolled back whole and retried
+# (two concurrent issues lock forecast_latest rows in ts order, so they queue; only an issue with points
+# older than another transaction's retention cutoff could interleave with its prune).
+_RETRY_SQLSTATES = frozenset({"40P01", "40001"})
 
 
 class ForecastPointLike(Protocol):
@@ -76,22 +88,27 @@ def ingest(
                 prune(session, building_id=building_id, keep_days=keep_days)
             session.commit()
             return result
-        except IntegrityError:
+        except DBAPIError as exc:
             session.rollback()
-            if attempt == _MAX_ATTEMPTS:
+            retry = isinstance(exc, IntegrityError) or getattr(exc.orig, "sqlstate", None) in _RETRY_SQLSTATES
+            if not retry or attempt == _MAX_ATTEMPTS:
                 raise
     raise AssertionError("unreachable")
 
 
 def prune(session: Session, *, building_id: str, keep_days: float) -> int:
-    """Delete the building's forecast points with ``ts`` more than ``keep_days`` before its latest reading;
-    return how many (0 without readings). Runs in the caller's transaction: it does not commit."""
+    """Delete the building's forecast points with ``ts`` more than ``keep_days`` before its latest reading,
+    and their winners in ``forecast_latest``; return how many points (0 without readings). Runs in the
+    caller's transaction: it does not commit."""
     latest = session.scalar(select(func.max(Reading.ts)).where(Reading.building_id == building_id))
     if latest is None:
         return 0
     cutoff = latest - timedelta(days=keep_days)
     result = session.execute(
         delete(ForecastPoint).where(ForecastPoint.building_id == building_id, ForecastPoint.ts < cutoff)
+    )
+    session.execute(
+        delete(ForecastLatest).where(ForecastLatest.building_id == building_id, ForecastLatest.ts < cutoff)
     )
     return int(result.rowcount or 0)  # type: ignore[attr-defined]
 
@@ -121,8 +138,13 @@ def _upsert(
     inserts: list[dict[str, object]] = []
     updates: list[dict[str, object]] = []
     unchanged = 0
+    changed: list[datetime] = []  # inserted or updated: where forecast_latest may change
     for ts, (outdoor, solar) in incoming.items():
         old = existing.get(ts)
+        if old is not None and old == (outdoor, solar):
+            unchanged += 1
+            continue
+        changed.append(ts)
         if old is None:
             inserts.append(
                 {
@@ -134,8 +156,6 @@ def _upsert(
                     "created_at": now,
                 }
             )
-        elif old == (outdoor, solar):
-            unchanged += 1
         else:
             updates.append({"b_ts": ts, "outdoor_temp_c": outdoor, "solar_w_m2": solar})
     if inserts:
@@ -151,7 +171,73 @@ def _upsert(
             .values(outdoor_temp_c=bindparam("outdoor_temp_c"), solar_w_m2=bindparam("solar_w_m2"))
         )
         session.execute(update_stmt, updates)
+    if changed:
+        # forecast_latest changes only where forecast_points did (an unchanged point's winner is already
+        # right): the issue's points between the first and the last changed one, as just written.
+        session.execute(
+            latest_upsert_statement(session.get_bind().dialect.name),
+            {"building_id": building_id, "issued_at": issued_at, "lo": min(changed), "hi": max(changed)},
+        )
     return IngestResult(inserted=len(inserts), updated=len(updates), unchanged=unchanged)
+
+
+_LATEST_UPSERT: dict[str, Any] = {}
+
+
+def latest_upsert_statement(dialect: str) -> Any:
+    """The upsert of one issue's points into ``forecast_latest``, built once per dialect, with bound
+    parameters ``building_id``, ``issued_at``, ``lo``, ``hi``: the issue's stored points with
+    ``lo <= ts <= hi`` (read back from ``forecast_points`` in the writing transaction, by ``ts``).
+
+    ``INSERT ... SELECT ... ON CONFLICT (building_id, ts) DO UPDATE SET issued_at, outdoor_temp_c,
+    solar_w_m2 = excluded.* WHERE`` the point's issue is later than the winner's, or the same issue with
+    other values (i.e. ``excluded.issued_at >= forecast_latest.issued_at`` without rewriting identical
+    rows: the range may hold the issue's unchanged points too). So a corrected re-post of the winning
+    issue updates it, an older issue posted late never replaces a newer winner. On Postgres the conflict
+    arm locks the row and evaluates the WHERE on its latest committed version, so two issues stored at
+    once end with the later one's points whichever commits first; the rows are taken in ``ts`` order,
+    so two such transactions lock the rows they share in the same order (one waits, no deadlock).
+    One statement instead of one upsert per point: 0.7 vs 1.9 ms on SQLite, 1.8 vs 3.7 ms on
+    Postgres for a 96-point hourly issue (measured, median of 150).
+    """
+    stmt = _LATEST_UPSERT.get(dialect)
+    if stmt is not None:
+        return stmt
+    latest: Table = ForecastLatest.__table__  # type: ignore[assignment]
+    points: Table = ForecastPoint.__table__  # type: ignore[assignment]
+    base: Any
+    if dialect == "postgresql":
+        base = postgresql.insert(latest)
+    elif dialect == "sqlite":
+        base = sqlite.insert(latest)
+    else:
+        raise NotImplementedError(f"forecast_latest upsert on {dialect!r}: SQLite and Postgres only")
+    cols = ("building_id", "ts", "issued_at", "outdoor_temp_c", "solar_w_m2")
+    source = (
+        select(*(points.c[c] for c in cols))
+        .where(
+            points.c.building_id == bindparam("building_id"),
+            points.c.issued_at == bindparam("issued_at"),
+            points.c.ts >= bindparam("lo"),
+            points.c.ts <= bindparam("hi"),
+        )
+        .order_by(points.c.ts)
+    )
+    base = base.from_select(cols, source)
+    stmt = base.on_conflict_do_update(
+        index_elements=[latest.c.building_id, latest.c.ts],
+        set_={
+            "issued_at": base.excluded.issued_at,
+            "outdoor_temp_c": base.excluded.outdoor_temp_c,
+            "solar_w_m2": base.excluded.solar_w_m2,
+        },
+        where=(base.excluded.issued_at > latest.c.issued_at)
+        | ((base.excluded.issued_at == latest.c.issued_at)
+           & ((base.excluded.outdoor_temp_c != latest.c.outdoor_temp_c)
+              | (base.excluded.solar_w_m2 != latest.c.solar_w_m2))),
+    )
+    _LATEST_UPSERT[dialect] = stmt
+    return stmt
 
 
 def get_forecast(
@@ -171,10 +257,32 @@ def get_forecast(
     return session.scalars(stmt, params).all()
 
 
+# Built once with bound parameters (statement construction costs ~0.1 ms per request).
+_LATEST_WEATHER = (
+    select(ForecastLatest.ts, ForecastLatest.outdoor_temp_c, ForecastLatest.solar_w_m2)
+    .where(
+        ForecastLatest.building_id == bindparam("building_id"),
+        ForecastLatest.ts >= bindparam("start"),
+        ForecastLatest.ts < bindparam("end"),
+    )
+    .order_by(ForecastLatest.ts)
+)
+
+
 def winning_weather(session: Session, *, building_id: str, start: datetime, end: datetime) -> Sequence[Any]:
-    """The rows ``(ts, outdoor_temp_c, solar_w_m2)`` of :func:`get_forecast` (latest issue wins), as plain rows."""
-    stmt = winners_statement(session.get_bind().dialect.name, "weather", as_of=False)
-    return session.execute(stmt, {"building_id": building_id, "start": start, "end": end}).all()  # type: ignore[no-any-return]
+    """The rows ``(ts, outdoor_temp_c, solar_w_m2)`` of :func:`get_forecast` (latest issue wins), as plain
+    rows by time: what the decision path reads on every request.
+
+    One primary-key range of ``forecast_latest`` (the maintained winners, module docstring): 96 rows for
+    a day-ahead horizon, however many issues overlap it; the winners query over ``forecast_points``
+    (:func:`winners_statement`, what this ran before) reads every stored point of the range, ~1200 with
+    hourly day-ahead issues. With a fortnight of them stored: 0.55 vs 1.67 ms on SQLite, 0.9-1.1 vs
+    2.3-2.8 ms on Postgres (median of 200 calls, ``python -m benchmarks.forecast_read_bench``). Run on
+    the session's connection (Core rows; the ORM's row loading was ~0.15 ms of it on SQLite): it does
+    not autoflush, and nothing the decision path holds pending could change these rows.
+    """
+    params = {"building_id": building_id, "start": start, "end": end}
+    return session.connection().execute(_LATEST_WEATHER, params).all()  # type: ignore[no-any-return]
 
 
 _WINNERS: dict[tuple[str, str, bool], Any] = {}
@@ -183,9 +291,11 @@ _WINNERS: dict[tuple[str, str, bool], Any] = {}
 def winners_statement(dialect: str, what: str, *, as_of: bool) -> Any:
     """The query of the winning point per timestamp, with bound parameters ``building_id``, ``start``,
     ``end`` (and ``as_of``), built once per (dialect, ``what``, as_of): ``what`` "points" selects whole
-    ForecastPoint rows (the forecasts endpoint), "weather" the plain ``(ts, outdoor_temp_c, solar_w_m2)``
-    the decision path reads on every request (building the statement and ORM objects per request cost
-    ~0.3 of its ~0.4 ms, SQLite, measured).
+    ForecastPoint rows (the forecasts endpoint, :func:`get_forecast`), "weather" the plain
+    ``(ts, outdoor_temp_c, solar_w_m2)``. The decision path no longer runs it: :func:`winning_weather`
+    reads the maintained ``forecast_latest``; the "weather" form stays as the reference the tests check
+    that table against (and the benchmark's "before"). It reads every stored point in the range, not
+    only the winners: with hourly day-ahead issues ~1200 points for a 96-step range.
 
     Postgres: one pass over the key range, DISTINCT ON ts in (ts, issued_at DESC) order. The self-join's
     plan there depends on the table's statistics: right after a forecast history was posted (no

@@ -89,6 +89,26 @@ class ForecastPoint(Base):
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 
+class ForecastLatest(Base):
+    """The winning forecast point per (building, ``ts``): the point of the latest ``issued_at`` in
+    ``forecast_points``, maintained in the same transaction as every write there
+    (``service.domain.forecasts``), so the decision path reads its horizon as one primary-key range
+    (96 rows) instead of every issue's. On SQLite the table is WITHOUT ROWID: the rows live in the
+    primary key's b-tree, so that range is one search, no second lookup per row (~45 of ~170 us for
+    96 rows, measured in memory)."""
+
+    __tablename__ = "forecast_latest"
+    __table_args__ = {"sqlite_with_rowid": False}
+
+    building_id: Mapped[str] = mapped_column(
+        String(36), ForeignKey("buildings.id", ondelete="CASCADE"), primary_key=True
+    )
+    ts: Mapped[datetime] = mapped_column(UTCDateTime, primary_key=True)
+    issued_at: Mapped[datetime] = mapped_column(UTCDateTime)  # of the winning issue
+    outdoor_temp_c: Mapped[float] = mapped_column(Double)
+    solar_w_m2: Mapped[float] = mapped_column(Double)
+
+
 class Decision(Base):
     """A decision served for the 15-minute interval that STARTS at ``ts`` (one row per interval).
 

@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
-from sqlalchemy import inspect
+from sqlalchemy import insert, inspect, select
 
+from service.domain import buildings, forecasts
 from service.storage import migrate
 from service.storage.base import Base
-from service.storage.db import make_engine
+from service.storage.db import make_engine, make_sessionmaker
+from service.storage.models import ForecastLatest, ForecastPoint
 
 
 def test_migrations_package_is_found_by_importlib() -> None:
@@ -53,5 +56,70 @@ def test_constraint_names_follow_the_naming_convention(engine) -> None:  # type:
     ]
     fks = {fk["name"] for fk in insp.get_foreign_keys("readings")}
     assert fks == {"fk_readings_building_id_buildings"}
+    assert insp.get_pk_constraint("forecast_latest")["name"] == "pk_forecast_latest"
+    assert insp.get_pk_constraint("forecast_latest")["constrained_columns"] == ["building_id", "ts"]
+    (fk,) = insp.get_foreign_keys("forecast_latest")
+    assert fk["name"] == "fk_forecast_latest_building_id_buildings" and fk["options"].get("ondelete") == "CASCADE"
     uniques = {uq["name"] for uq in insp.get_unique_constraints("buildings")}
     assert "uq_buildings_gateway_token_hash" in uniques
+
+
+def _winners(session, building_id: str, start: datetime, end: datetime) -> list[tuple]:  # type: ignore[no-untyped-def]
+    return [(p.ts, p.issued_at, p.outdoor_temp_c, p.solar_w_m2)
+            for p in forecasts.get_forecast(session, building_id=building_id, start=start, end=end)]
+
+
+def _latest(session, building_id: str) -> list[tuple]:  # type: ignore[no-untyped-def]
+    t = ForecastLatest
+    stmt = (select(t.ts, t.issued_at, t.outdoor_temp_c, t.solar_w_m2)
+            .where(t.building_id == building_id).order_by(t.ts))
+    return [tuple(r) for r in session.execute(stmt)]
+
+
+def test_0004_backfills_forecast_latest_with_the_winners_and_goes_down_again(fresh_db_url: str) -> None:
+    """Forecast points stored before 0004 (several overlapping issues, out of order, two buildings): after the
+    upgrade forecast_latest holds exactly get_forecast's winners; the downgrade drops only the table, and the
+    upgrade after it backfills again."""
+    t0 = datetime(2024, 6, 1, tzinfo=UTC)
+    step = timedelta(minutes=15)
+    migrate.upgrade(fresh_db_url, "0003")
+    engine = make_engine(fresh_db_url)
+    try:
+        with make_sessionmaker(engine)() as session:
+            ids = [buildings.create(session, name=n, timezone="UTC")[0].id for n in ("a", "b")]
+            rows = []
+            for b, building_id in enumerate(ids):
+                # issues at hours 3, 0, 2, 1 (posted out of order), each 8 h from its hour, values per issue
+                for h in (3, 0, 2, 1):
+                    issued = t0 + timedelta(hours=h)
+                    rows += [{"building_id": building_id, "ts": issued + step * (k + 1), "issued_at": issued,
+                              "outdoor_temp_c": 10.0 * b + h + k / 100, "solar_w_m2": float(h * 100 + k),
+                              "created_at": t0} for k in range(32)]
+            session.execute(insert(ForecastPoint.__table__), rows)
+            session.commit()
+        assert "forecast_latest" not in inspect(engine).get_table_names()
+
+        migrate.upgrade(fresh_db_url)
+        assert migrate.is_at_head(engine)
+        end = t0 + timedelta(hours=12)
+        with make_sessionmaker(engine)() as session:
+            for building_id in ids:
+                expected = _winners(session, building_id, t0, end)
+                assert len(expected) == 44  # 00:15 .. 11:00
+                assert _latest(session, building_id) == expected
+                # 01:15 is issue 1's (the latest covering it), 03:15 onwards issue 3's
+                assert expected[4][1] == t0 + timedelta(hours=1) and expected[12][1] == t0 + timedelta(hours=3)
+                got = forecasts.winning_weather(session, building_id=building_id, start=t0, end=end)
+                assert [tuple(r) for r in got] == [(w[0], w[2], w[3]) for w in expected]
+
+        migrate.downgrade(fresh_db_url, "0003")
+        tables = set(inspect(engine).get_table_names())
+        assert "forecast_latest" not in tables and "forecast_points" in tables
+        with make_sessionmaker(engine)() as session:
+            assert session.query(ForecastPoint).count() == 2 * 4 * 32  # the points are untouched
+        migrate.upgrade(fresh_db_url)
+        with make_sessionmaker(engine)() as session:
+            for building_id in ids:
+                assert _latest(session, building_id) == _winners(session, building_id, t0, end)
+    finally:
+        engine.dispose()
