@@ -48,7 +48,7 @@ from service.domain.errors import ErrorDetail, InvalidInputError
 from service.domain.frames import frame_from_columns
 from service.storage.base import utcnow
 from service.storage.db import begin_write
-from service.storage.models import Building, Decision, ForecastPoint, ModelVersion, Reading
+from service.storage.models import Building, Decision, ForecastLatest, ModelVersion, Reading
 
 logger = logging.getLogger(__name__)
 
@@ -77,7 +77,7 @@ _CHAMPION_WHERE = (ModelVersion.building_id == bindparam("building_id"), ModelVe
 _WITH_READINGS = (
     select(ModelVersion.id).where(*_CHAMPION_WHERE).scalar_subquery().label("champion_id"),
     select(ModelVersion.version).where(*_CHAMPION_WHERE).scalar_subquery().label("champion_version"),
-    exists().where(ForecastPoint.building_id == bindparam("building_id"), ForecastPoint.ts > bindparam("at"))
+    exists().where(ForecastLatest.building_id == bindparam("building_id"), ForecastLatest.ts > bindparam("at"))
     .label("has_forecast"),
 )
 # Built once with bound parameters (SQLAlchemy's statement construction is ~0.1 ms per request).

@@ -82,9 +82,9 @@ def test_the_registry_champion_is_read_with_the_readings(client, make_building, 
     decide()  # steady state: the champion is loaded
     assert lookups == []  # never a separate champion query
     reads = [st for st in statements if "FROM readings" in st and "model_versions" in st]
-    assert len(reads) == 1 and "forecast_points" in reads[0], statements
+    assert len(reads) == 1 and "forecast_latest" in reads[0], statements
     others = [st for st in statements if st is not reads[0]]
-    assert not any("model_versions" in st or "forecast_points" in st for st in others), others
+    assert not any("model_versions" in st or "forecast_latest" in st or "forecast_points" in st for st in others), others
     with Session(engine) as s:  # a promotion (by another replica, say): the next decision serves v2
         from service.storage.models import ModelVersion
 
