@@ -96,11 +96,14 @@ class Settings(BaseSettings):
 
     # --- decisions -------------------------------------------------------------------------
     decision_max_reading_age_min: float = Field(default=30.0, gt=0)  # older latest reading -> fallback
-    decision_budget_ms: float = Field(default=500.0, gt=0)  # policy inference budget -> fallback
+    decision_budget_ms: float = Field(default=500.0, gt=0)  # decision budget -> fallback (the route holds it)
     # Loaded champions (control laws) kept per process, least recently used dropped. Each costs a few
     # MB and seconds to load (decisions fall back with model_loading meanwhile), so keep it at least
     # the number of buildings one replica serves.
     champion_cache_size: int = Field(default=64, gt=0)
+    # Decisions computed at once per process (the rest queue in arrival order): a decision is CPU work
+    # under the GIL, and many at once all finish late (README "Decision latency").
+    decision_concurrency: int = Field(default=2, gt=0)
 
     @field_validator("cors_origins", mode="before")
     @classmethod

@@ -335,3 +335,35 @@ def test_race_serves_exactly_one_answer() -> None:
     race = DecisionRace()
     assert race.expire() is None
     assert race.finish(policy) is policy  # type: ignore[arg-type]  # an earlier fallback (stale reading...) stands
+
+
+def test_decisions_at_once_are_bounded_by_the_setting(client, make_building, app) -> None:
+    """MODNN_DECISION_CONCURRENCY=1: two simultaneous requests plan one after the other, both answered."""
+    import concurrent.futures
+    import threading
+
+    app.state.deciding = threading.BoundedSemaphore(1)
+    active, peak, lock = [0], [0], threading.Lock()
+
+    def plan(_inputs):
+        with lock:
+            active[0] += 1
+            peak[0] = max(peak[0], active[0])
+        time.sleep(0.15)
+        with lock:
+            active[0] -= 1
+        return np.full(96, -500.0), np.full(96, 24.0)
+
+    app.state.champions = _cache(plan)
+    buildings = [make_building(name=f"b{i}") for i in range(2)]
+    for b in buildings:
+        _post_day(client, b)
+        _decide(client, b)  # the champion loaded
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        bodies = [f.result().json() for f in [pool.submit(_decide, client, b) for b in buildings]]
+    assert [body["source"] for body in bodies] == ["policy", "policy"]
+    assert peak[0] == 1
+    app.state.deciding = threading.BoundedSemaphore(2)
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        bodies = [f.result().json() for f in [pool.submit(_decide, client, b) for b in buildings]]
+    assert peak[0] == 2  # the bound, not something else, kept them apart
