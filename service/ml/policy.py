@@ -231,24 +231,36 @@ def policy_inputs(w: Windows, upper_c: np.ndarray, price: np.ndarray, cfg: Polic
     return np.concatenate(parts, axis=1)
 
 
-def plan_windows_with(w: Windows, cfg: PolicyConfig, sc, u_max_w: float, *, net: nn.Module,
+def plan_windows_with(w: Windows, cfg: PolicyConfig, sc, u_max_w: float, *,
+                      fraction: Callable[[np.ndarray], np.ndarray],
                       predict: Callable[[Windows], np.ndarray], upper_c=None, price=None,
                       ) -> tuple[np.ndarray, np.ndarray]:
-    """Plans (B, F) W of ``net`` for windows ``w`` and ``predict``'s temperatures (B, F) degC under them.
+    """Plans (B, F) W of the control law for windows ``w`` and ``predict``'s temperatures (B, F) degC under them.
 
     The one statement of serving a plan: the band and price per step (``upper_c`` / ``price``: optional
-    (F,) overrides), the policy's inputs, ``u = -u_max * fraction``. TrainedPolicy and the decision
-    path's ServingPlanner (service.ml.serving) differ only in ``net`` and ``predict``.
+    (F,) overrides), the policy's inputs, ``u = -u_max * fraction(inputs)``. TrainedPolicy and the
+    decision path's ServingPlanner (service.ml.serving) differ only in ``fraction`` (the network: torch
+    here, :func:`torch_fraction`; float64 numpy there) and ``predict``.
     """
-    up, pr = comfort_and_price(w, cfg)
-    up = up if upper_c is None else np.broadcast_to(np.asarray(upper_c, float), up.shape)
-    pr = pr if price is None else np.broadcast_to(np.asarray(price, float), pr.shape)
+    if upper_c is None or price is None:
+        up, pr = comfort_and_price(w, cfg)
+    shape = w.fut_u.shape
+    up = up if upper_c is None else np.broadcast_to(np.asarray(upper_c, float), shape)
+    pr = pr if price is None else np.broadcast_to(np.asarray(price, float), shape)
     x = policy_inputs(w, up, pr, cfg, sc.temp_center_c, sc.temp_scale_c)
-    dtype = next(net.parameters()).dtype
-    with torch.inference_mode():
-        frac = net(torch.as_tensor(x, dtype=dtype)).double().numpy()
-    u_w = -u_max_w * frac
+    u_w = -u_max_w * fraction(x)
     return u_w, predict(w.with_u(sc.u(u_w)))
+
+
+def torch_fraction(net: nn.Module) -> Callable[[np.ndarray], np.ndarray]:
+    """``net``'s fraction of u_max (B, F) for policy inputs (B, n) as float64, run in the net's own dtype."""
+    dtype = next(net.parameters()).dtype
+
+    def fraction(x: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            return net(torch.as_tensor(x, dtype=dtype)).double().numpy()
+
+    return fraction
 
 
 @dataclass
@@ -272,7 +284,7 @@ class TrainedPolicy:
 
     def plan_windows(self, w: Windows, upper_c=None, price=None) -> tuple[np.ndarray, np.ndarray]:
         """Plans (B, F) W and the model's predicted temperatures (B, F) degC for windows ``w``."""
-        return plan_windows_with(w, self.config, self.model.scalers, self.u_max_w, net=self.net,
+        return plan_windows_with(w, self.config, self.model.scalers, self.u_max_w, fraction=torch_fraction(self.net),
                                  predict=self.model.predict_windows, upper_c=upper_c, price=price)
 
     def plan(self, history: ReadingsFrame, *, outdoor_temp_c, solar_w_m2, occupancy, upper_c=None,

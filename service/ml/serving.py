@@ -69,7 +69,7 @@ from torch import nn
 from service.ml import metrics as M
 from service.ml.data import ReadingsFrame, Windows
 from service.ml.models import N_EXT, N_INT, ModNN
-from service.ml.policy import TrainedPolicy, plan_windows_with
+from service.ml.policy import PolicyNet, TrainedPolicy, plan_windows_with, torch_fraction
 
 log = logging.getLogger(__name__)
 
@@ -346,6 +346,44 @@ def _softplus(x: np.ndarray) -> np.ndarray:
     return np.where(x > 20.0, x, np.log1p(np.exp(np.minimum(x, 20.0))))
 
 
+class NumpyMLP:
+    """PolicyNet's ``sigmoid(L3(tanh(L2(tanh(L1(x))))))`` in float64 numpy from its (float32) weights.
+
+    The reference runs it in float32 torch; float64 here differs from it by float32 rounding only
+    (~1e-7 of u_max, far inside the planner's tolerance; tests/ml/test_serving.py).
+    """
+
+    def __init__(self, layers: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        self.layers = [(np.ascontiguousarray(w.T), b) for w, b in layers]  # (in, out), (out,)
+
+    @classmethod
+    def of(cls, net: nn.Module) -> NumpyMLP | None:
+        """The numpy copy of ``net`` if it is a PolicyNet of Linear/Tanh layers, else None."""
+        if not isinstance(net, PolicyNet):
+            return None
+        mods = list(net.net)
+        if len(mods) % 2 != 1 or not all(isinstance(m, nn.Linear) for m in mods[::2]) or not all(
+            isinstance(m, nn.Tanh) for m in mods[1::2]
+        ):
+            return None
+        return cls([(m.weight.detach().double().numpy(), m.bias.detach().double().numpy()) for m in mods[::2]])
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        h = np.asarray(x, dtype=np.float64)
+        last = len(self.layers) - 1
+        for i, (w_t, b) in enumerate(self.layers):
+            h = h @ w_t
+            h += b
+            if i < last:
+                np.tanh(h, out=h)
+        # sigmoid(h) = (1 + tanh(h / 2)) / 2: one ufunc, no overflow for large |h|
+        h *= 0.5
+        np.tanh(h, out=h)
+        h += 1.0
+        h *= 0.5
+        return h
+
+
 class FastModNN:
     """Evaluation-only ModNN in float64 numpy: merged GRUs, cached envelope responses (same math as forward).
 
@@ -467,6 +505,9 @@ class ServingPlanner:
         net = copy.deepcopy(policy.net)
         self.net_dtype = next(net.parameters()).dtype  # the reference runs the net in its own dtype (float32)
         self.net = _frozen(net, self.net_dtype)
+        # The network as float64 numpy from its weights (NumpyMLP) when it is the plain MLP PolicyNet is:
+        # three products and three ufuncs against ~0.4 ms of torch module calls at batch 1.
+        self.fraction = NumpyMLP.of(self.net) or torch_fraction(self.net)
         self.model: FastModNN | _Reference
         self.fast = isinstance(tm.model, ModNN)
         if self.fast:
@@ -507,7 +548,7 @@ class ServingPlanner:
     def plan_windows(self, w: Windows, upper_c=None, price=None) -> tuple[np.ndarray, np.ndarray]:
         """(plans (B, F) W, predicted temperatures (B, F) degC), as TrainedPolicy.plan_windows."""
         _use_serving_threads()
-        return plan_windows_with(w, self.config, self.scalers, self.u_max_w, net=self.net,
+        return plan_windows_with(w, self.config, self.scalers, self.u_max_w, fraction=self.fraction,
                                  predict=self.predict_windows, upper_c=upper_c, price=price)
 
     def plan(self, history: ReadingsFrame, *, outdoor_temp_c, solar_w_m2, occupancy, upper_c=None,

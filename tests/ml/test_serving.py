@@ -241,3 +241,23 @@ def test_serving_uses_one_intra_op_thread_in_any_thread(planner, rc_frame):
 
     with concurrent.futures.ThreadPoolExecutor(1) as pool:
         assert pool.submit(run).result() == 1
+
+
+def test_the_policy_net_runs_as_numpy_and_equals_torch(planner, policy):
+    """The planner's control-law network is the float64 numpy copy (NumpyMLP); it gives torch's
+    float32 answer to float32 rounding, over inputs of the scale the service sees and saturating ones."""
+    from service.ml.policy import torch_fraction
+
+    assert isinstance(planner.fraction, serving.NumpyMLP)
+    n_in = policy.net.net[0].in_features
+    rng = np.random.default_rng(3)
+    for scale in (0.5, 3.0, 50.0):
+        x = rng.normal(0.0, scale, (5, n_in))
+        got, want = planner.fraction(x), torch_fraction(policy.net)(x)
+        assert got.shape == want.shape == (5, policy.net.net[-1].out_features)
+        assert np.abs(got - want).max() < 1e-5
+        assert np.all((got >= 0.0) & (got <= 1.0))
+
+
+def test_a_net_that_is_not_the_plain_mlp_stays_in_torch():
+    assert serving.NumpyMLP.of(torch.nn.Sequential(torch.nn.Linear(3, 2))) is None
