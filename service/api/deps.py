@@ -88,7 +88,9 @@ def get_principal(
     return principal
 
 
-def resolve_token(session: Session, *, token: str, admin_token: str) -> tuple[Principal, Building | None]:
+def resolve_token(
+    session: Session, *, token: str, admin_token: str, plain: bool = False
+) -> tuple[Principal, Building | None]:
     """The one statement of who a bearer token is: (the admin, None) or (a gateway, its building).
 
     401 if missing, 403 if unknown (constant-time comparison with the admin token; a gateway token is
@@ -98,7 +100,7 @@ def resolve_token(session: Session, *, token: str, admin_token: str) -> tuple[Pr
         raise AuthenticationRequiredError("missing bearer token: send 'Authorization: Bearer <token>'")
     if tokens_equal(token, admin_token):
         return Principal(role="admin"), None
-    building = buildings.get_by_gateway_token(session, token=token)
+    building = buildings.get_by_gateway_token(session, token=token, plain=plain)
     if building is None:
         raise PermissionDeniedError("unknown token")
     return Principal(role="gateway", building_id=building.id), building
@@ -135,15 +137,18 @@ def get_accessible_building(
 BuildingAccessDep = Annotated[Building, Depends(get_accessible_building)]
 
 
-def authorize_building(session: Session, *, token: str, admin_token: str, building_id: str) -> Building:
+def authorize_building(
+    session: Session, *, token: str, admin_token: str, building_id: str, plain: bool = False
+) -> Building:
     """Return the path building if ``token`` may use it (every building route and the decision's).
 
     401 and 403 as :func:`resolve_token` (an unknown token is 403), 403 for another building's
     gateway (the same answer whether or not the path building exists: a gateway learns nothing
     about others), 404 for the admin if it does not exist. A gateway token costs one query: the
-    building found by the token's hash IS the path building.
+    building found by the token's hash IS the path building. ``plain``: a gateway's building comes
+    back as its read-only row (``buildings.get_by_gateway_token``), for a caller that only reads it.
     """
-    principal, building = resolve_token(session, token=token, admin_token=admin_token)
+    principal, building = resolve_token(session, token=token, admin_token=admin_token, plain=plain)
     if principal.is_admin:
         return buildings.get(session, building_id=building_id)
     assert building is not None

@@ -123,19 +123,26 @@ def get_all(session: Session, *, limit: int = 100, offset: int = 0) -> Sequence[
 # Built once with a bound parameter: every gateway request runs it (building the statement per
 # request was ~0.05 ms of SQLAlchemy construction).
 _BY_TOKEN_HASH = select(Building).where(Building.gateway_token_hash == bindparam("token_hash"))
+_ROW_BY_TOKEN_HASH = select(*Building.__table__.c).where(Building.gateway_token_hash == bindparam("token_hash"))
 
 
-def get_by_gateway_token(session: Session, *, token: str) -> Building | None:
+def get_by_gateway_token(session: Session, *, token: str, plain: bool = False) -> Building | None:
     """Return the building whose gateway token this is, or None (one indexed query, no cache).
 
     No cache on purpose: a token whose building row changed or went away is refused on the next
-    request, not after a TTL.
+    request, not after a TTL. ``plain``: the building's row (every column, read-only, attribute access
+    like a Building) through Core instead of an ORM object: 39 against 165 us (SQLite, measured),
+    for the decision's hot path, which only reads it.
     """
     token_hash = hash_token(token)
-    building = session.scalars(_BY_TOKEN_HASH, {"token_hash": token_hash}).first()
+    params = {"token_hash": token_hash}
+    building = (
+        session.connection().execute(_ROW_BY_TOKEN_HASH, params).first() if plain
+        else session.scalars(_BY_TOKEN_HASH, params).first()
+    )
     if building is None or not tokens_equal(token_hash, building.gateway_token_hash):
         return None
-    return building
+    return building  # type: ignore[return-value]  # a Row of every Building column when plain
 
 
 def comfort_of(building: Building) -> ComfortBand:

@@ -138,7 +138,8 @@ def serve_decision(
     # its fallback as soon as it has read the latest reading (DecisionRace).
     with deciding, sessionmaker() as session:
         building = authorize_building(
-            session, token=token, admin_token=settings.admin_token.get_secret_value(), building_id=building_id
+            session, token=token, admin_token=settings.admin_token.get_secret_value(), building_id=building_id,
+            plain=True,
         )
         at_utc = decisions.check_decision_time(parse_at(at))
         result = decisions.decide(
