@@ -133,6 +133,19 @@ def _latencies(
         return [x for part in pool.map(client_loop, range(clients)) for x in part]
 
 
+def _server_seconds(http: httpx.Client, route: str) -> tuple[float, float]:
+    """(sum of seconds, count) the server's own request timer (GET /metrics) holds for GET ``route``:
+    the time from the first middleware to the last byte handed to the socket, without the client's."""
+    total = count = 0.0
+    for line in http.get("/metrics").text.splitlines():
+        if line.startswith("modnn_http_request_duration_seconds_") and 'method="GET"' in line and f'route="{route}"' in line:
+            if line.startswith("modnn_http_request_duration_seconds_sum"):
+                total = float(line.split()[-1])
+            elif line.startswith("modnn_http_request_duration_seconds_count"):
+                count = float(line.split()[-1])
+    return total, count
+
+
 def _pct(xs: list[float], q: float) -> float:
     xs = sorted(xs)
     return xs[min(len(xs) - 1, int(round(q * (len(xs) - 1))))]
@@ -149,8 +162,12 @@ def bench(database_url: str, rows: list[dict], *, requests: int) -> dict:
                 n = requests if clients == 1 else max(requests // 4, 20)
                 load = os.getloadavg()[0]
                 served: list[str] = []
+                s0, c0 = _server_seconds(http, "/v1/buildings/{building_id}/decision")
                 dec = _latencies(server.base, f"/v1/buildings/{bid}/decision", {"at": at}, gw, clients, n, served)
+                s1, c1 = _server_seconds(http, "/v1/buildings/{building_id}/decision")
+                h0, hc0 = _server_seconds(http, "/healthz")
                 triv = _latencies(server.base, "/healthz", {}, {}, clients, n)
+                h1, hc1 = _server_seconds(http, "/healthz")
                 sources.add(http.get(f"/v1/buildings/{bid}/decision", params={"at": at}, headers=gw).json()["source"])
                 result[f"{clients}_clients"] = {
                     "decision_p50_ms": round(statistics.median(dec), 2),
@@ -158,6 +175,9 @@ def bench(database_url: str, rows: list[dict], *, requests: int) -> dict:
                     "healthz_p50_ms": round(statistics.median(triv), 2),
                     "healthz_p99_ms": round(_pct(triv, 0.99), 2),
                     "ratio_p50": round(statistics.median(dec) / statistics.median(triv), 1),
+                    # the server's own timer (first middleware to last byte sent), mean over the requests
+                    "server_decision_mean_ms": round((s1 - s0) / max(c1 - c0, 1) * 1000, 2),
+                    "server_healthz_mean_ms": round((h1 - h0) / max(hc1 - hc0, 1) * 1000, 3),
                     "requests": len(dec),
                     "fallbacks": sum(s != "policy" for s in served),
                     "load_avg_1m": round(load, 2),
@@ -193,14 +213,15 @@ def main(argv: list[str] | None = None) -> int:
                     name = url.rsplit("/", 1)[1]
                     with psycopg.connect(conninfo, autocommit=True) as conn:
                         conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
-    print("\n| backend | clients | decision p50 ms | decision p99 ms | /healthz p50 ms | ratio p50 | fallbacks | "
-          "load avg 1 min |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("\n| backend | clients | decision p50 ms | decision p99 ms | /healthz p50 ms | ratio p50 | "
+          "server mean ms (decision / healthz) | fallbacks | load avg 1 min |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for backend, res in summary.items():
         for clients in (1, 16):
             r = res[f"{clients}_clients"]
             print(f"| {backend} | {clients} | {r['decision_p50_ms']} | {r['decision_p99_ms']} | {r['healthz_p50_ms']} | "
-                  f"{r['ratio_p50']} | {r['fallbacks']}/{r['requests']} | {r['load_avg_1m']} |")
+                  f"{r['ratio_p50']} | {r['server_decision_mean_ms']} / {r['server_healthz_mean_ms']} | "
+                  f"{r['fallbacks']}/{r['requests']} | {r['load_avg_1m']} |")
     if args.json:
         Path(args.json).write_text(json.dumps(summary, indent=2))
     return 0

@@ -137,8 +137,10 @@ def _fmt(x: Any, digits: int = 1) -> str:
 
 
 def _decision_extra(r: dict[str, Any]) -> str:
-    """The fallback count and load average a decision_bench row carries (newer runs record them)."""
+    """The server's own mean time, fallback count and load average a decision_bench row carries (newer runs)."""
     extra = ""
+    if r.get("server_decision_mean_ms") is not None:
+        extra += f"; server {r['server_decision_mean_ms']} ms mean"
     if r.get("fallbacks") is not None:
         extra += f"; {r['fallbacks']} of {r.get('requests', '?')} fallback"
     if r.get("load_avg_1m") is not None:

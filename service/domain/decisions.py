@@ -16,10 +16,12 @@ building at time T" has an answer.
 
 from __future__ import annotations
 
+import bisect
 import concurrent.futures
 import datetime as dt
 import logging
 import math
+import operator
 import threading
 import time
 from collections import OrderedDict
@@ -30,7 +32,7 @@ from typing import Any, NamedTuple
 from zoneinfo import ZoneInfo
 
 import numpy as np
-from sqlalchemy import bindparam, exists, select, text
+from sqlalchemy import bindparam, cast, func, literal, null, select, text, union_all
 from sqlalchemy.dialects.postgresql import insert as postgresql_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
@@ -68,25 +70,35 @@ _READING_COLUMNS = (
 )
 _NUMERIC = tuple(c.key for c in _READING_COLUMNS[1:])  # the frame's numeric columns, in the query's order
 ReadingRow = Any  # a Row of _READING_COLUMNS (or a Reading): .ts, .zone_temp_c, ... as in the table
-# Read with the readings, in the same round trip (each row carries them): the champion's model
-# version id and number (the row ChampionCache's registry lookup, champion_ref, reads: at most one
-# per building, a partial unique index), and whether the building has any forecast point after ``at``
-# (if not, the forecast query of the horizon is skipped: it could only find nothing). Separate
-# queries cost 0.06 + 0.06 ms on SQLite and ~0.15 + 0.3 ms on Postgres per decision (measured).
+# Read with the readings, in the same statement: the champion's model version id and number (the row
+# ChampionCache's registry lookup, champion_ref, reads: at most one per building, a partial unique
+# index) on each reading row, and the horizon's winning forecast points (forecast_latest) as rows of
+# their own (``kind`` 1, the weather in the reading columns of the same name, the rest NULL). One
+# statement instead of three: a Postgres round trip after an idle gap costs ~0.3 ms on this machine,
+# and each statement ~0.1 ms of SQLAlchemy (measured).
+FORECAST_STEPS_READ = 96  # the horizon read with the readings; a longer model horizon reads the rest apart
 _CHAMPION_WHERE = (ModelVersion.building_id == bindparam("building_id"), ModelVersion.status == "champion")
-_WITH_READINGS = (
+_READINGS_PART = select(
+    literal(0).label("kind"),
+    *_READING_COLUMNS,
     select(ModelVersion.id).where(*_CHAMPION_WHERE).scalar_subquery().label("champion_id"),
     select(ModelVersion.version).where(*_CHAMPION_WHERE).scalar_subquery().label("champion_version"),
-    exists().where(ForecastLatest.building_id == bindparam("building_id"), ForecastLatest.ts > bindparam("at"))
-    .label("has_forecast"),
+).where(Reading.building_id == bindparam("building_id"), Reading.ts > bindparam("since"), Reading.ts <= bindparam("at"))
+_FORECAST_PART = select(
+    literal(1),
+    ForecastLatest.ts,
+    null(),
+    ForecastLatest.outdoor_temp_c,
+    ForecastLatest.solar_w_m2,
+    null(), null(), null(), null(), null(),
+).where(
+    ForecastLatest.building_id == bindparam("building_id"),
+    ForecastLatest.ts > bindparam("at"),
+    ForecastLatest.ts <= bindparam("forecast_end"),
 )
 # Built once with bound parameters (SQLAlchemy's statement construction is ~0.1 ms per request).
-_RECENT_READINGS = (
-    select(*_READING_COLUMNS, *_WITH_READINGS)
-    .where(Reading.building_id == bindparam("building_id"), Reading.ts > bindparam("since"),
-           Reading.ts <= bindparam("at"))
-    .order_by(Reading.ts)
-)
+_RECENT_READINGS = union_all(_READINGS_PART, _FORECAST_PART).order_by(text("1"), text("2"))
+_KIND = operator.itemgetter(0)
 
 
 class FallbackReason:
@@ -403,15 +415,19 @@ def _horizon_inputs(
     occupancy_prob: np.ndarray,
     history_steps: int,
     horizon_steps: int,
-    has_forecast: bool = True,
+    points: Sequence[Any] | None = None,
 ) -> HorizonInputs | str:
-    """Assemble the control law's inputs, or return a fallback reason if something is missing."""
+    """Assemble the control law's inputs, or return a fallback reason if something is missing.
+
+    ``points``: the winning forecast rows (.ts, .outdoor_temp_c, .solar_w_m2) of the first
+    ``FORECAST_STEPS_READ`` steps after ``at``, read with the readings; None: read the horizon here.
+    """
     tz = ZoneInfo(building.timezone)
     n_hist = min(history_steps, len(rows))
-    # The rows as columns, once: epoch seconds and the numeric columns (in _READING_COLUMNS order).
+    # The rows as columns, once: epoch seconds and the numeric columns (kind, then _READING_COLUMNS order).
     columns = list(zip(*rows, strict=True))
-    secs = np.array([ts.timestamp() for ts in columns[0]], dtype=np.float64).astype(np.int64)
-    values = dict(zip(_NUMERIC, np.array(columns[1 : 1 + len(_NUMERIC)], dtype=np.float64), strict=True))
+    secs = np.array([ts.timestamp() for ts in columns[1]], dtype=np.float64).astype(np.int64)
+    values = dict(zip(_NUMERIC, np.array(columns[2 : 2 + len(_NUMERIC)], dtype=np.float64), strict=True))
     step_s = int(STEP.total_seconds())
     if n_hist < history_steps or int(secs[-1] - secs[-n_hist]) != step_s * (history_steps - 1):
         return (
@@ -423,19 +439,17 @@ def _horizon_inputs(
     at_s = int(at.timestamp())
 
     # Weather: the latest forecast issue per step, else the documented persistence forecast.
-    # ``has_forecast`` False: the building has no forecast point after ``at`` at all (read with the readings).
     temp, solar = fc.persistence_from_arrays(at_s, secs, values["outdoor_temp_c"], values["solar_w_m2"], horizon_steps)
     covered = 0
-    if has_forecast:
+    if points is None or horizon_steps > FORECAST_STEPS_READ:
         points = forecasts_domain.winning_weather(session, building_id=building.id, start=ends[0], end=ends[-1] + STEP)
-        if points:
-            p_ts, p_temp, p_solar = zip(*points, strict=True)
-            offset = np.array([ts.timestamp() for ts in p_ts], dtype=np.float64) - at_s
-            k = (offset // step_s).astype(np.int64) - 1
-            hit = (k >= 0) & (k < horizon_steps) & (offset == (k + 1) * step_s)
-            temp[k[hit]] = np.asarray(p_temp, dtype=np.float64)[hit]
-            solar[k[hit]] = np.asarray(p_solar, dtype=np.float64)[hit]
-            covered = int(hit.sum())
+    if points:
+        offset = np.array([p.ts.timestamp() for p in points], dtype=np.float64) - at_s
+        k = (offset // step_s).astype(np.int64) - 1
+        hit = (k >= 0) & (k < horizon_steps) & (offset == (k + 1) * step_s)
+        temp[k[hit]] = np.array([p.outdoor_temp_c for p in points], dtype=np.float64)[hit]
+        solar[k[hit]] = np.array([p.solar_w_m2 for p in points], dtype=np.float64)[hit]
+        covered = int(hit.sum())
     source = "forecast" if covered == len(ends) else ("persistence" if covered == 0 else "mixed")
 
     # Occupancy: a learned typical day over the lookback, conservative about arrivals.
@@ -479,7 +493,12 @@ def decide(
     since = at - RECENT
     # Core, not the ORM session: plain rows either way, without the ORM's statement handling
     # (0.85 -> 0.64 ms for the day's 96 rows on SQLite, measured).
-    rows = session.connection().execute(_RECENT_READINGS, {"building_id": building.id, "since": since, "at": at}).all()
+    both = session.connection().execute(
+        _RECENT_READINGS,
+        {"building_id": building.id, "since": since, "at": at, "forecast_end": at + STEP * FORECAST_STEPS_READ},
+    ).all()
+    n_readings = bisect.bisect_left(both, 1, key=_KIND)  # ordered by kind (0 readings, 1 forecasts), then ts
+    rows, points = both[:n_readings], both[n_readings:]
     latest = rows[-1] if rows else None
     setpoint = _active_setpoint(building, latest)
 
@@ -513,7 +532,7 @@ def decide(
         occupancy_prob=typical_days.get(session, building_id=building.id, tz=ZoneInfo(building.timezone), at=at),
         history_steps=controller.history_steps,
         horizon_steps=controller.horizon_steps,
-        has_forecast=bool(latest.has_forecast),
+        points=points,
     )
     if isinstance(inputs, str):
         return fallback(inputs)
@@ -593,14 +612,24 @@ def record(session: Session, *, decision: DecisionResult) -> None:
         "reason": decision.reason[:500],
     }
     dialect = session.get_bind().dialect.name
-    if dialect == "postgresql":
-        # This transaction only: the commit does not wait for the WAL flush (3.2 ms of a 5.6 ms decision
-        # on this machine's disk, measured). The same durability as the SQLite default (WAL with
-        # synchronous=NORMAL): a server crash or power loss may lose the last few hundred ms of decision
-        # records (the building got its answer), never corrupt; every other write stays synchronous.
-        session.execute(_ASYNC_COMMIT)
+    # On Postgres the upsert itself turns synchronous_commit off for its transaction (set_config(...,
+    # true) in its SELECT; no SET LOCAL round trip): the commit does not wait for the WAL flush (3.2 ms
+    # of a 5.6 ms decision on this machine's disk, measured). The same durability as the SQLite default
+    # (WAL with synchronous=NORMAL): a server crash or power loss may lose the last few hundred ms of
+    # decision records (the building got its answer), never corrupt; every other write stays synchronous.
     session.execute(_upsert_statement(dialect), values)
     session.commit()
+
+
+def begin_decision(session: Session) -> None:
+    """Start a decision's session: on Postgres in autocommit, so its reads need no BEGIN and COMMIT and
+    its record is one statement, its own transaction (three round trips fewer: ~0.8 ms of a decision on
+    this machine, where a round trip after an idle gap costs ~0.3 ms, measured). The reads then see
+    committed data statement by statement, which a decision does not mind: the readings, the champion
+    and the any-forecast flag come in one statement. On SQLite nothing changes (its transactions are
+    in-process calls, and ``begin_write`` orders its writers)."""
+    if session.get_bind().dialect.name == "postgresql":
+        session.connection(execution_options={"isolation_level": "AUTOCOMMIT"})
 
 
 _DECISION_VALUES = (
@@ -608,7 +637,6 @@ _DECISION_VALUES = (
     "reason",
 )
 _UPSERTS: dict[str, Any] = {}
-_ASYNC_COMMIT = text("SET LOCAL synchronous_commit = off")
 
 
 def _upsert_statement(dialect: str) -> Any:
@@ -616,8 +644,15 @@ def _upsert_statement(dialect: str) -> Any:
     ``.values(...)`` and ``excluded`` cost ~0.1 ms of SQLAlchemy construction per decision)."""
     stmt = _UPSERTS.get(dialect)
     if stmt is None:
-        insert = postgresql_insert if dialect == "postgresql" else sqlite_insert
-        base = insert(Decision.__table__)
+        table = Decision.__table__
+        if dialect == "postgresql":
+            # INSERT ... SELECT <the values> FROM (SELECT set_config('synchronous_commit', 'off', true)):
+            # the setting holds for this statement's transaction only (tests/decisions/test_record.py).
+            async_commit = select(func.set_config("synchronous_commit", "off", True).label("async_commit")).subquery()
+            values = select(*(cast(bindparam(k, type_=table.c[k].type), table.c[k].type) for k in _DECISION_VALUES))
+            base = postgresql_insert(table).from_select(list(_DECISION_VALUES), values.select_from(async_commit))
+        else:
+            base = sqlite_insert(table)
         stmt = _UPSERTS[dialect] = base.on_conflict_do_update(
             index_elements=[Decision.building_id, Decision.ts],
             set_={k: base.excluded[k] for k in _DECISION_VALUES if k not in ("building_id", "ts")},

@@ -23,7 +23,7 @@ def _cache(plan=None, *, fail: Exception | None = None, version: int = 3, **cont
     def loader(_mv_id):
         if fail is not None:
             raise fail
-        return Controller(version=version, history_steps=48, horizon_steps=96, plan=plan, **controller)
+        return Controller(version=version, plan=plan, **{"history_steps": 48, "horizon_steps": 96, **controller})
 
     return ChampionCache(lookup=lambda _s, _b: (42, version), loader=loader)
 
@@ -220,6 +220,30 @@ def test_the_latest_forecast_issue_wins_and_a_partial_one_is_mixed(client, make_
     assert (temp[10:] == 21.0).all()  # persistence: yesterday's reading
     assert seen["inputs"].forecast_source == "mixed"
     assert body["reason"].endswith("(weather: mixed)")
+
+
+def test_a_horizon_longer_than_the_read_with_the_readings_still_gets_every_forecast(client, make_building, app) -> None:
+    """The decision reads FORECAST_STEPS_READ forecast steps with its readings; a model with a longer
+    horizon gets the rest from its own read, the same winners."""
+    from service.domain.decisions import FORECAST_STEPS_READ
+
+    seen = {}
+    steps = FORECAST_STEPS_READ + 4
+
+    def plan(inputs):
+        seen["inputs"] = inputs
+        return np.zeros(steps), np.full(steps, 24.0)
+
+    app.state.champions = _cache(plan, horizon_steps=steps)
+    b = make_building()
+    _post_day(client, b, outdoor_temp_c=21.0)
+    points = [{"timestamp": (AT + timedelta(minutes=15 * (k + 1))).isoformat(), "outdoor_temp_c": 30.0 + k / 10,
+               "solar_w_m2": 1.0} for k in range(steps)]
+    r = client.post(b.url("/forecasts"), json={"issued_at": AT.isoformat(), "points": points}, headers=b.headers)
+    assert r.status_code in (200, 201), r.text
+    body = _decide(client, b).json()
+    assert body["source"] == "policy" and body["reason"].endswith("(weather: forecast)"), body["reason"]
+    np.testing.assert_allclose(seen["inputs"].outdoor_temp_c, [30.0 + k / 10 for k in range(steps)])
 
 
 def test_decisions_are_recorded_once_per_interval(client, make_building, app) -> None:

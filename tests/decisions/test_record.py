@@ -29,6 +29,45 @@ def test_record_upserts_and_keeps_other_transactions_synchronous(make_building, 
         stored = decisions.get_all(session, building_id=b.id)
         assert [(d.hvac_power_w, d.source) for d in stored] == [(-500.0, "fallback")]
         if backend == "postgres":
-            # SET LOCAL ended with the record's transaction: the next one commits synchronously again.
+            # set_config(..., true) ended with the record's transaction: the next one commits synchronously.
             assert session.execute(text("SHOW synchronous_commit")).scalar() == "on"
             session.rollback()
+
+
+def test_the_postgres_upsert_turns_synchronous_commit_off_for_its_own_transaction(make_building, app, backend) -> None:
+    if backend != "postgres":
+        return
+    b = make_building()
+    values = {
+        "building_id": b.id, "ts": AT, "served_at": AT, "source": "policy", "model_version": None,
+        "supply_airflow_m3s": 0.1, "setpoint_c": 24.0, "hvac_power_w": -100.0, "reason": "x",
+    }
+    with app.state.sessionmaker() as session:
+        assert session.execute(text("SHOW synchronous_commit")).scalar() == "on"
+        session.execute(decisions._upsert_statement("postgresql"), values)
+        assert session.execute(text("SHOW synchronous_commit")).scalar() == "off"  # this transaction
+        session.commit()
+        assert session.execute(text("SHOW synchronous_commit")).scalar() == "on"  # the next one
+        assert [d.model_version for d in decisions.get_all(session, building_id=b.id)] == [None]
+
+
+def test_a_decision_session_on_postgres_is_autocommit(make_building, app, backend) -> None:
+    """The decision's reads need no BEGIN/COMMIT on Postgres, and its record is its own transaction:
+    written and visible to another session without a commit call; the pool connection goes back to
+    transactions afterwards."""
+    b = make_building()
+    with app.state.sessionmaker() as session:
+        decisions.begin_decision(session)
+        session.execute(decisions._upsert_statement(session.get_bind().dialect.name), {
+            "building_id": b.id, "ts": AT, "served_at": AT, "source": "fallback", "model_version": None,
+            "supply_airflow_m3s": 0.0, "setpoint_c": 24.0, "hvac_power_w": 0.0, "reason": "r",
+        })
+        if backend == "postgres":
+            with app.state.sessionmaker() as other:  # no commit yet: autocommit wrote it already
+                assert [d.source for d in decisions.get_all(other, building_id=b.id)] == ["fallback"]
+        session.commit()
+    with app.state.sessionmaker() as session:
+        session.execute(text("SELECT 1"))
+        assert session.in_transaction()
+        if backend == "postgres":
+            assert session.connection().connection.dbapi_connection.autocommit is False

@@ -137,6 +137,7 @@ def serve_decision(
     # 1200 fell back; two at a time: p99 246-304 ms, none; measured). One queued past its budget gets
     # its fallback as soon as it has read the latest reading (DecisionRace).
     with deciding, sessionmaker() as session:
+        decisions.begin_decision(session)
         building = authorize_building(
             session, token=token, admin_token=settings.admin_token.get_secret_value(), building_id=building_id,
             plain=True,
