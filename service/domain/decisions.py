@@ -91,11 +91,7 @@ _FORECAST_PART = select(
     ForecastLatest.outdoor_temp_c,
     ForecastLatest.solar_w_m2,
     null(), null(), null(), null(), null(),
-).where(
-    ForecastLatest.building_id == bindparam("building_id"),
-    ForecastLatest.ts > bindparam("at"),
-    ForecastLatest.ts <= bindparam("forecast_end"),
-)
+).where(*forecasts_domain.LATEST_WEATHER_WHERE)
 # Built once with bound parameters (SQLAlchemy's statement construction is ~0.1 ms per request).
 _RECENT_READINGS = union_all(_READINGS_PART, _FORECAST_PART).order_by(text("1"), text("2"))
 _KIND = operator.itemgetter(0)
@@ -152,7 +148,7 @@ class HorizonInputs:
     comfort_upper_c: np.ndarray  # active upper bound per step, degC
     price: np.ndarray  # relative energy price per step
     forecast_source: str  # "forecast" | "persistence" | "mixed"
-    ends: list[dt.datetime] = field(default_factory=list)  # the steps' interval ends (fc.horizon_timestamps)
+    ends: list[dt.datetime]  # the steps' interval ends (fc.horizon_timestamps)
 
 
 class Controller:
@@ -481,21 +477,21 @@ def decide(
     typical_days: TypicalDayCache,
     max_reading_age: dt.timedelta,
     budget_s: float,
-    race: DecisionRace | None = None,
+    race: DecisionRace,
 ) -> DecisionResult:
     """Decide the interval starting at ``at`` (UTC), falling back to the on-off rule when needed.
 
-    The control law runs in the calling thread. The budget is the caller's to hold (``race``: the
-    API route answers with the offered fallback when it runs out); ``budget_s`` bounds the wait for a
-    champion that is loading, to ``_LOAD_WAIT_SHARE`` of it.
+    The control law runs in the calling thread. The budget is the caller's to hold with ``race``
+    (the API route answers with the offered fallback when it runs out); ``budget_s`` bounds the wait
+    for a champion that is loading, to ``_LOAD_WAIT_SHARE`` of it.
     """
     deadline = time.monotonic() + budget_s * _LOAD_WAIT_SHARE
     since = at - RECENT
-    # Core, not the ORM session: plain rows either way, without the ORM's statement handling
-    # (0.85 -> 0.64 ms for the day's 96 rows on SQLite, measured).
+    # One statement (readings with the champion row, then the horizon's forecasts), through Core: plain
+    # rows without the ORM's statement handling (0.85 -> 0.64 ms for the day's 96 readings, SQLite).
     both = session.connection().execute(
         _RECENT_READINGS,
-        {"building_id": building.id, "since": since, "at": at, "forecast_end": at + STEP * FORECAST_STEPS_READ},
+        {"building_id": building.id, "since": since, "at": at, "start": at + STEP, "end": at + STEP * (FORECAST_STEPS_READ + 1)},
     ).all()
     n_readings = bisect.bisect_left(both, 1, key=_KIND)  # ordered by kind (0 readings, 1 forecasts), then ts
     rows, points = both[:n_readings], both[n_readings:]
@@ -507,10 +503,9 @@ def decide(
 
     if latest is None:
         return fallback(f"{FallbackReason.NO_READINGS}: no reading in the day before {at.isoformat()}")
-    if race is not None:
-        timeout = fallback(f"{FallbackReason.INFERENCE_TIMEOUT}: no plan of the control law within {budget_s * 1000:.0f} ms")
-        if not race.offer(timeout):
-            return timeout  # the budget ran out while the database was read: no plan now
+    timeout = fallback(f"{FallbackReason.INFERENCE_TIMEOUT}: no plan of the control law within {budget_s * 1000:.0f} ms")
+    if not race.offer(timeout):
+        return timeout  # the budget ran out while the database was read: no plan now
     age = at - latest.ts
     if age > max_reading_age:
         return fallback(
@@ -537,8 +532,8 @@ def decide(
     if isinstance(inputs, str):
         return fallback(inputs)
 
-    if race is not None and race.expired:
-        return fallback(FallbackReason.INFERENCE_TIMEOUT)  # the loop has answered (race.finish gives its answer)
+    if race.expired:
+        return timeout  # the loop has answered with it: no plan now
     try:
         power_w, temp_c = controller.plan(inputs)
     except Exception as exc:
@@ -558,7 +553,7 @@ def decide(
     if (power_w > 1e-6).any() or (power_w < -max_cooling_w * 1.5).any():
         return fallback(f"{FallbackReason.INVALID_OUTPUT}: planned power outside the actuator's range")
 
-    ends = inputs.ends if len(inputs.ends) == k else fc.horizon_timestamps(at, k)
+    ends = inputs.ends
     zone_before = np.concatenate([[latest.zone_temp_c], temp_c[:-1]])  # zone temp at each step's start
     airflow = airflows_for_powers_m3s(
         power_w,
@@ -626,7 +621,7 @@ def begin_decision(session: Session) -> None:
     its record is one statement, its own transaction (three round trips fewer: ~0.8 ms of a decision on
     this machine, where a round trip after an idle gap costs ~0.3 ms, measured). The reads then see
     committed data statement by statement, which a decision does not mind: the readings, the champion
-    and the any-forecast flag come in one statement. On SQLite nothing changes (its transactions are
+    and the horizon's forecasts come in one statement. On SQLite nothing changes (its transactions are
     in-process calls, and ``begin_write`` orders its writers)."""
     if session.get_bind().dialect.name == "postgresql":
         session.connection(execution_options={"isolation_level": "AUTOCOMMIT"})

@@ -257,14 +257,17 @@ def get_forecast(
     return session.scalars(stmt, params).all()
 
 
-# Built once with bound parameters (statement construction costs ~0.1 ms per request).
+# The winners of a range, with bound parameters ``building_id``, ``start`` (inclusive), ``end``
+# (exclusive): the one statement of it, here and in the decision's combined read
+# (service.domain.decisions). Built once (statement construction costs ~0.1 ms per request).
+LATEST_WEATHER_WHERE = (
+    ForecastLatest.building_id == bindparam("building_id"),
+    ForecastLatest.ts >= bindparam("start"),
+    ForecastLatest.ts < bindparam("end"),
+)
 _LATEST_WEATHER = (
     select(ForecastLatest.ts, ForecastLatest.outdoor_temp_c, ForecastLatest.solar_w_m2)
-    .where(
-        ForecastLatest.building_id == bindparam("building_id"),
-        ForecastLatest.ts >= bindparam("start"),
-        ForecastLatest.ts < bindparam("end"),
-    )
+    .where(*LATEST_WEATHER_WHERE)
     .order_by(ForecastLatest.ts)
 )
 

@@ -4,8 +4,9 @@
 ``plan(...)`` then returns what ``TrainedPolicy.plan`` returns (the reference, float64) for one
 decision, faster:
 
-- the policy network is a frozen copy (eval mode, no gradients), run under ``torch.inference_mode``;
-  it is float32 in the reference too, so the plan is the same numbers;
+- the policy network runs as ``NumpyMLP``, float64 numpy from its weights (the reference runs it in
+  float32 torch: the same plan to float32 rounding; a network that is not PolicyNet's plain MLP stays
+  a frozen torch copy under ``torch.inference_mode``);
 - the ModNN runs as ``FastModNN``: the same equations as ``ModNN.forward`` (service.ml.models), with
   the external and internal modules' GRUs merged into ONE GRU per stage (encoder, current cell,
   decoder) with block-diagonal weights -- two independent GRUs are exactly one GRU of twice the
@@ -34,8 +35,8 @@ of each path in turn in one process, untrained default-size champion: ``plan`` 4
 this kernel (numpy GRU loop, torch float32 heads and integration) and 1.9-2.0 ms after (3.7-3.8 ms
 with the numpy fallback); the 143 GRU steps (encoder 47, current cell 1, decoder 96) 2.6 ms (~18 us
 a step) with the numpy loop and 0.61 ms (~4.3 us) with the kernel; the heads and integration 0.67 ms
-in torch float32 and 0.21 ms in float64 numpy. What remains of a plan: the GRUs 0.61, the policy
-network 0.32 (torch, float32 as in the reference), ``future_windows`` 0.36, the rest of the ModNN
+in torch float32 and 0.21 ms in float64 numpy. What remained of a plan then: the GRUs 0.61, the policy
+network 0.32 (torch float32; now NumpyMLP), ``future_windows`` 0.36, the rest of the ModNN
 0.21, band, price and policy inputs ~0.1 ms. The kernel's first call in a process: 1.8-3.0 s
 compiling into an empty cache, 0.4-0.6 s loading it from the cache (numba's LLVM set-up included),
 plus 0.3 s to import numba.
@@ -353,8 +354,8 @@ class NumpyMLP:
     (~1e-7 of u_max, far inside the planner's tolerance; tests/ml/test_serving.py).
     """
 
-    def __init__(self, layers: list[tuple[np.ndarray, np.ndarray]]) -> None:
-        self.layers = [(np.ascontiguousarray(w.T), b) for w, b in layers]  # (in, out), (out,)
+    def __init__(self, linears: list[nn.Linear]) -> None:
+        self.layers = [_Linear(m) for m in linears]
 
     @classmethod
     def of(cls, net: nn.Module) -> NumpyMLP | None:
@@ -366,14 +367,13 @@ class NumpyMLP:
             isinstance(m, nn.Tanh) for m in mods[1::2]
         ):
             return None
-        return cls([(m.weight.detach().double().numpy(), m.bias.detach().double().numpy()) for m in mods[::2]])
+        return cls(mods[::2])
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         h = np.asarray(x, dtype=np.float64)
         last = len(self.layers) - 1
-        for i, (w_t, b) in enumerate(self.layers):
-            h = h @ w_t
-            h += b
+        for i, layer in enumerate(self.layers):
+            h = layer(h)
             if i < last:
                 np.tanh(h, out=h)
         # sigmoid(h) = (1 + tanh(h / 2)) / 2: one ufunc, no overflow for large |h|

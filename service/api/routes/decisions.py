@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import datetime as dt
 import logging
 import threading
@@ -110,9 +109,6 @@ def parse_at(at: str) -> dt.datetime:
         ) from None
 
 
-_UNBOUNDED: contextlib.nullcontext[None] = contextlib.nullcontext()
-
-
 def serve_decision(
     sessionmaker: Callable[[], Session],
     *,
@@ -123,13 +119,13 @@ def serve_decision(
     typical_days: decisions.TypicalDayCache,
     settings: Settings,
     metrics: Metrics,
-    race: decisions.DecisionRace | None = None,
-    deciding: threading.BoundedSemaphore | contextlib.nullcontext[None] = _UNBOUNDED,
+    race: decisions.DecisionRace,
+    deciding: threading.BoundedSemaphore,
 ) -> bytes:
     """Authorise, decide, record and count one decision; return its JSON body.
 
-    With ``race``, what is recorded and counted is what was served: this thread's decision, or the
-    fallback the route answered with when the budget ran out (``race.finish``).
+    What is recorded and counted is what was served: this thread's decision, or the fallback the
+    route answered with when the budget ran out (``race.finish``).
     """
     # At most MODNN_DECISION_CONCURRENCY decisions at once (the rest wait here, in arrival order): a
     # decision is CPU work under the GIL (its numba kernel and SQLite release it), and sixteen at once
@@ -153,8 +149,7 @@ def serve_decision(
             budget_s=settings.decision_budget_ms / 1000.0,
             race=race,
         )
-        if race is not None:
-            result = race.finish(result)
+        result = race.finish(result)
         try:
             decisions.record(session, decision=result)
         except Exception as exc:
