@@ -35,7 +35,13 @@ from pathlib import Path
 
 import httpx
 
-from benchmarks.ingest_bench import ADMIN_TOKEN, DEFAULT_POSTGRES_URL, Server, _postgres_database
+from benchmarks.ingest_bench import (
+    ADMIN_TOKEN,
+    DEFAULT_POSTGRES_URL,
+    Server,
+    _drop_postgres_database,
+    _postgres_database,
+)
 
 ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
 SERVER_ENV = {
@@ -204,15 +210,11 @@ def main(argv: list[str] | None = None) -> int:
             if backend == "sqlite":
                 summary[backend] = bench(f"sqlite:///{tmp}/bench.db", rows, requests=args.requests)
             else:
-                import psycopg
-
                 url, conninfo = _postgres_database(args.postgres_url)
                 try:
                     summary[backend] = bench(url, rows, requests=args.requests)
                 finally:
-                    name = url.rsplit("/", 1)[1]
-                    with psycopg.connect(conninfo, autocommit=True) as conn:
-                        conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+                    _drop_postgres_database(url, conninfo)
     print("\n| backend | clients | decision p50 ms | decision p99 ms | /healthz p50 ms | ratio p50 | "
           "server mean ms (decision / healthz) | fallbacks | load avg 1 min |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")

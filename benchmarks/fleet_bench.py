@@ -46,7 +46,14 @@ from typing import Any
 
 import httpx
 
-from benchmarks.ingest_bench import ADMIN_TOKEN, DEFAULT_POSTGRES_URL, REPO, Server, _postgres_database
+from benchmarks.ingest_bench import (
+    ADMIN_TOKEN,
+    DEFAULT_POSTGRES_URL,
+    REPO,
+    Server,
+    _drop_postgres_database,
+    _postgres_database,
+)
 
 ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
 CLIMATES = ("usa_co_denver", "usa_az_phoenix", "usa_fl_miami", "usa_il_chicago")
@@ -379,11 +386,7 @@ def run_fleet(args: argparse.Namespace) -> dict[str, Any]:
                     w.wait()
             for s in servers:
                 s.stop()
-            import psycopg
-
-            name = url.rsplit("/", 1)[1]
-            with psycopg.connect(conninfo, autocommit=True) as conn:
-                conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+            _drop_postgres_database(url, conninfo)
         if failures:
             raise SystemExit("fleet run failed:\n" + "\n".join(failures))
 

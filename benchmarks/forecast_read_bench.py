@@ -21,18 +21,17 @@ import os
 import statistics
 import tempfile
 import time
-import uuid
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from types import SimpleNamespace
 
-from sqlalchemy import make_url, text
+from sqlalchemy import text
 
+from benchmarks.ingest_bench import DEFAULT_POSTGRES_URL, _drop_postgres_database, _postgres_database
 from service.domain import buildings, forecasts
 from service.storage import migrate
 from service.storage.db import make_engine, make_sessionmaker
 
-DEFAULT_POSTGRES_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
 T0 = datetime(2024, 6, 1, tzinfo=UTC)
 STEP = timedelta(minutes=15)
 H = timedelta(hours=1)
@@ -100,22 +99,6 @@ def run(url: str, *, days: int, calls: int) -> dict[str, object]:
         engine.dispose()
 
 
-def _postgres_db(base_url: str) -> tuple[str, object]:
-    import psycopg
-
-    url = make_url(base_url)
-    admin = f"host={url.host or '127.0.0.1'} port={url.port or 5432} user={url.username or 'postgres'} dbname=postgres"
-    name = f"modnn_bench_{uuid.uuid4().hex[:12]}"
-    with psycopg.connect(admin, autocommit=True) as conn:
-        conn.execute(f'CREATE DATABASE "{name}"')
-
-    def drop() -> None:
-        with psycopg.connect(admin, autocommit=True) as conn:
-            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
-
-    return url.set(database=name).render_as_string(hide_password=False), drop
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--backend", choices=("sqlite", "postgres", "both"), default="both")
@@ -129,11 +112,11 @@ def main() -> None:
             with tempfile.TemporaryDirectory() as tmp:
                 out = run(f"sqlite:///{Path(tmp) / 'bench.db'}", days=args.days, calls=args.calls)
         else:
-            url, drop = _postgres_db(args.postgres_url)
+            url, conninfo = _postgres_database(args.postgres_url)
             try:
                 out = run(url, days=args.days, calls=args.calls)
             finally:
-                drop()  # type: ignore[operator]
+                _drop_postgres_database(url, conninfo)
         print(f"{backend}: {out['points']} forecast points (posted in {out['populate_s']} s); median / p90 of "
               f"{args.calls} calls: winning_weather {out['winning_weather_ms'][0]} / {out['winning_weather_ms'][1]} ms, "
               f"winners query over forecast_points {out['winners_query_ms'][0]} / {out['winners_query_ms'][1]} ms")

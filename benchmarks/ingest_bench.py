@@ -172,6 +172,14 @@ def _postgres_database(admin_url: str) -> tuple[str, str]:
     ), conninfo
 
 
+def _drop_postgres_database(url: str, conninfo: str) -> None:
+    """Drop the database ``_postgres_database`` created (its URL and the admin conninfo it returned)."""
+    import psycopg
+
+    with psycopg.connect(conninfo, autocommit=True) as conn:
+        conn.execute(f'DROP DATABASE IF EXISTS "{url.rsplit("/", 1)[1]}" WITH (FORCE)')
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--backend", choices=["sqlite", "postgres", "both"], default="both")
@@ -196,16 +204,13 @@ def main(argv: list[str] | None = None) -> int:
                     batch_rows=args.batch_rows,
                 )
         else:
-            import psycopg
-
             url, conninfo = _postgres_database(args.postgres_url)
             try:
                 summary[backend] = bench(
                     url, runs=args.runs, batches=args.batches, batch_rows=args.batch_rows
                 )
             finally:
-                with psycopg.connect(conninfo, autocommit=True) as conn:
-                    conn.execute(f'DROP DATABASE IF EXISTS "{url.rsplit("/", 1)[1]}" WITH (FORCE)')
+                _drop_postgres_database(url, conninfo)
     print()
     print(f"{'backend':<10} {'insert readings/s (median)':>28} {'re-post readings/s (median)':>29}")
     for backend, results in summary.items():
