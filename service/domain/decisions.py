@@ -151,6 +151,11 @@ class HorizonInputs:
     ends: list[dt.datetime]  # the steps' interval ends (fc.horizon_timestamps)
 
 
+def loading_reason(version: int) -> str:
+    """The fallback reason while champion ``version`` is being loaded into this process."""
+    return f"{FallbackReason.MODEL_LOADING}: champion v{version} is being loaded"
+
+
 class Controller:
     """A loaded champion: its version and a ``plan(inputs) -> (hvac_power_w (K,), zone_temp_c (K,))``."""
 
@@ -213,11 +218,13 @@ class ChampionCache:
         *,
         wait_s: float = 10.0,
         found: tuple[int, int] | None | EllipsisType = ...,
+        on_wait: Callable[[int], object] | None = None,
     ) -> tuple[Controller | None, str | None]:
         """Return (controller, None), or (None, fallback reason) when there is none usable within ``wait_s``.
 
         ``found``: the champion's (model version id, version) or None, as ``champion_ref`` read it in
         this transaction; only when :attr:`reads_registry` (otherwise, and by default, the lookup runs).
+        ``on_wait(version)``: called before waiting for a champion that is being loaded.
         """
         if found is ... or not self.reads_registry:
             found = self._lookup(session, building_id)
@@ -235,10 +242,12 @@ class ChampionCache:
             if future is None:
                 future = self._pool.submit(self._load, mv_id, version, building_id)
                 self._loading[mv_id] = future
+        if on_wait is not None and not future.done():
+            on_wait(version)
         try:
             controller = future.result(timeout=max(wait_s, 0.0))
         except concurrent.futures.TimeoutError:
-            return None, f"{FallbackReason.MODEL_LOADING}: champion v{version} is being loaded"
+            return None, loading_reason(version)
         if controller is None:
             with self._lock:
                 return None, self._failed[mv_id][1]
@@ -316,10 +325,11 @@ class DecisionRace:
         self._state = "running"  # -> "done" (the thread answered) | "expired" (the budget ran out)
 
     def offer(self, fallback: DecisionResult) -> bool:
-        """The deciding thread: the answer if the budget runs out from now on. False: it already has,
-        so ``fallback`` is the answer now (the loop is waiting for it)."""
+        """The deciding thread: the answer if the budget runs out from now on (it replaces an earlier
+        offer, so the reason says what the thread was doing). False: the budget has run out, so the
+        fallback already offered, else this one, is the answer now (the loop is waiting for it)."""
         with self._lock:
-            if self._fallback is None:
+            if self._state == "running" or self._fallback is None:
                 self._fallback = fallback
             return self._state == "running"
 
@@ -513,9 +523,19 @@ def decide(
             f"{age.total_seconds() / 60:.0f} min old (limit {max_reading_age.total_seconds() / 60:.0f} min)"
         )
     champion = (int(latest.champion_id), int(latest.champion_version)) if latest.champion_id is not None else None
-    controller, why = cache.champion(session, building.id, wait_s=deadline - time.monotonic(), found=champion)
+    waited: list[int] = []
+
+    def loading(version: int) -> None:  # the budget may run out during the load: then that is the reason
+        waited.append(version)
+        race.offer(fallback(loading_reason(version)))
+
+    controller, why = cache.champion(
+        session, building.id, wait_s=deadline - time.monotonic(), found=champion, on_wait=loading
+    )
     if controller is None:
         return fallback(why or FallbackReason.NO_CHAMPION)
+    if waited and not race.offer(timeout):  # loaded, but past the budget: no plan now
+        return timeout
     if latest.ts != at:
         # The policy is trained on contiguous history ending at the decision point.
         return fallback(f"{FallbackReason.MISSING_INPUTS}: the reading ending at {at.isoformat()} has not arrived")

@@ -294,6 +294,33 @@ def test_slow_champion_load_falls_back_then_serves_the_policy(client, make_build
     assert body["source"] == "policy" and body["model_version"] == 4
 
 
+def test_a_budget_that_runs_out_during_the_champion_load_says_model_loading(
+    client, make_building, app, settings, monkeypatch
+) -> None:
+    """The loop's budget can run out while the thread still waits for a loading champion (a thread
+    that started late on a busy machine): the answer then says model_loading, not inference_timeout."""
+    from service.domain import decisions as decisions_domain
+
+    settings.decision_budget_ms = 100.0
+    monkeypatch.setattr(decisions_domain, "_LOAD_WAIT_SHARE", 5.0)  # the thread would wait 500 ms
+
+    def slow_loader(_id):
+        time.sleep(0.6)
+        return Controller(version=4, history_steps=48, horizon_steps=96,
+                          plan=lambda i: (np.full(96, -500.0), np.full(96, 24.0)))
+
+    app.state.champions = ChampionCache(lookup=lambda _s, _b: (9, 4), loader=slow_loader)
+    b = make_building()
+    _post_day(client, b)
+    started = time.monotonic()
+    body = _decide(client, b).json()
+    assert time.monotonic() - started < 0.45  # the loop's answer at the budget
+    assert body["source"] == "fallback" and body["reason"].startswith("model_loading"), body["reason"]
+    time.sleep(0.8)  # the thread finishes its wait and records what was served
+    stored = client.get(b.url("/decisions"), headers=b.headers).json()["decisions"]
+    assert [d["reason"] for d in stored] == [body["reason"]]
+
+
 def test_concurrent_requests_for_one_interval_store_one_decision(client, make_building, app) -> None:
     """Sixteen simultaneous requests for the same interval: all answered, one row stored (no 500)."""
     import concurrent.futures
@@ -359,6 +386,13 @@ def test_race_serves_exactly_one_answer() -> None:
     race = DecisionRace()
     assert race.expire() is None
     assert race.finish(policy) is policy  # type: ignore[arg-type]  # an earlier fallback (stale reading...) stands
+    loading, timeout = object(), object()
+    race = DecisionRace()
+    race.offer(timeout)  # type: ignore[arg-type]
+    race.offer(loading)  # type: ignore[arg-type]  # a later offer says what the thread is doing now
+    assert race.expire() is loading
+    assert race.offer(timeout) is False  # type: ignore[arg-type]  # past the budget: the answer stays
+    assert race.finish(policy) is loading  # type: ignore[arg-type]
 
 
 def test_decisions_at_once_are_bounded_by_the_setting(client, make_building, app) -> None:
