@@ -75,12 +75,15 @@ class RequestMetricsMiddleware:
             return
         start = time.perf_counter()
         status = 500
+        sent: float | None = None  # when the last byte of the answer was handed over
 
         async def send_wrapper(message: Message) -> None:
-            nonlocal status
+            nonlocal status, sent
             if message["type"] == "http.response.start":
                 status = message["status"]
             await send(message)
+            if message["type"] == "http.response.body" and not message.get("more_body", False):
+                sent = time.perf_counter()
 
         try:
             await self.app(scope, receive, send_wrapper)
@@ -90,7 +93,10 @@ class RequestMetricsMiddleware:
             template = getattr(route, "path", None) or "unmatched"
             method = scope.get("method", "")
             self.metrics.http_requests.inc(method=method, route=template, status=str(status))
-            self.metrics.http_latency.observe(time.perf_counter() - start, method=method, route=template)
+            # The answer's latency: to its last byte, not counting background work after it (the
+            # decision's record).
+            end = sent if sent is not None else time.perf_counter()
+            self.metrics.http_latency.observe(end - start, method=method, route=template)
 
 
 # The ingestion endpoints the rate limit applies to (POST only).

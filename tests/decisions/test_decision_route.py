@@ -124,10 +124,71 @@ def test_a_decision_costs_one_thread_pool_call(client, make_building, monkeypatc
     real = anyio.to_thread.run_sync
 
     async def counting(func, *args, **kwargs):
-        calls.append(getattr(func, "__name__", repr(func)))
+        calls.append(getattr(getattr(func, "func", func), "__name__", repr(func)))
         return await real(func, *args, **kwargs)
 
     monkeypatch.setattr(anyio.to_thread, "run_sync", counting)
     r = _decide(client, b.id, b.headers)
     assert r.status_code == 200
-    assert len(calls) == 1, calls  # authorisation and the decision (the old route made six, then two)
+    # authorisation and the decision (the old route made six, then two), then the record after the answer
+    assert calls == ["serve_decision", "store_decision"], calls
+
+
+def test_the_record_is_written_after_the_answer_is_sent(client, make_building, app, monkeypatch) -> None:
+    """Write-behind: the building's answer is complete before the decision's record is written, and
+    the record is there when the request is over."""
+    b = make_building()
+    rows = readings_series(96, start=T0 + timedelta(minutes=15))
+    assert client.post(b.url("/readings"), json={"readings": rows}, headers=b.headers).status_code == 200
+    events: list[str] = []
+    real = decisions.record
+
+    def record(session, *, decision):
+        events.append(f"record {decision.source}")
+        real(session, decision=decision)
+
+    monkeypatch.setattr(decisions, "record", record)
+    body = bytearray()
+
+    async def receive():
+        return {"type": "http.request", "body": b"", "more_body": False}
+
+    async def send(message):
+        if message["type"] == "http.response.start":
+            events.append(f"status {message['status']}")
+        elif message["type"] == "http.response.body":
+            body.extend(message.get("body", b""))
+            if not message.get("more_body", False):
+                events.append("answered")
+
+    token = b.headers["Authorization"].encode()
+    scope = {
+        "type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "GET", "scheme": "http",
+        "path": f"/v1/buildings/{b.id}/decision", "raw_path": f"/v1/buildings/{b.id}/decision".encode(),
+        "query_string": f"at={AT.isoformat().replace('+', '%2B')}".encode(), "root_path": "",
+        "headers": [(b"authorization", token), (b"host", b"test")], "client": ("127.0.0.1", 1), "server": ("test", 80),
+    }
+    anyio.run(app, scope, receive, send)
+    assert events == ["status 200", "answered", "record fallback"], events
+    stored = client.get(b.url("/decisions"), headers=b.headers).json()["decisions"]
+    assert [row["source"] for row in stored] == ["fallback"] and b'"source":"fallback"' in bytes(body)
+
+
+def test_a_failed_record_loses_only_the_record(client, make_building, monkeypatch, caplog) -> None:
+    """A record that fails after the answer was sent (any error, not only an unavailable database) is
+    logged; the building got its answer and the next decision is served and stored."""
+    b = make_building()
+    rows = readings_series(96, start=T0 + timedelta(minutes=15))
+    assert client.post(b.url("/readings"), json={"readings": rows}, headers=b.headers).status_code == 200
+    real = decisions.record
+
+    def broken(session, *, decision):
+        raise RuntimeError("record bug")
+
+    monkeypatch.setattr(decisions, "record", broken)
+    r = _decide(client, b.id, b.headers)
+    assert r.status_code == 200 and r.json()["source"] == "fallback"
+    assert "served but not recorded" in caplog.text and "record bug" in caplog.text
+    monkeypatch.setattr(decisions, "record", real)
+    assert _decide(client, b.id, b.headers).status_code == 200
+    assert len(client.get(b.url("/decisions"), headers=b.headers).json()["decisions"]) == 1
