@@ -94,7 +94,7 @@ def _offset_s(epoch_s: int, tz: ZoneInfo) -> int:
 
 
 def horizon_calendar(
-    horizon_ends: list[dt.datetime],
+    horizon_ends: Sequence[dt.datetime] | np.ndarray,
     tz: ZoneInfo,
     *,
     peak_start: dt.time,
@@ -104,9 +104,13 @@ def horizon_calendar(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Return (local time-of-day slot (K,), relative energy price (K,)) of the horizon steps: the slot
     as :func:`slot_of_interval_end`, the price high where the interval STARTS inside the peak window.
-    Array arithmetic on the local clock (offsets from :func:`utc_offsets_s`), no conversion per step."""
-    starts = np.fromiter((e.timestamp() for e in horizon_ends), dtype=np.float64, count=len(horizon_ends))
-    starts = starts.astype(np.int64) - int(STEP.total_seconds())
+    Array arithmetic on the local clock (offsets from :func:`utc_offsets_s`), no conversion per step.
+    ``horizon_ends``: aware datetimes, or their epoch seconds as an integer array."""
+    if isinstance(horizon_ends, np.ndarray):
+        ends = horizon_ends.astype(np.int64)
+    else:
+        ends = np.fromiter((e.timestamp() for e in horizon_ends), dtype=np.float64, count=len(horizon_ends))
+    starts = ends.astype(np.int64) - int(STEP.total_seconds())
     local_s = (starts + utc_offsets_s(starts, tz)) % 86400
     slots = (local_s // int(STEP.total_seconds())).astype(int)
     lo, hi = _seconds_of_day(peak_start), _seconds_of_day(peak_end)

@@ -16,12 +16,10 @@ building at time T" has an answer.
 
 from __future__ import annotations
 
-import bisect
 import concurrent.futures
 import datetime as dt
 import logging
 import math
-import operator
 import threading
 import time
 from collections import OrderedDict
@@ -32,7 +30,7 @@ from typing import Any, NamedTuple
 from zoneinfo import ZoneInfo
 
 import numpy as np
-from sqlalchemy import bindparam, cast, func, literal, null, select, text, union_all
+from sqlalchemy import bindparam, cast, func, literal, null, select, union_all
 from sqlalchemy.dialects.postgresql import insert as postgresql_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
@@ -50,6 +48,7 @@ from service.domain.errors import ErrorDetail, InvalidInputError
 from service.domain.frames import frame_from_columns
 from service.storage.base import utcnow
 from service.storage.db import begin_write
+from service.storage.driver import DriverStatement, epoch_seconds
 from service.storage.models import Building, Decision, ForecastLatest, ModelVersion, Reading
 
 logger = logging.getLogger(__name__)
@@ -57,44 +56,61 @@ logger = logging.getLogger(__name__)
 STEP = dt.timedelta(minutes=15)
 OCCUPANCY_LOOKBACK = dt.timedelta(days=14)  # the learned typical day uses the last two weeks
 RECENT = dt.timedelta(days=1)  # rows read per decision: the history window and yesterday for persistence
-# The columns a decision reads, as plain rows (attribute access like a Reading): building ORM objects
-# for the day's 96 readings cost 0.67 ms of a decision, these rows 0.31 ms (SQLite, measured).
-_READING_COLUMNS = (
-    Reading.ts,
-    Reading.zone_temp_c,
-    Reading.outdoor_temp_c,
-    Reading.solar_w_m2,
-    Reading.occupancy,
-    Reading.hvac_power_w,
-    Reading.supply_airflow_m3s,
-)
-_NUMERIC = tuple(c.key for c in _READING_COLUMNS[1:])  # the frame's numeric columns, in the query's order
-ReadingRow = Any  # a Row of _READING_COLUMNS (or a Reading): .ts, .zone_temp_c, ... as in the table
+# The columns a decision reads: the reading's time as epoch seconds, then its numeric columns.
+_NUMERIC = ("zone_temp_c", "outdoor_temp_c", "solar_w_m2", "occupancy", "hvac_power_w", "supply_airflow_m3s")
 # Read with the readings, in the same statement: the champion's model version id and number (the row
 # ChampionCache's registry lookup, champion_ref, reads: at most one per building, a partial unique
 # index) on each reading row, and the horizon's winning forecast points (forecast_latest) as rows of
 # their own (``kind`` 1, the weather in the reading columns of the same name, the rest NULL). One
 # statement instead of three: a Postgres round trip after an idle gap costs ~0.3 ms on this machine,
-# and each statement ~0.1 ms of SQLAlchemy (measured).
+# and each statement ~0.1 ms of SQLAlchemy (measured). It runs on the driver's cursor and comes back as
+# one float array (times as epoch seconds, NULL as NaN; storage.driver): no Row objects, no
+# timestamps parsed. Unordered (each part comes in its key's order anyway): sorted in numpy, which
+# is cheaper than SQLite's two temporary sort trees for ORDER BY (0.1 ms, measured).
 FORECAST_STEPS_READ = 96  # the horizon read with the readings; a longer model horizon reads the rest apart
 _CHAMPION_WHERE = (ModelVersion.building_id == bindparam("building_id"), ModelVersion.status == "champion")
 _READINGS_PART = select(
     literal(0).label("kind"),
-    *_READING_COLUMNS,
+    epoch_seconds(Reading.ts).label("ts_s"),
+    *(getattr(Reading, c) for c in _NUMERIC),
     select(ModelVersion.id).where(*_CHAMPION_WHERE).scalar_subquery().label("champion_id"),
     select(ModelVersion.version).where(*_CHAMPION_WHERE).scalar_subquery().label("champion_version"),
 ).where(Reading.building_id == bindparam("building_id"), Reading.ts > bindparam("since"), Reading.ts <= bindparam("at"))
 _FORECAST_PART = select(
     literal(1),
-    ForecastLatest.ts,
+    epoch_seconds(ForecastLatest.ts),
     null(),
     ForecastLatest.outdoor_temp_c,
     ForecastLatest.solar_w_m2,
     null(), null(), null(), null(), null(),
 ).where(*forecasts_domain.LATEST_WEATHER_WHERE)
-# Built once with bound parameters (SQLAlchemy's statement construction is ~0.1 ms per request).
-_RECENT_READINGS = union_all(_READINGS_PART, _FORECAST_PART).order_by(text("1"), text("2"))
-_KIND = operator.itemgetter(0)
+_RECENT_READINGS = DriverStatement(union_all(_READINGS_PART, _FORECAST_PART))
+# Columns of the array it gives.
+_KIND, _TS, _ZONE, _OUTDOOR, _SOLAR, _OCCUPANCY, _HVAC, _AIRFLOW, _CHAMPION_ID, _CHAMPION_VERSION = range(10)
+
+
+class LatestReading(NamedTuple):
+    """What a decision uses of the latest reading (the interval that ends at ``ts``)."""
+
+    ts: dt.datetime
+    zone_temp_c: float
+    occupancy: float
+    supply_airflow_m3s: float
+
+
+def read_recent(session: Session, *, building_id: str, at: dt.datetime) -> tuple[np.ndarray, np.ndarray]:
+    """(readings, forecast points) for the decision at ``at``: the day of readings up to ``at`` and the
+    winning forecast points of the FORECAST_STEPS_READ steps after it, as (n, 10) float arrays (columns
+    ``_KIND`` ... ``_CHAMPION_VERSION``, times in epoch seconds), each ordered by time."""
+    rows = _RECENT_READINGS.rows(
+        session.connection(),
+        {"building_id": building_id, "since": at - RECENT, "at": at, "start": at + STEP,
+         "end": at + STEP * (FORECAST_STEPS_READ + 1)},
+    )
+    both = np.array(rows, dtype=np.float64).reshape(len(rows), 10)  # NULL -> NaN
+    both = both[np.lexsort((both[:, _TS], both[:, _KIND]))]
+    n_readings = int(np.searchsorted(both[:, _KIND], 1.0))
+    return both[:n_readings], both[n_readings:]
 
 
 class FallbackReason:
@@ -383,7 +399,7 @@ def check_decision_time(at: dt.datetime) -> dt.datetime:
 
 
 def _fallback(
-    *, building: Building, at: dt.datetime, latest: ReadingRow | None, setpoint_c: float, reason: str
+    *, building: Building, at: dt.datetime, latest: LatestReading | None, setpoint_c: float, reason: str
 ) -> DecisionResult:
     """Apply the baseline on-off rule to the latest reading (hold the state inside the band)."""
     hvac = buildings_domain.hvac_of(building)
@@ -413,7 +429,7 @@ def _fallback(
     )
 
 
-def _active_setpoint(building: Building, latest: ReadingRow | None) -> float:
+def _active_setpoint(building: Building, latest: LatestReading | None) -> float:
     comfort = buildings_domain.comfort_of(building)
     occupied = latest is None or latest.occupancy > 0.0  # unknown: assume someone is home
     return comfort.occupied_upper_c if occupied else comfort.unoccupied_upper_c
@@ -424,23 +440,21 @@ def _horizon_inputs(
     *,
     building: Building,
     at: dt.datetime,
-    rows: Sequence[ReadingRow],
+    readings: np.ndarray,
     occupancy_prob: np.ndarray,
     history_steps: int,
     horizon_steps: int,
-    points: Sequence[Any] | None = None,
+    points: np.ndarray | None = None,
 ) -> HorizonInputs | str:
     """Assemble the control law's inputs, or return a fallback reason if something is missing.
 
-    ``points``: the winning forecast rows (.ts, .outdoor_temp_c, .solar_w_m2) of the first
-    ``FORECAST_STEPS_READ`` steps after ``at``, read with the readings; None: read the horizon here.
+    ``readings``, ``points``: the arrays of :func:`read_recent`; ``points`` the winning forecast points of
+    the first ``FORECAST_STEPS_READ`` steps after ``at``; None: read the horizon here.
     """
     tz = ZoneInfo(building.timezone)
-    n_hist = min(history_steps, len(rows))
-    # The rows as columns, once: epoch seconds and the numeric columns (kind, then _READING_COLUMNS order).
-    columns = list(zip(*rows, strict=True))
-    secs = np.array([ts.timestamp() for ts in columns[1]], dtype=np.float64).astype(np.int64)
-    values = dict(zip(_NUMERIC, np.array(columns[2 : 2 + len(_NUMERIC)], dtype=np.float64), strict=True))
+    n_hist = min(history_steps, len(readings))
+    secs = readings[:, _TS].astype(np.int64)
+    values = {c: readings[:, _ZONE + i] for i, c in enumerate(_NUMERIC)}
     step_s = int(STEP.total_seconds())
     if n_hist < history_steps or int(secs[-1] - secs[-n_hist]) != step_s * (history_steps - 1):
         return (
@@ -453,22 +467,25 @@ def _horizon_inputs(
 
     # Weather: the latest forecast issue per step, else the documented persistence forecast.
     temp, solar = fc.persistence_from_arrays(at_s, secs, values["outdoor_temp_c"], values["solar_w_m2"], horizon_steps)
-    covered = 0
     if points is None or horizon_steps > FORECAST_STEPS_READ:
-        points = forecasts_domain.winning_weather(session, building_id=building.id, start=ends[0], end=ends[-1] + STEP)
-    if points:
-        offset = np.array([p.ts.timestamp() for p in points], dtype=np.float64) - at_s
-        k = (offset // step_s).astype(np.int64) - 1
-        hit = (k >= 0) & (k < horizon_steps) & (offset == (k + 1) * step_s)
-        temp[k[hit]] = np.array([p.outdoor_temp_c for p in points], dtype=np.float64)[hit]
-        solar[k[hit]] = np.array([p.solar_w_m2 for p in points], dtype=np.float64)[hit]
-        covered = int(hit.sum())
+        rows = forecasts_domain.winning_weather(session, building_id=building.id, start=ends[0], end=ends[-1] + STEP)
+        points = np.full((len(rows), 10), np.nan)
+        points[:, _TS] = [p.ts.timestamp() for p in rows]
+        points[:, _OUTDOOR] = [p.outdoor_temp_c for p in rows]
+        points[:, _SOLAR] = [p.solar_w_m2 for p in rows]
+    offset = points[:, _TS] - at_s
+    k = (offset // step_s).astype(np.int64) - 1
+    hit = (k >= 0) & (k < horizon_steps) & (offset == (k + 1) * step_s)
+    temp[k[hit]] = points[hit, _OUTDOOR]
+    solar[k[hit]] = points[hit, _SOLAR]
+    covered = int(hit.sum())
     source = "forecast" if covered == len(ends) else ("persistence" if covered == 0 else "mixed")
 
     # Occupancy: a learned typical day over the lookback, conservative about arrivals.
     prob = occupancy_prob
     peak = buildings_domain.peak_of(building)
-    horizon_slots, price = fc.horizon_calendar(ends, tz, peak_start=peak.start, peak_end=peak.end)
+    ends_s = at_s + step_s * np.arange(1, horizon_steps + 1, dtype=np.int64)
+    horizon_slots, price = fc.horizon_calendar(ends_s, tz, peak_start=peak.start, peak_end=peak.end)
     mask = fc.occupied_mask(prob, horizon_slots)
     comfort = buildings_domain.comfort_of(building)
     upper = fc.comfort_upper_c(mask, occupied_upper_c=comfort.occupied_upper_c, unoccupied_upper_c=comfort.unoccupied_upper_c)
@@ -503,16 +520,13 @@ def decide(
     for a champion that is loading, to ``_LOAD_WAIT_SHARE`` of it.
     """
     deadline = time.monotonic() + budget_s * _LOAD_WAIT_SHARE
-    since = at - RECENT
-    # One statement (readings with the champion row, then the horizon's forecasts), through Core: plain
-    # rows without the ORM's statement handling (0.85 -> 0.64 ms for the day's 96 readings, SQLite).
-    both = session.connection().execute(
-        _RECENT_READINGS,
-        {"building_id": building.id, "since": since, "at": at, "start": at + STEP, "end": at + STEP * (FORECAST_STEPS_READ + 1)},
-    ).all()
-    n_readings = bisect.bisect_left(both, 1, key=_KIND)  # ordered by kind (0 readings, 1 forecasts), then ts
-    rows, points = both[:n_readings], both[n_readings:]
-    latest = rows[-1] if rows else None
+    # One statement: the readings with the champion row, then the horizon's forecasts (read_recent).
+    readings, points = read_recent(session, building_id=building.id, at=at)
+    last = readings[-1] if len(readings) else None
+    latest = None if last is None else LatestReading(
+        ts=dt.datetime.fromtimestamp(int(last[_TS]), dt.UTC), zone_temp_c=float(last[_ZONE]),
+        occupancy=float(last[_OCCUPANCY]), supply_airflow_m3s=float(last[_AIRFLOW]),
+    )
     setpoint = _active_setpoint(building, latest)
 
     def fallback(reason: str) -> DecisionResult:
@@ -529,7 +543,7 @@ def decide(
             f"{FallbackReason.STALE_READING}: the latest reading ({latest.ts.isoformat()}) is "
             f"{age.total_seconds() / 60:.0f} min old (limit {max_reading_age.total_seconds() / 60:.0f} min)"
         )
-    champion = (int(latest.champion_id), int(latest.champion_version)) if latest.champion_id is not None else None
+    champion = None if math.isnan(last[_CHAMPION_ID]) else (int(last[_CHAMPION_ID]), int(last[_CHAMPION_VERSION]))
     waited: list[int] = []
 
     def loading(version: int) -> None:  # the budget may run out during the load: then that is the reason
@@ -550,7 +564,7 @@ def decide(
         session,
         building=building,
         at=at,
-        rows=rows,
+        readings=readings,
         occupancy_prob=typical_days.get(session, building_id=building.id, tz=ZoneInfo(building.timezone), at=at),
         history_steps=controller.history_steps,
         horizon_steps=controller.horizon_steps,

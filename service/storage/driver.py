@@ -1,0 +1,113 @@
+"""Hot-path reads on the DBAPI cursor: a Core statement compiled once per dialect, plain tuples back.
+
+SQLAlchemy's execution of a cached statement costs ~0.2 ms of Python per call on this project's
+machines, and its Row objects cost more when the rows go straight into a numpy array (``np.array``
+over 192 Rows: 7.8 ms; over the driver's tuples: 0.05 ms; measured on the decision's read). The
+decision, asked every 15 minutes by every building and answered in a few milliseconds, reads
+through :class:`DriverStatement` instead: the SQL is still the Core statement's, compiled by
+SQLAlchemy for the connection's dialect (bind casts, paramstyle, the types' bind processors), and
+a driver error is raised as SQLAlchemy's ``DBAPIError`` (a lost connection invalidated first), so
+the API's error mapping (503 for an unavailable database) and the pool's recovery are unchanged;
+the engine's ``before_cursor_execute`` / ``after_cursor_execute`` listeners run as for any statement
+(with no execution context).
+
+:func:`epoch_seconds` selects a timestamp column as epoch seconds (a float), so a read that feeds
+arrays parses no timestamps in Python.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sqlalchemy import Float
+from sqlalchemy.engine import Connection, Dialect
+from sqlalchemy.exc import DBAPIError
+from sqlalchemy.ext.compiler import compiles
+from sqlalchemy.sql import ColumnElement
+from sqlalchemy.sql.compiler import SQLCompiler
+from sqlalchemy.sql.functions import FunctionElement
+
+
+class epoch_seconds(FunctionElement[float]):  # noqa: N801  (an SQL function, named like one)
+    """``column`` (a UTC timestamp column) as seconds since the epoch: for timestamps in whole seconds
+    (the 15-minute grid); SQLite drops a fraction of a second, Postgres keeps it."""
+
+    type = Float()
+    name = "epoch_seconds"
+    inherit_cache = True
+
+
+@compiles(epoch_seconds, "sqlite")
+def _epoch_sqlite(element: epoch_seconds, compiler: SQLCompiler, **kw: Any) -> str:
+    # Stored as naive UTC text ('YYYY-MM-DD HH:MM:SS.ffffff'): whole seconds, exact (the fraction is
+    # dropped; the grid timestamps this reads have none).
+    (column,) = element.clauses
+    return f"CAST(strftime('%s', {compiler.process(column, **kw)}) AS INTEGER)"
+
+
+@compiles(epoch_seconds, "postgresql")
+def _epoch_postgresql(element: epoch_seconds, compiler: SQLCompiler, **kw: Any) -> str:
+    (column,) = element.clauses
+    return f"CAST(EXTRACT(EPOCH FROM {compiler.process(column, **kw)}) AS DOUBLE PRECISION)"
+
+
+class _Compiled:
+    __slots__ = ("literals", "names", "positional", "processors", "sql")
+
+    def __init__(self, statement: ColumnElement[Any] | Any, dialect: Dialect) -> None:
+        compiled = statement.compile(dialect=dialect)
+        self.sql: str = compiled.string
+        self.positional = bool(dialect.positional)
+        binds = compiled.binds
+        # The bound parameters the statement carries itself (literals), by name; the caller's fill the rest.
+        self.literals = {name: bp.value for name, bp in binds.items() if not bp.required and bp.callable is None}
+        self.processors = {
+            name: proc for name, bp in binds.items() if (proc := bp.type.dialect_impl(dialect).bind_processor(dialect)) is not None
+        }
+        self.names: list[str] = list(compiled.positiontup or ()) if self.positional else list(binds)
+
+
+class DriverStatement:
+    """A Core SELECT run on the DBAPI cursor of a SQLAlchemy connection; :meth:`rows` gives tuples."""
+
+    def __init__(self, statement: Any) -> None:
+        self.statement = statement
+        self._compiled: dict[str, _Compiled] = {}
+
+    def compiled(self, dialect: Dialect) -> _Compiled:
+        key = dialect.name
+        entry = self._compiled.get(key)
+        if entry is None:
+            entry = self._compiled[key] = _Compiled(self.statement, dialect)
+        return entry
+
+    def rows(self, connection: Connection, params: dict[str, Any]) -> list[tuple[Any, ...]]:
+        """Execute with ``params`` (by bind name; the statement's literals need none) and fetch all."""
+        dialect = connection.dialect
+        c = self.compiled(dialect)
+        values = {**c.literals, **params}
+        for name, proc in c.processors.items():
+            values[name] = proc(values[name])
+        args: Any = tuple(values[name] for name in c.names) if c.positional else values
+        fairy = connection.connection  # the pool's connection, in the session's transaction
+        cursor = fairy.cursor()
+        sql = c.sql
+        dispatch = connection.dispatch
+        try:
+            # The engine's cursor events still see the statement (logging, tracing, tests that count
+            # statements); with no execution context (None), as for a driver-level call.
+            for before in dispatch.before_cursor_execute:
+                sql, args = before(connection, cursor, sql, args, None, False)
+            cursor.execute(sql, args)
+            for after in dispatch.after_cursor_execute:
+                after(connection, cursor, sql, args, None, False)
+            return cursor.fetchall()
+        except dialect.loaded_dbapi.Error as exc:
+            lost = dialect.is_disconnect(exc, fairy, cursor)
+            if lost:
+                connection.invalidate(exc)
+            raise DBAPIError.instance(
+                c.sql, args, exc, dialect.loaded_dbapi.Error, connection_invalidated=lost, dialect=dialect
+            ) from exc
+        finally:
+            cursor.close()

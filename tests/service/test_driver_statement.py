@@ -1,0 +1,117 @@
+"""storage.driver: a Core statement run on the DBAPI cursor gives what SQLAlchemy gives, on both backends."""
+
+from __future__ import annotations
+
+import random
+from datetime import UTC, datetime, timedelta
+
+import numpy as np
+import pytest
+from sqlalchemy import bindparam, event, literal, select, union_all
+from sqlalchemy.exc import DBAPIError
+
+from service.api.errors import is_database_unavailable
+from service.domain import decisions
+from service.storage.driver import DriverStatement, epoch_seconds
+from service.storage.models import ForecastLatest, Reading
+from tests.conftest import T0, readings_series
+
+
+def _post(client, b, rows) -> None:
+    r = client.post(b.url("/readings"), json={"readings": rows}, headers=b.headers)
+    assert r.status_code == 200, r.text
+
+
+def test_rows_equal_the_core_execution_with_literals_and_repeated_params(client, make_building, session) -> None:
+    b = make_building()
+    _post(client, b, readings_series(96, start=T0 + timedelta(minutes=15)))
+    stmt = union_all(
+        select(literal(0).label("kind"), Reading.ts, Reading.zone_temp_c).where(
+            Reading.building_id == bindparam("building_id"), Reading.ts > bindparam("since")
+        ),
+        select(literal(1), Reading.ts, Reading.outdoor_temp_c).where(
+            Reading.building_id == bindparam("building_id"), Reading.ts <= bindparam("since")
+        ),
+    )
+    params = {"building_id": b.id, "since": T0 + timedelta(hours=12)}
+    core = sorted(tuple(r) for r in session.execute(stmt, params).all())
+    driver = DriverStatement(stmt).rows(session.connection(), params)
+    # Same values; the driver's timestamps come as the driver gives them (SQLite: the stored text).
+    as_core = sorted(
+        (k, ts if isinstance(ts, datetime) else datetime.fromisoformat(ts + "+00:00"), v) for k, ts, v in driver
+    )
+    assert [(k, ts.astimezone(UTC), v) for k, ts, v in as_core] == core
+    assert len(core) == 96 and {k for k, _, _ in core} == {0, 1}
+
+
+def test_epoch_seconds_are_exact_on_the_grid(client, make_building, session) -> None:
+    b = make_building()
+    rng = random.Random(7)
+    start = datetime(1999, 12, 31, 23, 45, tzinfo=UTC) + timedelta(minutes=15 * rng.randrange(400_000))
+    rows = readings_series(8, start=start)
+    _post(client, b, rows)
+    got = DriverStatement(
+        select(epoch_seconds(Reading.ts)).where(Reading.building_id == bindparam("b")).order_by(Reading.ts)
+    ).rows(session.connection(), {"b": b.id})
+    assert [float(s) for (s,) in got] == [datetime.fromisoformat(r["timestamp"]).timestamp() for r in rows]
+
+
+def test_cursor_events_see_the_statement(session, engine) -> None:
+    seen: list[str] = []
+
+    def listen(conn, cursor, statement, parameters, context, executemany):
+        seen.append(statement)
+
+    connection = session.connection()  # its BEGIN (SQLite) before listening
+    event.listen(engine, "before_cursor_execute", listen)
+    try:
+        DriverStatement(select(ForecastLatest.ts).where(ForecastLatest.building_id == bindparam("b"))).rows(
+            connection, {"b": "nobody"}
+        )
+    finally:
+        event.remove(engine, "before_cursor_execute", listen)
+    assert len(seen) == 1 and "forecast_latest" in seen[0]
+
+
+def test_a_driver_error_is_raised_as_sqlalchemy_raises_it(engine) -> None:
+    """The same exception class (and so the same API answer) as SQLAlchemy's execution of the statement."""
+    from sqlalchemy import column, table
+    from sqlalchemy.orm import Session
+
+    stmt = select(table("no_such_table", column("x")).c.x)
+    with Session(engine) as s, pytest.raises(DBAPIError) as core:
+        s.execute(stmt)
+    with Session(engine) as s, pytest.raises(DBAPIError) as driver:
+        DriverStatement(stmt).rows(s.connection(), {})
+    assert type(driver.value) is type(core.value) and type(driver.value.orig) is type(core.value.orig)
+    assert "no_such_table" in str(driver.value)
+    assert is_database_unavailable(driver.value) == is_database_unavailable(core.value)
+
+
+def test_read_recent_matches_the_stored_rows(client, make_building, session) -> None:
+    """The decision's one read (readings + champion + horizon forecasts) against plain ORM reads."""
+    b = make_building()
+    rows = readings_series(96, start=T0 + timedelta(minutes=15))
+    del rows[50]
+    _post(client, b, rows)
+    at = T0 + timedelta(days=1)
+    points = [
+        {"timestamp": (at + timedelta(minutes=15 * k)).isoformat(), "outdoor_temp_c": 10.0 + k / 4, "solar_w_m2": 3.0 * k}
+        for k in range(1, 110)
+    ]
+    r = client.post(b.url("/forecasts"), json={"issued_at": at.isoformat(), "points": points}, headers=b.headers)
+    assert r.status_code == 200, r.text
+    readings, forecast = decisions.read_recent(session, building_id=b.id, at=at)
+    stored = session.scalars(
+        select(Reading).where(Reading.building_id == b.id, Reading.ts > at - decisions.RECENT, Reading.ts <= at)
+        .order_by(Reading.ts)
+    ).all()
+    assert readings.shape == (95, 10) and (readings[:, 0] == 0).all()
+    assert readings[:, 1].tolist() == [r.ts.timestamp() for r in stored]
+    assert readings[:, 2].tolist() == [r.zone_temp_c for r in stored]
+    assert readings[:, 7].tolist() == [r.supply_airflow_m3s for r in stored]
+    assert np.isnan(readings[:, 8:]).all()  # no champion yet
+    assert forecast.shape == (decisions.FORECAST_STEPS_READ, 10) and (forecast[:, 0] == 1).all()
+    assert forecast[:, 1].tolist() == [(at + timedelta(minutes=15 * k)).timestamp() for k in range(1, 97)]
+    assert forecast[:, 3].tolist() == [10.0 + k / 4 for k in range(1, 97)]
+    assert np.isnan(forecast[:, [2, 5, 6, 7, 8, 9]]).all()
