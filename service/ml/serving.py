@@ -41,6 +41,19 @@ network 0.32 (torch float32; now NumpyMLP), ``future_windows`` 0.36, the rest of
 compiling into an empty cache, 0.4-0.6 s loading it from the cache (numba's LLVM set-up included),
 plus 0.3 s to import numba.
 
+A decision's plan (``plan`` with the band and price given, as the decision gives them) is ONE compiled
+call when the kernels compile: ``_plan_kernel`` (``_plan_steps``) builds the policy's inputs from the raw
+history and forecast columns, runs the policy net, the three GRU stages (each merged GRU as its two
+halves: the merge's zero blocks left out, the result _gru_steps' to the bit), the heads and the
+envelope, after the checks of ``future_windows`` in Python (the same DataErrors) and a cached table of
+the time features per local start of the history (the values build_features / future_windows compute,
+to the bit). It is compared with the generic path at load (``fused_check``; not used if they disagree);
+without numba, or for another policy net, ``plan`` is ``plan_generic`` (future_windows + plan_windows).
+Measured in one process, alternating, 4 x 500 calls each (untrained default-size champion): median
+0.55-0.64 ms back to back and 0.61-0.69 ms with 1 ms idle between calls, against 1.19-1.26 and
+1.23-1.44 ms for the generic path; what remains is the GRUs' ~20k libm exp calls (~0.2 ms) and their
+recurrent products.
+
 The monotonicity argument of service.ml.models still holds for the fast ModNN: u enters only
 through ``q = q_ext + q_int + u * W_h`` (W_h > 0), ``dT = sum(q * b)`` (b > 0) and products with the
 response matrices, whose entries are >= 0; every one of these is non-decreasing in u in floating
@@ -68,7 +81,7 @@ import torch
 from torch import nn
 
 from service.ml import metrics as M
-from service.ml.data import ReadingsFrame, Windows
+from service.ml.data import STEP, DataError, ReadingsFrame, Windows, time_features
 from service.ml.models import N_EXT, N_INT, ModNN
 from service.ml.policy import PolicyNet, TrainedPolicy, plan_windows_with, torch_fraction
 
@@ -94,6 +107,10 @@ INTRA_OP_THREADS = 1
 _thread_state = threading.local()
 
 SELF_CHECK_TOL_C = 1e-3  # largest |fast - reference| predicted temperature accepted at load, degC
+FUSED_CHECK_TOL_W = 1e-6  # largest |fused - generic| planned power accepted at load, W (measured: ~1e-12)
+_STEP_S = int(STEP.total_seconds())
+_DAY_S = 86400
+_TIME_TABLES_MAX = 512  # cached time-feature tables per planner (96 start slots on the 15-minute grid)
 _SELF_CHECK_WINDOWS = 4
 
 # Merged encoder input: [hist_ext (4), hist_int (3), temp, u]. ModNN.forward feeds the external GRU
@@ -221,7 +238,7 @@ def _jit(fn):
     try:
         return numba.njit(cache=True, nogil=True, fastmath=False)(fn)
     except RuntimeError as err:  # "cannot cache function ...: no locator available" (no writable directory)
-        log.warning("numba cannot cache the GRU kernel (%s); it compiles at each process start", err)
+        log.warning("numba cannot cache %s (%s); it compiles at each process start", fn.__name__, err)
         return numba.njit(cache=False, nogil=True, fastmath=False)(fn)
 
 
@@ -457,6 +474,251 @@ class FastModNN:
         return x0 @ self.free_t + air + (self.a_mo * tout + mass_drive) @ self.m_mass_t
 
 
+# --------------------------------------------------------------------------- the batch-1 plan in one kernel
+
+
+def _tanh_e(y):
+    """tanh(y) = sign(y) (1 - e) / (1 + e), e = exp(-2 |y|): one libm exp, never overflows (as _gru_steps)."""
+    e = math.exp(-2.0 * abs(y))
+    return math.copysign((1.0 - e) / (1.0 + e), y)
+
+
+def _softplus_s(x):
+    """_softplus of one value: x above 20, else log1p(exp(x)); NaN stays NaN."""
+    return x if x > 20.0 else math.log1p(math.exp(x))
+
+
+def _dense(x, w_t, b, out):
+    """out = x @ w_t + b for a vector ``x`` (n,) and ``w_t`` (n, m): four rows of w_t per pass (as _gru_steps)."""
+    n, m = w_t.shape
+    k4 = n - n % 4
+    for j in range(m):
+        out[j] = 0.0
+    for k in range(0, k4, 4):
+        a0, a1, a2, a3 = x[k], x[k + 1], x[k + 2], x[k + 3]
+        for j in range(m):
+            out[j] += (a0 * w_t[k, j] + a1 * w_t[k + 1, j]) + (a2 * w_t[k + 2, j] + a3 * w_t[k + 3, j])
+    for k in range(k4, n):
+        a0 = x[k]
+        for j in range(m):
+            out[j] += a0 * w_t[k, j]
+    for j in range(m):
+        out[j] += b[j]
+
+
+def _split_halves(gru: NumpyGRU) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A merged NumpyGRU's arrays per half, for _halves_gru_run: (w_ih (2, in, 3hh), b_ih (2, 3hh),
+    w_hh (2, hh + 1, 3hh)), each half's gates [r, z, n] contiguous and its recurrent bias the last row.
+
+    The merged arrays' columns are [r, z, n] x [half a, half b]; a half's recurrent rows reach only its
+    own columns (the rest are the merge's exact zeros, left out here)."""
+    hm = gru.h
+    hh = hm // 2
+    w_ih, b_ih, w_hh = [], [], []
+    for p in range(2):
+        cols = np.concatenate([np.arange(g * hm + p * hh, g * hm + (p + 1) * hh) for g in range(3)])
+        w_ih.append(gru.w_ih_t[:, cols])
+        b_ih.append(gru.b_ih[cols])
+        w_hh.append(np.vstack([gru.w_hh_t[p * hh : (p + 1) * hh][:, cols], gru.w_hh_t[hm, cols][None]]))
+    return (np.ascontiguousarray(np.stack(w_ih)), np.ascontiguousarray(np.stack(b_ih)),
+            np.ascontiguousarray(np.stack(w_hh)))
+
+
+def _halves_gru_run(x, h, w_ih, b_ih, w_hh, out):
+    """A merged NumpyGRU as its two halves (_split_halves) over the rows of ``x`` (T, in) from ``h`` (2, hh).
+
+    ``h`` is updated in place; ``out[t]`` (T, 2, hh) gets the state after step t if ``out`` has rows.
+    The arithmetic of _gru_steps for each half, without the merge's zero blocks in the recurrent product
+    (adding 0 * h_k changes nothing): with hh a multiple of 4 (rows are taken four at a time in both)
+    the result is _gru_steps' to the bit (tests/ml/test_serving.py).
+    """
+    steps, n_in = x.shape
+    hh = h.shape[1]
+    g3, g2 = 3 * hh, 2 * hh
+    k4 = hh - hh % 4
+    gi = np.empty(g3)
+    gh = np.empty(g3)
+    for t in range(steps):
+        for p in range(2):
+            wi, wh, hp = w_ih[p], w_hh[p], h[p]
+            for j in range(g3):
+                gi[j] = 0.0
+            for k in range(n_in):
+                xk = x[t, k]
+                for j in range(g3):
+                    gi[j] += xk * wi[k, j]
+            for j in range(g3):
+                gi[j] += b_ih[p, j]
+            for j in range(g3):  # the recurrent bias is the last row
+                gh[j] = wh[hh, j]
+            for k in range(0, k4, 4):
+                a0, a1, a2, a3 = hp[k], hp[k + 1], hp[k + 2], hp[k + 3]
+                for j in range(g3):
+                    gh[j] += (a0 * wh[k, j] + a1 * wh[k + 1, j]) + (a2 * wh[k + 2, j] + a3 * wh[k + 3, j])
+            for k in range(k4, hh):
+                a0 = hp[k]
+                for j in range(g3):
+                    gh[j] += a0 * wh[k, j]
+            for j in range(g2):  # [r, z]
+                gh[j] = 1.0 / (1.0 + math.exp(-2.0 * (gi[j] + gh[j])))
+            for j in range(hh):
+                y = gh[j] * gh[g2 + j] + gi[g2 + j]
+                e = math.exp(-2.0 * abs(y))
+                n = math.copysign((1.0 - e) / (1.0 + e), y)
+                hp[j] = (hp[j] - n) * gh[hh + j] + n
+            if out.shape[0] > 0:
+                for j in range(hh):
+                    out[t, p, j] = hp[j]
+
+
+def _plan_steps(zone, hvac, tout_h, solar_h, occ_h, tout_f, solar_f, occ_f, upper, price, tt, consts,
+                w1_t, b1, w2_t, b2, w3_t, b3,
+                enc_ih, enc_b, enc_hh, cur_ih, cur_b, cur_hh, dec_ih, dec_b, dec_hh,
+                head_ext_t, head_ext_b, head_int_t, head_int_b, mass0_t, mass0_b, head_mass_t, head_mass_b,
+                hvac_w, balance_b, m_air_t, m_mass_t, free_t):
+    """One decision's plan, ``ServingPlanner.plan_windows`` of batch 1 in one compiled call (``_plan_kernel``).
+
+    Inputs: the last H history rows' raw columns (zone temperature, HVAC power, outdoor temperature,
+    solar, occupancy), the F forecast steps (outdoor temperature, solar, occupancy), the comfort upper
+    bound and price per step, ``tt`` (H + F, 2) sin/cos of the local hour of the history rows and the
+    horizon steps, ``consts`` (ServingPlanner._consts: scalers, u_max, envelope rates, flags) and the
+    planner's arrays (NumpyMLP's layers, the FastModNN's heads, gains and envelope responses: the
+    same arrays, so a change in place is seen; the merged GRUs' weights split per half, _split_halves). Returns (u_w (F,) W, predicted temperature (F,) degC).
+
+    The same steps as the generic path: policy_inputs, NumpyMLP (sigmoid = (1 + tanh(x/2)) / 2),
+    ``u = -u_max * fraction``, FastModNN.predict with the merged GRUs run as their halves (_halves_gru_run) and
+    _heads_and_envelope; the products are loops instead of BLAS calls, so sums run in another order
+    (differences ~1e-15 relative; tests/ml/test_serving.py). u enters the model only through
+    ``q = q_ext + q_int + u W_h``, ``dT = sum(q b)`` and products with the response matrices (entries
+    >= 0, summed over j <= i: above the diagonal m_air_t and m_mass_t are exact zeros by construction,
+    ModNN.response_matrices), so the plan's temperatures stay non-decreasing in u in floating point.
+    """
+    n_h, n_f = zone.shape[0], tout_f.shape[0]
+    t_c, t_s, sol_s, u_s = consts[0], consts[1], consts[2], consts[3]
+    peak_price, u_max, a_out, a_mo = consts[4], consts[5], consts[6], consts[7]
+    two_nodes, nonneg = consts[8] != 0.0, consts[9] != 0.0
+    # The policy's inputs (policy.policy_inputs): [hist_temp, hist_u, outdoor, solar, occupancy, upper, price, sin, cos].
+    n_x = 2 * n_h + 5 * n_f + 2
+    x = np.empty(n_x)
+    for i in range(n_h):
+        x[i] = (zone[i] - t_c) / t_s
+        x[n_h + i] = hvac[i] / u_s
+    o = 2 * n_h
+    for i in range(n_f):
+        x[o + i] = (tout_f[i] - t_c) / t_s
+        x[o + n_f + i] = solar_f[i] / sol_s
+        x[o + 2 * n_f + i] = occ_f[i]
+        x[o + 3 * n_f + i] = (upper[i] - t_c) / t_s
+        x[o + 4 * n_f + i] = price[i] / peak_price
+    x[n_x - 2] = tt[n_h - 1, 0]
+    x[n_x - 1] = tt[n_h - 1, 1]
+    # The policy network (NumpyMLP): tanh, tanh, sigmoid.
+    a1 = np.empty(w1_t.shape[1])
+    _dense(x, w1_t, b1, a1)
+    for j in range(a1.shape[0]):
+        a1[j] = _tanh_e(a1[j])
+    a2 = np.empty(w2_t.shape[1])
+    _dense(a1, w2_t, b2, a2)
+    for j in range(a2.shape[0]):
+        a2[j] = _tanh_e(a2[j])
+    z = np.empty(w3_t.shape[1])
+    _dense(a2, w3_t, b3, z)
+    u_w = np.empty(n_f)
+    fut_u = np.empty(n_f)
+    for i in range(n_f):
+        u_w[i] = -u_max * ((_tanh_e(0.5 * z[i]) + 1.0) * 0.5)
+        fut_u[i] = u_w[i] / u_s
+    # The ModNN's merged inputs: encoder rows [ext (4), int (3), temp, u], decoder rows [ext (4), int (3)].
+    hx = np.empty((n_h, N_EXT + N_INT + 2))
+    for i in range(n_h):
+        hx[i, 0] = (tout_h[i] - t_c) / t_s
+        hx[i, 1] = solar_h[i] / sol_s
+        hx[i, 2] = tt[i, 0]
+        hx[i, 3] = tt[i, 1]
+        hx[i, 4] = occ_h[i]
+        hx[i, 5] = tt[i, 0]
+        hx[i, 6] = tt[i, 1]
+        hx[i, 7] = x[i]
+        hx[i, 8] = x[n_h + i]
+    dx = np.empty((n_f, N_EXT + N_INT))
+    for i in range(n_f):
+        dx[i, 0] = x[o + i]
+        dx[i, 1] = x[o + n_f + i]
+        dx[i, 2] = tt[n_h + i, 0]
+        dx[i, 3] = tt[n_h + i, 1]
+        dx[i, 4] = occ_f[i]
+        dx[i, 5] = tt[n_h + i, 0]
+        dx[i, 6] = tt[n_h + i, 1]
+    hh = enc_hh.shape[1] - 1
+    h = np.zeros((2, hh))  # [external half, internal half]
+    _halves_gru_run(hx[: n_h - 1], h, enc_ih, enc_b, enc_hh, np.empty((0, 2, hh)))
+    _halves_gru_run(hx[n_h - 1 :], h, cur_ih, cur_b, cur_hh, np.empty((0, 2, hh)))
+    temp0 = x[n_h - 1]
+    mass = 0.0
+    if two_nodes:  # mass0(he) + temp0, he the external half after the current cell
+        acc = 0.0
+        for k in range(hh):
+            acc += h[0, k] * mass0_t[k, 0]
+        mass = (acc + mass0_b[0]) + temp0
+    oh = np.empty((n_f, 2, hh))
+    _halves_gru_run(dx, h, dec_ih, dec_b, dec_hh, oh)
+    # Heads, HVAC term and heat balance (_heads_and_envelope).
+    lat = head_ext_t.shape[1]
+    drive = np.empty(n_f)  # a_out * Tout + dT
+    mdrive = np.empty(n_f)  # a_mo * Tout + q_mass
+    for i in range(n_f):
+        d_temp = 0.0
+        for m in range(lat):
+            qe = 0.0
+            qi = 0.0
+            for k in range(hh):
+                qe += oh[i, 0, k] * head_ext_t[k, m]
+                qi += oh[i, 1, k] * head_int_t[k, m]
+            qe += head_ext_b[m]
+            qi += head_int_b[m]
+            if nonneg:
+                qe = _softplus_s(qe)
+                qi = _softplus_s(qi)
+            d_temp += (qe + qi + fut_u[i] * hvac_w[m]) * balance_b[m]
+        drive[i] = a_out * dx[i, 0] + d_temp
+        if two_nodes:
+            qm = 0.0
+            for k in range(hh):
+                qm += oh[i, 0, k] * head_mass_t[k, 0]
+            qm += head_mass_b[0]
+            if nonneg:
+                qm = _softplus_s(qm)
+            mdrive[i] = a_mo * dx[i, 0] + qm
+    temp = np.empty(n_f)
+    for i in range(n_f):
+        temp[i] = temp0 * free_t[0, i] + mass * free_t[1, i] if two_nodes else temp0 * free_t[0, i]
+    air = np.zeros(n_f)
+    for j in range(n_f):  # drive @ m_air_t, over the nonzero (upper) triangle
+        dj = drive[j]
+        for i in range(j, n_f):
+            air[i] += dj * m_air_t[j, i]
+    for i in range(n_f):
+        temp[i] += air[i]
+    if two_nodes:
+        md = np.zeros(n_f)
+        for j in range(n_f):
+            dj = mdrive[j]
+            for i in range(j, n_f):
+                md[i] += dj * m_mass_t[j, i]
+        for i in range(n_f):
+            temp[i] += md[i]
+    temp_c = np.empty(n_f)
+    for i in range(n_f):
+        temp_c[i] = temp[i] * t_s + t_c
+    return u_w, temp_c
+
+
+if numba is not None:  # the kernel's helpers must be compiled functions when it compiles (calls, not globals)
+    _tanh_e, _softplus_s, _dense, _halves_gru_run = (
+        _jit(f) for f in (_tanh_e, _softplus_s, _dense, _halves_gru_run))
+_plan_kernel = _jit(_plan_steps) if numba is not None else None
+
+
 class _Reference:
     """The model as it is evaluated offline (the float64 copy of TrainedModel.eval_model64)."""
 
@@ -519,6 +781,73 @@ class ServingPlanner:
                     self.model, self.fast = _Reference(tm.eval_model64()), False
         else:
             self.model = _Reference(tm.eval_model64())
+        self._time_tables: dict[int, np.ndarray] = {}
+        self._fused: tuple[np.ndarray, ...] | None = None
+        if self.compiled and _plan_kernel is not None:
+            self._fused = self._fused_arrays()
+            if self._fused is not None:
+                err = self.fused_check()
+                if not err <= FUSED_CHECK_TOL_W:  # also catches NaN (or a kernel that failed: inf)
+                    log.warning("fused plan kernel disagrees with the generic plan by %.3g W; not used", err)
+                    self._fused = None
+
+    @property
+    def fused(self) -> bool:
+        """True if ``plan`` runs as the one compiled call ``_plan_kernel`` (else the generic path)."""
+        return self._fused is not None
+
+    def _fused_arrays(self) -> tuple[np.ndarray, ...] | None:
+        """The arrays _plan_steps takes after the inputs: the planner's own (not copies), or None if it
+        cannot take this planner (a policy net that is not PolicyNet's three layers)."""
+        mlp, m = self.fraction, self.model
+        if not isinstance(mlp, NumpyMLP) or len(mlp.layers) != 3 or not isinstance(m, FastModNN):
+            return None
+        sc, cfg, two = self.scalers, self.config, m.m_mass_t is not None
+        self._consts = np.array([sc.temp_center_c, sc.temp_scale_c, sc.solar_scale_w_m2, sc.u_scale_w,
+                                 cfg.peak_price, self.u_max_w, m.a_out, m.a_mo, float(two),
+                                 float(m.cfg.nonnegative_gains)], dtype=np.float64)
+        none2, none1 = np.zeros((1, 1)), np.zeros(1)
+        mass0 = (m.mass0.weight_t, m.mass0.bias) if two else (none2, none1)
+        head_mass = (m.head_mass.weight_t, m.head_mass.bias) if two else (none2, none1)
+        arrays = (
+            *(a for layer in mlp.layers for a in (layer.weight_t, layer.bias)),
+            *(a for g in (m.enc_np, m.cur_np, m.dec_np) for a in _split_halves(g)),
+            m.head_ext.weight_t, m.head_ext.bias, m.head_int.weight_t, m.head_int.bias,
+            *mass0, *head_mass,
+            m.hvac_w, m.balance_b, m.m_air_t, m.m_mass_t if two else none2, m.free_t,
+        )
+        if not all(a.dtype == np.float64 and a.flags.c_contiguous and a.flags.writeable for a in arrays):
+            return None  # another compiled signature: never compiled during a decision
+        return arrays
+
+    def fused_check(self) -> float:
+        """Largest |fused - generic| planned power (W) on a random decision; inf if the kernel fails.
+
+        The first call compiles the kernel (or loads it from numba's cache): at load, not in a decision.
+        """
+        assert self._fused is not None
+        h, f = self.history_steps, self.horizon_steps
+        rng = np.random.default_rng(0)
+        t_end = np.datetime64("2024-06-01T12:00:00", "s")
+        hist = ReadingsFrame(
+            timestamps_utc=t_end - np.arange(h)[::-1] * np.timedelta64(_STEP_S, "s"),
+            utc_offset_min=np.full(h, -360, dtype=np.int64), zone_temp_c=rng.uniform(20, 30, h),
+            outdoor_temp_c=rng.uniform(15, 35, h), solar_w_m2=rng.uniform(0, 800, h),
+            occupancy=rng.uniform(0, 1, h), hvac_power_w=-rng.uniform(0, 2000, h),
+            supply_airflow_m3s=rng.uniform(0, 0.16, h))
+        kw = dict(outdoor_temp_c=rng.uniform(15, 35, f), solar_w_m2=rng.uniform(0, 800, f),
+                  occupancy=rng.uniform(0, 1, f), upper_c=rng.choice([24.0, 32.0], f),
+                  price=rng.choice([1.0, self.config.peak_price], f))
+        try:
+            t0 = time.perf_counter()
+            u, t = self.plan(hist, **kw)
+            log.info("fused plan kernel ready in %.0f ms", 1e3 * (time.perf_counter() - t0))
+        except Exception as err:  # a compiler or cache failure: the generic path serves
+            log.warning("fused plan kernel unavailable (%s: %s)", type(err).__name__, err)
+            return math.inf
+        u_ref, t_ref = self.plan_generic(hist, **kw)
+        err_t = float(np.max(np.abs(t - t_ref)))
+        return max(float(np.max(np.abs(u - u_ref))), err_t * 1e3 if err_t > SELF_CHECK_TOL_C else 0.0)
 
     @property
     def compiled(self) -> bool:
@@ -553,8 +882,91 @@ class ServingPlanner:
 
     def plan(self, history: ReadingsFrame, *, outdoor_temp_c, solar_w_m2, occupancy, upper_c=None,
              price=None) -> tuple[np.ndarray, np.ndarray]:
-        """Return (u_plan_w (F,), predicted_T_c (F,)) after the last row of ``history`` (TrainedPolicy.plan)."""
+        """Return (u_plan_w (F,), predicted_T_c (F,)) after the last row of ``history`` (TrainedPolicy.plan).
+
+        With the fused kernel (``fused``) and both ``upper_c`` and ``price`` given (the decision gives
+        both), one compiled call after the checks of ``future_windows`` (the same DataErrors, in the
+        same order); else ``plan_generic``.
+        """
+        if self._fused is None or upper_c is None or price is None:
+            return self.plan_generic(history, outdoor_temp_c=outdoor_temp_c, solar_w_m2=solar_w_m2,
+                                     occupancy=occupancy, upper_c=upper_c, price=price)
+        cols = self._columns(history, outdoor_temp_c, solar_w_m2, occupancy)
+        _use_serving_threads()
+        return _plan_kernel(*cols, self._per_step(upper_c), self._per_step(price), self._times(history),
+                            self._consts, *self._fused)
+
+    def plan_generic(self, history: ReadingsFrame, *, outdoor_temp_c, solar_w_m2, occupancy, upper_c=None,
+                     price=None) -> tuple[np.ndarray, np.ndarray]:
+        """``plan`` through TrainedModel.future_windows and ``plan_windows`` (any batch-1 request)."""
         w = self.policy.model.future_windows(history, outdoor_temp_c=outdoor_temp_c, solar_w_m2=solar_w_m2,
                                              occupancy=occupancy)
         u, t = self.plan_windows(w, upper_c, price)
         return u[0], t[0]
+
+    def _columns(self, history: ReadingsFrame, outdoor_temp_c, solar_w_m2, occupancy) -> tuple[np.ndarray, ...]:
+        """The kernel's first eight inputs: the last H rows' columns and the F forecasts, checked as
+        TrainedModel.future_windows checks them (same DataError messages and order)."""
+        h, f = self.history_steps, self.horizon_steps
+        n = len(history)
+        if n < h:
+            raise DataError(f"need {h} history rows, got {n}")
+        secs = _epoch_seconds(history.timestamps_utc[n - h :])
+        if ((secs[1:] - secs[:-1]) != _STEP_S).any():
+            raise DataError("the last history rows are not contiguous 15-minute readings")
+        fc = []
+        for k, v in (("outdoor_temp_c", outdoor_temp_c), ("solar_w_m2", solar_w_m2), ("occupancy", occupancy)):
+            a = np.asarray(v, dtype=np.float64)
+            if a.shape != (f,) or not np.isfinite(a).all():
+                raise DataError(f"forecast {k} must be {f} finite values", column=k)
+            fc.append(_c64(a))
+        rows = slice(n - h, n)
+        return (_c64(history.zone_temp_c[rows]), _c64(history.hvac_power_w[rows]),
+                _c64(history.outdoor_temp_c[rows]), _c64(history.solar_w_m2[rows]), _c64(history.occupancy[rows]),
+                *fc)
+
+    def _per_step(self, v) -> np.ndarray:
+        """An upper bound or price override as (F,) float64 (broadcast as plan_windows_with broadcasts it)."""
+        a = np.asarray(v, dtype=np.float64)
+        if a.shape != (self.horizon_steps,):
+            a = np.broadcast_to(a, (1, self.horizon_steps))[0]
+        return _c64(a)
+
+    def _times(self, history: ReadingsFrame) -> np.ndarray:
+        """(H + F, 2) sin/cos of the local hour of the last H rows and of the F steps after them.
+
+        The values of build_features (history, each row's own UTC offset) and future_windows (horizon,
+        the last row's offset). With one offset over the history (all but the DST days) they depend on
+        the local time of day of the first row only: a table per start, computed the same way once.
+        """
+        h, f = self.history_steps, self.horizon_steps
+        n = len(history)
+        secs = _epoch_seconds(history.timestamps_utc[n - h :])
+        offs = history.utc_offset_min[n - h :]
+        off = int(offs[-1])
+        if int(offs[0]) == off and (offs == off).all():
+            start = (int(secs[0]) + off * 60) % _DAY_S
+            table = self._time_tables.get(start)
+            if table is None:
+                local = start + np.arange(h + f, dtype=np.int64) * _STEP_S  # = the rows' and steps' local clock
+                table = _time_table((local % _DAY_S) / 3600.0)
+                if len(self._time_tables) >= _TIME_TABLES_MAX:
+                    self._time_tables.clear()
+                self._time_tables[start] = table
+            return table
+        hist_local = secs + offs.astype(np.int64) * 60  # ReadingsFrame.local_hour
+        fut_local = secs[-1] + off * 60 + np.arange(1, f + 1, dtype=np.int64) * _STEP_S  # future_windows
+        return _time_table(np.concatenate([(hist_local % _DAY_S) / 3600.0, (fut_local % _DAY_S) / 3600.0]))
+
+
+def _epoch_seconds(ts: np.ndarray) -> np.ndarray:
+    """int64 epoch seconds of datetime64 timestamps (ReadingsFrame.segments' conversion, without a copy if [s])."""
+    if ts.dtype == np.dtype("datetime64[s]"):
+        return ts.view(np.int64)
+    return ts.astype("datetime64[s]").astype(np.int64)
+
+
+def _time_table(local_hour: np.ndarray) -> np.ndarray:
+    """(n, 2) [sin, cos] of ``local_hour`` (data.time_features), C-ordered float64."""
+    s, c = time_features(local_hour)
+    return np.ascontiguousarray(np.stack([s, c], axis=1))

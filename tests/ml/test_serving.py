@@ -139,7 +139,7 @@ def test_the_numpy_fallback_plans_the_reference_plan(policy, planner, rc_frame, 
         slow = ServingPlanner(policy)
     else:
         slow = ServingPlanner(policy, compiled=False)
-    assert slow.fast and not slow.compiled
+    assert slow.fast and not slow.compiled and not slow.fused  # the numpy loop: the generic path
     assert not any(g.compiled for g in (slow.model.enc_np, slow.model.cur_np, slow.model.dec_np))
     t0 = 400
     fut = slice(t0 + 1, t0 + 97)
@@ -150,7 +150,8 @@ def test_the_numpy_fallback_plans_the_reference_plan(policy, planner, rc_frame, 
     assert np.abs(u - u_ref).max() <= PLAN_TOL_W
     assert np.abs(t - t_ref).max() <= TEMP_TOL_C
     u_fast, t_fast = planner.plan(rc_frame.slice(0, t0 + 1), **kw)
-    assert np.abs(u_fast - u).max() == 0.0  # the same policy net on the same inputs
+    # The same policy net on the same inputs: NumpyMLP (BLAS) there, the fused kernel's loops here.
+    assert np.abs(u_fast - u).max() <= (1e-9 if planner.fused else 0.0)
     assert np.abs(t_fast - t).max() <= 1e-9  # kernel and numpy loop: summation order and libm rounding
 
 
@@ -261,3 +262,182 @@ def test_the_policy_net_runs_as_numpy_and_equals_torch(planner, policy):
 
 def test_a_net_that_is_not_the_plain_mlp_stays_in_torch():
     assert serving.NumpyMLP.of(torch.nn.Sequential(torch.nn.Linear(3, 2))) is None
+
+
+# --------------------------------------------------------------------------- the fused batch-1 plan
+
+
+def _decision_kw(frame, t0: int) -> dict:
+    fut = slice(t0 + 1, t0 + 97)
+    return dict(outdoor_temp_c=frame.outdoor_temp_c[fut], solar_w_m2=frame.solar_w_m2[fut],
+                occupancy=frame.occupancy[fut], upper_c=np.where(frame.occupancy[fut] > 0, 24.0, 32.0),
+                price=np.where(np.arange(96) % 24 < 6, 3.0, 1.0))
+
+
+def test_the_fused_plan_is_the_reference_and_the_generic_plan(policy, planner, rc_frame):
+    _require_numba()
+    assert planner.fused  # a decision's plan is one compiled call
+    for t0 in (100, 333, 500, 777):
+        kw = _decision_kw(rc_frame, t0)
+        hist = rc_frame.slice(0, t0 + 1)
+        u, t = planner.plan(hist, **kw)
+        u_ref, t_ref = policy.plan(hist, **kw)
+        u_gen, t_gen = planner.plan_generic(hist, **kw)
+        assert u.shape == t.shape == (96,) and u.dtype == t.dtype == np.float64
+        assert np.abs(u - u_ref).max() <= PLAN_TOL_W and np.abs(t - t_ref).max() <= TEMP_TOL_C
+        # float64 throughout: the generic path up to summation order and libm rounding
+        assert np.abs(u - u_gen).max() <= 1e-9 and np.abs(t - t_gen).max() <= 1e-9
+        assert np.ptp(u_ref) > 100.0 and np.ptp(t_ref) > 0.05
+    assert len(serving._plan_kernel.signatures) == 1  # compiled at load, never again in a decision
+
+
+def test_the_fused_plan_takes_the_inputs_the_generic_path_accepts(planner, rc_frame):
+    """Lists, float32, read-only and strided forecasts, scalar band and price: the one compiled signature."""
+    _require_numba()
+    kw = _decision_kw(rc_frame, 400)
+    hist = rc_frame.slice(0, 401)
+    ro = np.array(kw["solar_w_m2"])
+    ro.flags.writeable = False
+    odd = dict(outdoor_temp_c=list(kw["outdoor_temp_c"]), solar_w_m2=ro,
+               occupancy=np.repeat(kw["occupancy"], 2)[::2].astype(np.float32), upper_c=24.0, price=np.ones((1, 96)))
+    u, t = planner.plan(hist, **odd)
+    u_gen, t_gen = planner.plan_generic(hist, **odd)
+    assert np.abs(u - u_gen).max() <= 1e-9 and np.abs(t - t_gen).max() <= 1e-9
+    assert len(serving._plan_kernel.signatures) == 1
+    with pytest.raises(ValueError):  # a band of the wrong length fails as in plan_windows_with
+        planner.plan(hist, **{**kw, "upper_c": np.full(95, 24.0)})
+
+
+def _with_offsets(frame, offsets_min: np.ndarray):
+    out = copy.copy(frame)
+    out.utc_offset_min = np.asarray(offsets_min, dtype=np.int64)
+    return out
+
+
+@pytest.mark.parametrize("how", ["uniform", "odd_offset", "dst_change"])
+def test_the_fused_time_features_are_future_windows(policy, planner, rc_frame, how):
+    """The kernel's time table holds the time features future_windows builds, to the bit (cached or not)."""
+    n = 401
+    offs = np.full(len(rc_frame), -360)
+    if how == "odd_offset":
+        offs[:] = 345  # +05:45
+    elif how == "dst_change":
+        offs[n - 10 :] = -300  # the offset changes inside the history
+    frame = _with_offsets(rc_frame, offs).slice(0, n)
+    kw = _decision_kw(rc_frame, n - 1)
+    w = policy.model.future_windows(frame, outdoor_temp_c=kw["outdoor_temp_c"], solar_w_m2=kw["solar_w_m2"],
+                                    occupancy=kw["occupancy"])
+    for _ in range(2):  # computed, then (one offset) from the cache
+        tt = planner._times(frame)
+        assert np.array_equal(tt[:48], w.hist_ext[0, :, 2:4]) and np.array_equal(tt[:48], w.hist_int[0, :, 1:3])
+        assert np.array_equal(tt[48:], w.fut_ext[0, :, 2:4]) and np.array_equal(tt[48:], w.fut_int[0, :, 1:3])
+    if planner.fused:
+        u, t = planner.plan(frame, **kw)
+        u_gen, t_gen = planner.plan_generic(frame, **kw)
+        assert np.abs(u - u_gen).max() <= 1e-9 and np.abs(t - t_gen).max() <= 1e-9
+
+
+def _gap(frame, n: int):
+    ts = frame.timestamps_utc.copy()
+    ts[n - 5 :] += np.timedelta64(900, "s")  # one missing reading 5 rows before the decision
+    out = copy.copy(frame)
+    out.timestamps_utc = ts
+    return out.slice(0, n)
+
+
+@pytest.mark.parametrize("case", ["short", "gap", "forecast_length", "forecast_nan", "forecast_inf"])
+def test_the_fused_plan_raises_the_errors_of_future_windows(policy, planner, rc_frame, case):
+    """The same DataError (message and column) as the reference for what the decision may pass it."""
+    from service.ml.data import DataError
+
+    kw = _decision_kw(rc_frame, 400)
+    hist = rc_frame.slice(0, 401)
+    if case == "short":
+        hist = rc_frame.slice(0, 47)
+    elif case == "gap":
+        hist = _gap(rc_frame, 401)
+    elif case == "forecast_length":
+        kw["solar_w_m2"] = kw["solar_w_m2"][:-1]
+    else:
+        kw["occupancy"] = kw["occupancy"].copy()
+        kw["occupancy"][7] = np.nan if case == "forecast_nan" else np.inf
+    with pytest.raises(DataError) as ref:
+        policy.plan(hist, **kw)
+    for plan in (planner.plan, planner.plan_generic):
+        with pytest.raises(DataError) as got:
+            plan(hist, **kw)
+        assert str(got.value) == str(ref.value) and got.value.column == ref.value.column
+
+
+def test_a_finite_forecast_whose_sum_overflows_is_accepted_as_by_the_reference(planner, rc_frame):
+    kw = _decision_kw(rc_frame, 400)
+    kw["solar_w_m2"] = np.full(96, 1e308)  # finite values, infinite sum
+    u, t = planner.plan(rc_frame.slice(0, 401), **kw)
+    assert u.shape == t.shape == (96,)
+
+
+def test_without_the_kernel_the_plan_is_the_generic_plan(policy, rc_frame):
+    slow = ServingPlanner(policy, compiled=False)  # as with MODNN_NO_NUMBA=1
+    assert not slow.fused
+    kw = _decision_kw(rc_frame, 300)
+    hist = rc_frame.slice(0, 301)
+    for a, b in zip(slow.plan(hist, **kw), slow.plan_generic(hist, **kw), strict=True):
+        assert np.array_equal(a, b)
+
+
+def test_the_halves_kernel_is_the_merged_kernel_to_the_bit(planner):
+    _require_numba()
+    rng = np.random.default_rng(5)
+    for gru, n_in, steps in ((planner.model.enc_np, 9, 47), (planner.model.dec_np, 7, 96)):
+        x = rng.normal(0.0, 2.0, (steps, n_in))
+        h0 = rng.normal(0.0, 0.5, gru.h)
+        want_out, want_h = serving._gru_kernel(x[None].copy(), h0[None].copy(), gru.w_ih_t, gru.b_ih, gru.w_hh_t)
+        h = h0.reshape(2, gru.h // 2).copy()
+        out = np.empty((steps, 2, gru.h // 2))
+        serving._halves_gru_run(x, h, *serving._split_halves(gru), out)
+        assert np.array_equal(out.reshape(steps, gru.h), want_out[0]) and np.array_equal(h.ravel(), want_h[0])
+
+
+@pytest.mark.parametrize("nodes, nonneg", [(2, True), (1, True), (0, True), (2, False)])
+def test_the_fused_plan_for_random_weights_and_every_envelope(nodes, nonneg):
+    """Random (saturating) weights, each envelope and without the softplus gains: fused = generic."""
+    _require_numba()
+    from service.ml.data import Scalers
+    from service.ml.train import TrainConfig, TrainedModel
+    from tests.ml.rc_fake import simulate
+
+    gen = torch.Generator().manual_seed(nodes + 3 * nonneg)
+    model = ModNN(ModelConfig(envelope_nodes=nodes, nonnegative_gains=nonneg))
+    with torch.no_grad():
+        for p in model.parameters():
+            p.copy_(torch.randn(p.shape, generator=gen) * 0.5)
+    cfg = TrainConfig(model=model.cfg)
+    tm = TrainedModel(model=model.eval(), kind="modnn", config=cfg, scalers=Scalers(), metrics={}, history=[],
+                      data_window={})
+    pol = TrainedPolicy(net=_build_net(tm, PolicyConfig()).eval(), model=tm, config=PolicyConfig(), history=[],
+                        evaluation={})
+    p = ServingPlanner(pol)
+    assert p.fast and p.fused
+    frame = simulate(days=3, seed=nodes)
+    kw = _decision_kw(frame, 150)
+    u, t = p.plan(frame.slice(0, 151), **kw)
+    u_gen, t_gen = p.plan_generic(frame.slice(0, 151), **kw)
+    u_ref, t_ref = pol.plan(frame.slice(0, 151), **kw)
+    assert np.abs(u - u_gen).max() <= 1e-9
+    assert np.abs(t - t_gen).max() <= 1e-9 * max(1.0, np.abs(t_gen).max())
+    assert np.abs(u - u_ref).max() <= PLAN_TOL_W
+    assert np.abs(t - t_ref).max() <= TEMP_TOL_C * max(1.0, np.abs(t_ref).max() / 100.0)
+
+
+def test_a_fused_kernel_that_disagrees_is_not_used(policy, monkeypatch, caplog):
+    _require_numba()
+
+    def wrong(*args):
+        u, t = serving._plan_steps_compiled(*args)
+        return u, t + 0.5
+
+    monkeypatch.setattr(serving, "_plan_steps_compiled", serving._plan_kernel, raising=False)
+    monkeypatch.setattr(serving, "_plan_kernel", wrong)
+    p = ServingPlanner(policy)
+    assert p.fast and p.compiled and not p.fused
+    assert "fused plan kernel disagrees" in caplog.text
