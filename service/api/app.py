@@ -124,6 +124,7 @@ def create_app(settings: Settings, *, engine: Engine | None = None) -> FastAPI:
     app.include_router(buildings.router)
     app.include_router(readings.router)
     app.include_router(forecasts.router)
+    app.router.routes.insert(0, decisions.fast_decision_route)  # serves GET .../decision (see there)
     app.include_router(decisions.router)
     app.include_router(training.router)
     app.include_router(models.router)

@@ -192,3 +192,49 @@ def test_a_failed_record_loses_only_the_record(client, make_building, monkeypatc
     monkeypatch.setattr(decisions, "record", real)
     assert _decide(client, b.id, b.headers).status_code == 200
     assert len(client.get(b.url("/decisions"), headers=b.headers).json()["decisions"]) == 1
+
+
+def test_the_fast_route_serves_and_answers_as_the_documented_route(client, make_building, admin_headers, app) -> None:
+    """GET /decision is served by a plain Starlette route in front of the documented FastAPI route:
+    every answer (auth, bearer parsing, a missing or bad ``at``, a decision) is the same from both."""
+    from fastapi.routing import APIRoute
+    from starlette.routing import Match
+
+    scope = {"type": "http", "method": "GET", "path": "/v1/buildings/x/decision"}
+    served = next(r for r in app.router.routes if r.matches(scope)[0] == Match.FULL)
+    assert not isinstance(served, APIRoute) and served.name == "decision"
+    doc = client.get("/openapi.json").json()["paths"]["/v1/buildings/{building_id}/decision"]["get"]
+    assert {(p["name"], p["in"], p["required"]) for p in doc["parameters"]} == {
+        ("building_id", "path", True), ("at", "query", True)
+    }
+    b = make_building()
+    assert client.post(b.url("/readings"), json={"readings": readings_series(96, start=T0 + timedelta(minutes=15))},
+                       headers=b.headers).status_code == 200
+    cases = [
+        ({}, {"at": AT.isoformat()}),
+        ({"Authorization": "Basic " + b.token}, {"at": AT.isoformat()}),
+        ({"Authorization": "Bearer"}, {"at": AT.isoformat()}),
+        ({"Authorization": "Bearer "}, {"at": AT.isoformat()}),
+        ({"Authorization": "bearer " + b.token}, {"at": AT.isoformat()}),
+        ({"Authorization": "Bearer nope"}, {"at": AT.isoformat()}),
+        (b.headers, {}),
+        ({}, {}),
+        (b.headers, {"at": "garbage"}),
+        (b.headers, {"at": "2024-06-02T00:07:00Z"}),
+        (b.headers, {"at": AT.isoformat()}),
+        (admin_headers, {"at": AT.isoformat()}),
+    ]
+
+    def answers() -> list[tuple[int, object]]:
+        return [
+            (r.status_code, r.json())
+            for r in (client.get(b.url("/decision"), params=p, headers=h) for h, p in cases)
+        ]
+
+    fast = answers()
+    metrics = client.get("/metrics").text
+    assert f'modnn_http_requests_total{{method="GET",route="/v1/buildings/{{building_id}}/decision",status="200"}} 3' in metrics
+    app.router.routes.remove(served)  # now the documented route answers
+    documented = answers()
+    assert fast == documented
+    assert [status for status, _ in fast] == [401, 401, 401, 401, 200, 403, 422, 422, 422, 422, 200, 200]

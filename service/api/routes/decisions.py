@@ -18,12 +18,12 @@ from pydantic_core import to_json
 from sqlalchemy.orm import Session
 from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
+from starlette.routing import Match, Route
+from starlette.types import Scope
 
 from service.api.deps import (
     BuildingAccessDep,
-    MetricsDep,
     SessionDep,
-    SettingsDep,
     authorize_building,
     bearer_scheme,
 )
@@ -47,6 +47,43 @@ router = APIRouter(prefix="/v1/buildings/{building_id}", tags=["decisions"])
 MAX_PAGE_ROWS = 10_000
 
 
+async def fast_get_decision(request: Request) -> Response:
+    """What serves ``GET /decision``: :func:`get_decision` without FastAPI's request handling.
+
+    The route is asked by every building every 15 minutes and answered in a few ms; FastAPI's
+    parameter and dependency handling cost ~0.5 ms of it (p50 6.81 -> 6.33 and 6.11 -> 5.60 ms,
+    the two orders interleaved, measured). This plain Starlette route, registered in front of the
+    documented one (``fast_decision_route``), reads the same parameters the same way (the bearer token as HTTPBearer parses
+    it, ``at`` required, a missing one the same 422) and answers through the same
+    :func:`answer_decision`; tests/decisions/test_decision_route.py checks both give the same answers.
+    """
+    at = request.query_params.get("at")
+    if at is None:
+        raise RequestValidationError([{"type": "missing", "loc": ("query", "at"), "msg": "Field required", "input": None}])
+    scheme, _, token = (request.headers.get("authorization") or "").partition(" ")
+    return await answer_decision(
+        request, building_id=request.path_params["building_id"], token=token if scheme.lower() == "bearer" else "", at=at
+    )
+
+
+class _PlainRoute(Route):
+    """A Starlette route that names itself in ``scope["route"]``, as FastAPI's own routes do: the
+    request metrics label requests by its path template (FastAPI's router sets it only for its routes)."""
+
+    def matches(self, scope: Scope) -> tuple[Match, Scope]:
+        match, child_scope = super().matches(scope)
+        if match is not Match.NONE:
+            child_scope["route"] = self
+        return match, child_scope
+
+
+# Registered by the app in front of every other route (service.api.app; an included router would
+# rebuild it as a plain Route).
+fast_decision_route = _PlainRoute(
+    router.prefix + "/decision", fast_get_decision, methods=["GET"], include_in_schema=False, name="decision"
+)
+
+
 @router.get(
     "/decision",
     response_model=DecisionPublic,  # documents the body in OpenAPI; the route builds the JSON itself
@@ -64,22 +101,28 @@ async def get_decision(
             json_schema_extra={"format": "date-time"},
         ),
     ],
-    settings: SettingsDep,
-    metrics: MetricsDep,
 ) -> Response:
     """Decide the interval starting at ``at``: the champion's control law, else the on-off fallback."""
+    # The documented signature; requests are served by fast_get_decision, in front of this route.
+    token = credentials.credentials if credentials is not None else ""
+    return await answer_decision(request, building_id=building_id, token=token, at=at)
+
+
+async def answer_decision(request: Request, *, building_id: str, token: str, at: str) -> Response:
+    """The decision's answer: authorise, decide, answer within the budget, record after the answer."""
     # ONE thread-pool call: authorisation, then ``at`` (so 401/403/404 come before a 422 for it, as on
-    # the other building routes, which validate in a dependency), the reads, the control law, the
-    # record and the JSON. The loop holds the budget (decisions.DecisionRace): past it, the fallback
-    # the thread offered is the answer, and the thread stores that one.
-    if credentials is None or not credentials.credentials:  # no database needed for a 401
+    # the other building routes, which validate in a dependency), the reads, the control law and the
+    # JSON; the record after the answer. The loop holds the budget (decisions.DecisionRace): past it,
+    # the fallback the thread offered is the answer, and the thread stores that one.
+    if not token:  # no database needed for a 401
         raise AuthenticationRequiredError("missing bearer token: send 'Authorization: Bearer <token>'")
-    race = decisions.DecisionRace()
     state = request.app.state
+    settings: Settings = state.settings
+    race = decisions.DecisionRace()
     task = asyncio.ensure_future(run_in_threadpool(
-        serve_decision, state.sessionmaker, token=credentials.credentials, building_id=building_id, at=at,
-        champions=state.champions, typical_days=state.typical_days, settings=settings, metrics=metrics, race=race,
-        deciding=state.deciding,
+        serve_decision, state.sessionmaker, token=token, building_id=building_id, at=at,
+        champions=state.champions, typical_days=state.typical_days, settings=settings, metrics=state.metrics,
+        race=race, deciding=state.deciding,
     ))
     done, _ = await asyncio.wait({task}, timeout=settings.decision_budget_ms / 1000.0)
     if not done:
