@@ -23,14 +23,14 @@ import math
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from types import EllipsisType
 from typing import Any, NamedTuple
 from zoneinfo import ZoneInfo
 
 import numpy as np
-from sqlalchemy import bindparam, cast, func, literal, null, select, union_all
+from sqlalchemy import bindparam, cast, func, literal_column, select, union_all
 from sqlalchemy.dialects.postgresql import insert as postgresql_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
@@ -60,33 +60,36 @@ RECENT = dt.timedelta(days=1)  # rows read per decision: the history window and 
 _NUMERIC = ("zone_temp_c", "outdoor_temp_c", "solar_w_m2", "occupancy", "hvac_power_w", "supply_airflow_m3s")
 # Read with the readings, in the same statement: the champion's model version id and number (the row
 # ChampionCache's registry lookup, champion_ref, reads: at most one per building, a partial unique
-# index) on each reading row, and the horizon's winning forecast points (forecast_latest) as rows of
-# their own (``kind`` 1, the weather in the reading columns of the same name, the rest NULL). One
-# statement instead of three: a Postgres round trip after an idle gap costs ~0.3 ms on this machine,
-# and each statement ~0.1 ms of SQLAlchemy (measured). It runs on the driver's cursor and comes back as
-# one float array (times as epoch seconds, NULL as NaN; storage.driver): no Row objects, no
-# timestamps parsed. Unordered (each part comes in its key's order anyway): sorted in numpy, which
-# is cheaper than SQLite's two temporary sort trees for ORDER BY (0.1 ms, measured).
+# index) as a row of its own (``kind`` 2: id and version in the first two value columns), and the
+# horizon's winning forecast points (forecast_latest) as rows of their own (``kind`` 1, the weather in
+# the reading columns of the same name, the rest 0). One statement instead of three: a Postgres round
+# trip after an idle gap costs ~0.3 ms on this machine, and each statement ~0.1 ms of SQLAlchemy
+# (measured). It runs on the driver's cursor and comes back as one float array (times as epoch
+# seconds; storage.driver): no Row objects, no timestamps parsed, no NULL (numpy converts rows with
+# None 1.5x slower). Unordered (each part comes in its key's order anyway): sorted in numpy, cheaper
+# than SQLite's two temporary sort trees for ORDER BY (0.1 ms, measured).
 FORECAST_STEPS_READ = 96  # the horizon read with the readings; a longer model horizon reads the rest apart
-_CHAMPION_WHERE = (ModelVersion.building_id == bindparam("building_id"), ModelVersion.status == "champion")
+_ZERO = literal_column("0.0")
 _READINGS_PART = select(
-    literal(0).label("kind"),
+    literal_column("0").label("kind"),
     epoch_seconds(Reading.ts).label("ts_s"),
     *(getattr(Reading, c) for c in _NUMERIC),
-    select(ModelVersion.id).where(*_CHAMPION_WHERE).scalar_subquery().label("champion_id"),
-    select(ModelVersion.version).where(*_CHAMPION_WHERE).scalar_subquery().label("champion_version"),
 ).where(Reading.building_id == bindparam("building_id"), Reading.ts > bindparam("since"), Reading.ts <= bindparam("at"))
 _FORECAST_PART = select(
-    literal(1),
+    literal_column("1"),
     epoch_seconds(ForecastLatest.ts),
-    null(),
+    _ZERO,
     ForecastLatest.outdoor_temp_c,
     ForecastLatest.solar_w_m2,
-    null(), null(), null(), null(), null(),
+    _ZERO, _ZERO, _ZERO,
 ).where(*forecasts_domain.LATEST_WEATHER_WHERE)
-_RECENT_READINGS = DriverStatement(union_all(_READINGS_PART, _FORECAST_PART))
-# Columns of the array it gives.
-_KIND, _TS, _ZONE, _OUTDOOR, _SOLAR, _OCCUPANCY, _HVAC, _AIRFLOW, _CHAMPION_ID, _CHAMPION_VERSION = range(10)
+_CHAMPION_PART = select(
+    literal_column("2"), ModelVersion.id, ModelVersion.version, _ZERO, _ZERO, _ZERO, _ZERO, _ZERO
+).where(ModelVersion.building_id == bindparam("building_id"), ModelVersion.status == "champion")
+_RECENT_READINGS = DriverStatement(union_all(_READINGS_PART, _FORECAST_PART, _CHAMPION_PART))
+# Columns of the array it gives (a reading row's; a champion row has id and version in _TS, _ZONE).
+_KIND, _TS, _ZONE, _OUTDOOR, _SOLAR, _OCCUPANCY, _HVAC, _AIRFLOW = range(8)
+_COLUMNS = 8
 
 
 class LatestReading(NamedTuple):
@@ -98,19 +101,23 @@ class LatestReading(NamedTuple):
     supply_airflow_m3s: float
 
 
-def read_recent(session: Session, *, building_id: str, at: dt.datetime) -> tuple[np.ndarray, np.ndarray]:
-    """(readings, forecast points) for the decision at ``at``: the day of readings up to ``at`` and the
-    winning forecast points of the FORECAST_STEPS_READ steps after it, as (n, 10) float arrays (columns
-    ``_KIND`` ... ``_CHAMPION_VERSION``, times in epoch seconds), each ordered by time."""
+def read_recent(
+    session: Session, *, building_id: str, at: dt.datetime
+) -> tuple[np.ndarray, np.ndarray, tuple[int, int] | None]:
+    """(readings, forecast points, champion) for the decision at ``at``: the day of readings up to
+    ``at`` and the winning forecast points of the FORECAST_STEPS_READ steps after it, as (n, 8) float
+    arrays (columns ``_KIND`` ... ``_AIRFLOW``, times in epoch seconds) ordered by time, and the
+    champion's (model version id, version), as ``champion_ref`` reads it, or None."""
     rows = _RECENT_READINGS.rows(
         session.connection(),
         {"building_id": building_id, "since": at - RECENT, "at": at, "start": at + STEP,
          "end": at + STEP * (FORECAST_STEPS_READ + 1)},
     )
-    both = np.array(rows, dtype=np.float64).reshape(len(rows), 10)  # NULL -> NaN
+    both = np.array(rows, dtype=np.float64).reshape(len(rows), _COLUMNS)
     both = both[np.lexsort((both[:, _TS], both[:, _KIND]))]
-    n_readings = int(np.searchsorted(both[:, _KIND], 1.0))
-    return both[:n_readings], both[n_readings:]
+    n_readings, n_points = np.searchsorted(both[:, _KIND], (1.0, 2.0))
+    champion = None if n_points == len(both) else (int(both[n_points, _TS]), int(both[n_points, _ZONE]))
+    return both[:n_readings], both[n_readings:n_points], champion
 
 
 class FallbackReason:
@@ -469,7 +476,7 @@ def _horizon_inputs(
     temp, solar = fc.persistence_from_arrays(at_s, secs, values["outdoor_temp_c"], values["solar_w_m2"], horizon_steps)
     if points is None or horizon_steps > FORECAST_STEPS_READ:
         rows = forecasts_domain.winning_weather(session, building_id=building.id, start=ends[0], end=ends[-1] + STEP)
-        points = np.full((len(rows), 10), np.nan)
+        points = np.zeros((len(rows), _COLUMNS))
         points[:, _TS] = [p.ts.timestamp() for p in rows]
         points[:, _OUTDOOR] = [p.outdoor_temp_c for p in rows]
         points[:, _SOLAR] = [p.solar_w_m2 for p in rows]
@@ -521,7 +528,7 @@ def decide(
     """
     deadline = time.monotonic() + budget_s * _LOAD_WAIT_SHARE
     # One statement: the readings with the champion row, then the horizon's forecasts (read_recent).
-    readings, points = read_recent(session, building_id=building.id, at=at)
+    readings, points, champion = read_recent(session, building_id=building.id, at=at)
     last = readings[-1] if len(readings) else None
     latest = None if last is None else LatestReading(
         ts=dt.datetime.fromtimestamp(int(last[_TS]), dt.UTC), zone_temp_c=float(last[_ZONE]),
@@ -543,7 +550,6 @@ def decide(
             f"{FallbackReason.STALE_READING}: the latest reading ({latest.ts.isoformat()}) is "
             f"{age.total_seconds() / 60:.0f} min old (limit {max_reading_age.total_seconds() / 60:.0f} min)"
         )
-    champion = None if math.isnan(last[_CHAMPION_ID]) else (int(last[_CHAMPION_ID]), int(last[_CHAMPION_VERSION]))
     waited: list[int] = []
 
     def loading(version: int) -> None:  # the budget may run out during the load: then that is the reason

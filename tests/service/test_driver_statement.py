@@ -5,7 +5,6 @@ from __future__ import annotations
 import random
 from datetime import UTC, datetime, timedelta
 
-import numpy as np
 import pytest
 from sqlalchemy import bindparam, event, literal, select, union_all
 from sqlalchemy.exc import DBAPIError
@@ -101,17 +100,21 @@ def test_read_recent_matches_the_stored_rows(client, make_building, session) -> 
     ]
     r = client.post(b.url("/forecasts"), json={"issued_at": at.isoformat(), "points": points}, headers=b.headers)
     assert r.status_code == 200, r.text
-    readings, forecast = decisions.read_recent(session, building_id=b.id, at=at)
+    readings, forecast, champion = decisions.read_recent(session, building_id=b.id, at=at)
     stored = session.scalars(
         select(Reading).where(Reading.building_id == b.id, Reading.ts > at - decisions.RECENT, Reading.ts <= at)
         .order_by(Reading.ts)
     ).all()
-    assert readings.shape == (95, 10) and (readings[:, 0] == 0).all()
+    assert readings.shape == (95, 8) and (readings[:, 0] == 0).all()
     assert readings[:, 1].tolist() == [r.ts.timestamp() for r in stored]
     assert readings[:, 2].tolist() == [r.zone_temp_c for r in stored]
     assert readings[:, 7].tolist() == [r.supply_airflow_m3s for r in stored]
-    assert np.isnan(readings[:, 8:]).all()  # no champion yet
-    assert forecast.shape == (decisions.FORECAST_STEPS_READ, 10) and (forecast[:, 0] == 1).all()
+    assert champion is None  # none yet
+    assert forecast.shape == (decisions.FORECAST_STEPS_READ, 8) and (forecast[:, 0] == 1).all()
     assert forecast[:, 1].tolist() == [(at + timedelta(minutes=15 * k)).timestamp() for k in range(1, 97)]
     assert forecast[:, 3].tolist() == [10.0 + k / 4 for k in range(1, 97)]
-    assert np.isnan(forecast[:, [2, 5, 6, 7, 8, 9]]).all()
+    assert (forecast[:, [2, 5, 6, 7]] == 0).all()
+    from tests.decisions.test_champion_cache import _add_version
+
+    mv_id = _add_version(session, b.id, 4, "champion", None)
+    assert decisions.read_recent(session, building_id=b.id, at=at)[2] == (mv_id, 4) == decisions.champion_ref(session, b.id)
