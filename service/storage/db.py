@@ -9,9 +9,11 @@ timeout rather than fail. On Postgres it is a no-op.
 
 from __future__ import annotations
 
+import select
 from typing import Any
 
 from sqlalchemy import Engine, create_engine, event, make_url
+from sqlalchemy.exc import DisconnectionError
 from sqlalchemy.orm import Session, sessionmaker
 
 SQLITE_BUSY_TIMEOUT_MS = 10_000
@@ -30,14 +32,42 @@ def make_engine(database_url: str, *, echo: bool = False) -> Engine:
         )
         _configure_sqlite(engine)
         return engine
-    # pool_pre_ping: a replica survives a Postgres restart without serving one error per pooled connection.
     # connect_timeout: a server that accepts TCP but never answers (overloaded, half a partition) fails a
     # new connection after this many seconds instead of holding a request thread forever (libpq waits
     # without limit by default). A connect_timeout in the URL wins.
     connect_args = {} if "connect_timeout" in make_url(database_url).query else {"connect_timeout": PG_CONNECT_TIMEOUT_S}
-    return create_engine(
-        database_url, echo=echo, pool_pre_ping=True, pool_size=10, max_overflow=10, connect_args=connect_args
-    )
+    engine = create_engine(database_url, echo=echo, pool_size=10, max_overflow=10, connect_args=connect_args)
+    _configure_postgres(engine)
+    return engine
+
+
+def _configure_postgres(engine: Engine) -> None:
+    # A replica survives a Postgres restart (or pg_terminate_backend) without serving one error per
+    # pooled connection: a connection the server has closed is replaced at checkout. The server says
+    # so on the socket (a FATAL message, then EOF), so the checkout looks there first, without a round
+    # trip (a ~1 us poll), and pings only a connection with something unread (SQLAlchemy's
+    # pool_pre_ping pings every checkout: a round trip, ~0.3 ms after an idle gap on this machine, on
+    # each of a decision's two sessions; MySQL's Go driver checks connections the same way).
+    @event.listens_for(engine, "checkout")
+    def _replace_if_closed_by_server(dbapi_connection: Any, _record: Any, _proxy: Any) -> None:
+        if not _has_unread_input(dbapi_connection):
+            return
+        try:
+            engine.dialect.do_ping(dbapi_connection)
+            dbapi_connection.rollback()  # the ping's implicit transaction (a NOTIFY had arrived, say)
+        except Exception as exc:
+            raise DisconnectionError(f"the server closed the connection: {exc}") from exc
+
+
+def _has_unread_input(dbapi_connection: Any) -> bool:
+    """Whether an idle pooled connection's socket has something to read: the server closed it, or sent
+    an unsolicited message. A connection whose socket cannot be checked counts as having input."""
+    try:
+        poller = select.poll()
+        poller.register(dbapi_connection.fileno(), select.POLLIN)
+        return bool(poller.poll(0))
+    except (OSError, ValueError, AttributeError):
+        return True
 
 
 def _configure_sqlite(engine: Engine) -> None:

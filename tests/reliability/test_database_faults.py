@@ -1,7 +1,7 @@
 """Database faults: the database goes away, cuts a transaction, turns read-only, loses its connections.
 
 Each test uses its own database (``fresh_db_url``, migrated here) and an app with its own
-engine (the real pool, ``pool_pre_ping`` included), so nothing leaks into other tests. The
+engine (the real pool, with its checkout check of closed connections), so nothing leaks into other tests. The
 shared Postgres server is never stopped: it "goes away" behind a loopback proxy that the test
 stops and starts again, or has its backends terminated with ``pg_terminate_backend``.
 
@@ -229,7 +229,7 @@ def test_postgres_terminated_backends_are_replaced_without_an_error(
                 "SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE application_name = :name", name=name
             )
             assert killed, "the service had no connection to terminate"
-            # pool_pre_ping notices the dead connection at checkout and opens a new one.
+            # The checkout sees the server closed the connection (storage.db) and opens a new one.
             assert api.post(readings_series(4, start=AT + timedelta(days=round_))).status_code == 200
             assert api.decide().status_code == 200
             assert client.get("/readyz").status_code == 200

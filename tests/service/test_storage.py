@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+import uuid
 from datetime import UTC, datetime, timedelta, timezone
 
 import pytest
@@ -89,3 +91,38 @@ def test_sqlite_text_format_is_sqlalchemys() -> None:
         assert back(ours(ts)) == ts and back(ours(ts)).tzinfo is UTC
     with pytest.raises(ValueError, match="naive"):
         ours(datetime(2024, 6, 1))
+
+
+def test_a_postgres_checkout_pings_only_a_connection_the_server_closed(engine, backend, monkeypatch) -> None:
+    """No round trip per checkout (SQLAlchemy's pool_pre_ping): the checkout pings only when the
+    connection's socket has something unread, and replaces a connection the server terminated."""
+    if backend != "postgres":
+        pytest.skip("Postgres pool checkout")
+    import psycopg
+    from sqlalchemy import make_url, text
+
+    from service.storage.db import make_engine
+
+    name = f"modnn-ping-{uuid.uuid4().hex[:8]}"
+    url = make_url(engine.url).update_query_dict({"application_name": name}).render_as_string(hide_password=False)
+    own = make_engine(url)
+    pings: list[int] = []
+    real_ping = own.dialect.do_ping
+    monkeypatch.setattr(own.dialect, "do_ping", lambda c: pings.append(1) or real_ping(c))
+    try:
+        for _ in range(3):
+            with own.connect() as c:
+                assert c.execute(text("SELECT 1")).scalar() == 1
+        assert pings == []  # a live idle connection: no ping
+        u = make_url(engine.url)
+        with psycopg.connect(host=u.host or "127.0.0.1", port=u.port or 5432, user=u.username, dbname=u.database,
+                             autocommit=True) as admin:
+            killed = admin.execute("SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE application_name = %s",
+                                   (name,)).fetchall()
+        assert killed
+        time.sleep(0.2)  # the server's FATAL message and EOF reach the pooled connection's socket
+        with own.connect() as c:
+            assert c.execute(text("SELECT 1")).scalar() == 1  # a new connection, no error
+        assert pings == [1]
+    finally:
+        own.dispose()
