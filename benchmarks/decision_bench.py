@@ -12,7 +12,11 @@ day ahead are posted for every hour of the two weeks, as the bridge does
 asks, and what a forecast lookup must not scan). Then ``GET /decision`` for the
 interval after the last reading is asked ``--requests`` times per client over
 keep-alive connections, and ``GET /healthz`` of the same server the same way:
-the ratio says what the decision costs beyond the HTTP stack. Each decision
+the ratio says what the decision costs beyond the HTTP stack. Latency is
+measured with the standard library's http.client on keep-alive connections
+(~0.1 ms of its own per request, /healthz 0.4-0.6 ms in all); the same
+requests through httpx follow (``httpx_*``: ~1 ms more per request, the
+client's own Python). Each decision
 is a real one: reads, champion lookup, policy inference, the stored record.
 Other processes share the machine: the 1-minute load average is recorded
 before each measurement (``load_avg_1m``), and the decisions answered by the
@@ -24,6 +28,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import csv
+import http.client
 import json
 import os
 import statistics
@@ -31,6 +36,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import urllib.parse
 from pathlib import Path
 
 import httpx
@@ -118,22 +124,55 @@ def _setup(http: httpx.Client, rows: list[dict]) -> tuple[str, dict[str, str], s
 
 
 def _latencies(
-    base: str, path: str, params: dict, headers: dict, clients: int, requests: int, sources: list[str] | None = None
+    base: str,
+    path: str,
+    params: dict,
+    headers: dict,
+    clients: int,
+    requests: int,
+    sources: list[str] | None = None,
+    *,
+    client: str = "lean",
 ) -> list[float]:
-    """Latencies (ms) of ``requests`` GETs per client; the decisions' ``source`` go to ``sources`` if given."""
+    """Latencies (ms) of ``requests`` GETs per client; the decisions' ``source`` go to ``sources`` if given.
 
-    def client_loop(_: int) -> list[float]:
+    ``client``: "lean", the standard library's http.client on a keep-alive connection (~0.1 ms of its
+    own per request: what the server's latency is measured with), or "httpx" (~1 ms of its own).
+    """
+    host, port = base.removeprefix("http://").rsplit(":", 1)
+    target = f"{path}?{urllib.parse.urlencode(params)}" if params else path
+
+    def lean_loop() -> list[tuple[float, int, bytes]]:
         out = []
-        with httpx.Client(base_url=base, timeout=30) as http:
+        conn = http.client.HTTPConnection(host, int(port), timeout=30)
+        try:
             for _ in range(requests):
                 t = time.perf_counter()
-                r = http.get(path, params=params, headers=headers)
-                out.append((time.perf_counter() - t) * 1000)
-                if r.status_code != 200:
-                    raise SystemExit(f"{path}: {r.status_code} {r.text[:300]}")
-                if sources is not None:
-                    sources.append(r.json()["source"])  # after the clock stopped
+                conn.request("GET", target, headers=headers)
+                response = conn.getresponse()
+                body = response.read()
+                out.append(((time.perf_counter() - t) * 1000, response.status, body))
+        finally:
+            conn.close()
         return out
+
+    def httpx_loop() -> list[tuple[float, int, bytes]]:
+        out = []
+        with httpx.Client(base_url=base, timeout=30) as session:
+            for _ in range(requests):
+                t = time.perf_counter()
+                r = session.get(path, params=params, headers=headers)
+                out.append(((time.perf_counter() - t) * 1000, r.status_code, r.content))
+        return out
+
+    def client_loop(_: int) -> list[float]:
+        timed = lean_loop() if client == "lean" else httpx_loop()
+        for _ms, status, body in timed:  # after the clock stopped
+            if status != 200:
+                raise SystemExit(f"{path}: {status} {body[:300]!r}")
+            if sources is not None:
+                sources.append(json.loads(body)["source"])
+        return [ms for ms, _, _ in timed]
 
     with concurrent.futures.ThreadPoolExecutor(clients) as pool:
         return [x for part in pool.map(client_loop, range(clients)) for x in part]
@@ -174,6 +213,10 @@ def bench(database_url: str, rows: list[dict], *, requests: int) -> dict:
                 h0, hc0 = _server_seconds(http, "/healthz")
                 triv = _latencies(server.base, "/healthz", {}, {}, clients, n)
                 h1, hc1 = _server_seconds(http, "/healthz")
+                # The same, through httpx: what a Python client of that kind adds of its own.
+                dec_httpx = _latencies(server.base, f"/v1/buildings/{bid}/decision", {"at": at}, gw, clients, n, served,
+                                       client="httpx")
+                triv_httpx = _latencies(server.base, "/healthz", {}, {}, clients, n, client="httpx")
                 sources.add(http.get(f"/v1/buildings/{bid}/decision", params={"at": at}, headers=gw).json()["source"])
                 result[f"{clients}_clients"] = {
                     "decision_p50_ms": round(statistics.median(dec), 2),
@@ -184,8 +227,11 @@ def bench(database_url: str, rows: list[dict], *, requests: int) -> dict:
                     # the server's own timer (first middleware to last byte sent), mean over the requests
                     "server_decision_mean_ms": round((s1 - s0) / max(c1 - c0, 1) * 1000, 2),
                     "server_healthz_mean_ms": round((h1 - h0) / max(hc1 - hc0, 1) * 1000, 3),
-                    "requests": len(dec),
-                    "fallbacks": sum(s != "policy" for s in served),
+                    "httpx_decision_p50_ms": round(statistics.median(dec_httpx), 2),
+                    "httpx_decision_p99_ms": round(_pct(dec_httpx, 0.99), 2),
+                    "httpx_healthz_p50_ms": round(statistics.median(triv_httpx), 2),
+                    "requests": len(dec) + len(dec_httpx),
+                    "fallbacks": sum(s != "policy" for s in served),  # of both clients' decisions
                     "load_avg_1m": round(load, 2),
                 }
                 print(f"  {clients:>2} clients: {result[f'{clients}_clients']}", flush=True)
@@ -216,13 +262,14 @@ def main(argv: list[str] | None = None) -> int:
                 finally:
                     _drop_postgres_database(url, conninfo)
     print("\n| backend | clients | decision p50 ms | decision p99 ms | /healthz p50 ms | ratio p50 | "
-          "server mean ms (decision / healthz) | fallbacks | load avg 1 min |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+          "server mean ms (decision / healthz) | httpx: decision p50 / p99, /healthz p50 ms | fallbacks | load avg 1 min |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for backend, res in summary.items():
         for clients in (1, 16):
             r = res[f"{clients}_clients"]
             print(f"| {backend} | {clients} | {r['decision_p50_ms']} | {r['decision_p99_ms']} | {r['healthz_p50_ms']} | "
                   f"{r['ratio_p50']} | {r['server_decision_mean_ms']} / {r['server_healthz_mean_ms']} | "
+                  f"{r['httpx_decision_p50_ms']} / {r['httpx_decision_p99_ms']}, {r['httpx_healthz_p50_ms']} | "
                   f"{r['fallbacks']}/{r['requests']} | {r['load_avg_1m']} |")
     if args.json:
         Path(args.json).write_text(json.dumps(summary, indent=2))

@@ -141,6 +141,8 @@ def _decision_extra(r: dict[str, Any]) -> str:
     extra = ""
     if r.get("server_decision_mean_ms") is not None:
         extra += f"; server {r['server_decision_mean_ms']} ms mean"
+    if r.get("httpx_decision_p50_ms") is not None:
+        extra += f"; through httpx {r['httpx_decision_p50_ms']} / {r['httpx_decision_p99_ms']}"
     if r.get("fallbacks") is not None:
         extra += f"; {r['fallbacks']} of {r.get('requests', '?')} fallback"
     if r.get("load_avg_1m") is not None:
