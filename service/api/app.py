@@ -103,6 +103,7 @@ def create_app(settings: Settings, *, engine: Engine | None = None) -> FastAPI:
     # loaded control laws, by model version; MODNN_CHAMPION_CACHE_SIZE of them
     app.state.champions = decisions_domain.make_champion_cache(app.state.sessionmaker, max_entries=settings.champion_cache_size)
     app.state.typical_days = decisions_domain.TypicalDayCache()
+    app.state.gateways = decisions_domain.GatewayBuildings()  # gateway tokens' building rows (checked per use)
     app.state.deciding = threading.BoundedSemaphore(settings.decision_concurrency)  # decisions at once
     app.state.model_cache = ModelCache()  # dashboard views: loaded model versions, by (building, version)
 

@@ -86,7 +86,12 @@ _FORECAST_PART = select(
 _CHAMPION_PART = select(
     literal_column("2"), ModelVersion.id, ModelVersion.version, _ZERO, _ZERO, _ZERO, _ZERO, _ZERO
 ).where(ModelVersion.building_id == bindparam("building_id"), ModelVersion.status == "champion")
-_RECENT_READINGS = DriverStatement(union_all(_READINGS_PART, _FORECAST_PART, _CHAMPION_PART))
+# A row (kind 3) if the gateway token (by its hash) is still this building's: the check that lets a
+# decision use the building row it cached for the token (GatewayBuildings) without a statement of its own.
+_TOKEN_PART = select(
+    literal_column("3"), _ZERO, _ZERO, _ZERO, _ZERO, _ZERO, _ZERO, _ZERO
+).where(Building.id == bindparam("building_id"), Building.gateway_token_hash == bindparam("token_hash"))
+_RECENT_READINGS = DriverStatement(union_all(_READINGS_PART, _FORECAST_PART, _CHAMPION_PART, _TOKEN_PART))
 # Columns of the array it gives (a reading row's; a champion row has id and version in _TS, _ZONE).
 _KIND, _TS, _ZONE, _OUTDOOR, _SOLAR, _OCCUPANCY, _HVAC, _AIRFLOW = range(8)
 _COLUMNS = 8
@@ -101,23 +106,70 @@ class LatestReading(NamedTuple):
     supply_airflow_m3s: float
 
 
+class RecentData(NamedTuple):
+    """What a decision reads in its one statement (:func:`read_recent`)."""
+
+    readings: np.ndarray  # (n, 8): the day of readings up to ``at``, by time
+    points: np.ndarray  # (m, 8): the winning forecast points of the FORECAST_STEPS_READ steps after ``at``
+    champion: tuple[int, int] | None  # (model version id, version), as champion_ref reads it
+    token_valid: bool  # whether ``token_hash`` is the building's gateway token (False if None was given)
+
+
 def read_recent(
-    session: Session, *, building_id: str, at: dt.datetime
-) -> tuple[np.ndarray, np.ndarray, tuple[int, int] | None]:
-    """(readings, forecast points, champion) for the decision at ``at``: the day of readings up to
-    ``at`` and the winning forecast points of the FORECAST_STEPS_READ steps after it, as (n, 8) float
-    arrays (columns ``_KIND`` ... ``_AIRFLOW``, times in epoch seconds) ordered by time, and the
-    champion's (model version id, version), as ``champion_ref`` reads it, or None."""
+    session: Session, *, building_id: str, at: dt.datetime, token_hash: str | None = None
+) -> RecentData:
+    """Read what the decision at ``at`` needs, in one statement: the readings and forecast points as
+    float arrays (columns ``_KIND`` ... ``_AIRFLOW``, times in epoch seconds), the champion, and
+    whether ``token_hash`` still belongs to the building."""
     rows = _RECENT_READINGS.rows(
         session.connection(),
         {"building_id": building_id, "since": at - RECENT, "at": at, "start": at + STEP,
-         "end": at + STEP * (FORECAST_STEPS_READ + 1)},
+         "end": at + STEP * (FORECAST_STEPS_READ + 1), "token_hash": token_hash},
     )
     both = np.array(rows, dtype=np.float64).reshape(len(rows), _COLUMNS)
     both = both[np.lexsort((both[:, _TS], both[:, _KIND]))]
-    n_readings, n_points = np.searchsorted(both[:, _KIND], (1.0, 2.0))
-    champion = None if n_points == len(both) else (int(both[n_points, _TS]), int(both[n_points, _ZONE]))
-    return both[:n_readings], both[n_readings:n_points], champion
+    n_readings, n_points, n_champion = (int(i) for i in np.searchsorted(both[:, _KIND], (1.0, 2.0, 3.0)))
+    champion = None if n_champion == n_points else (int(both[n_points, _TS]), int(both[n_points, _ZONE]))
+    return RecentData(both[:n_readings], both[n_readings:n_points], champion, n_champion < len(both))
+
+
+class TokenRevokedError(Exception):
+    """The gateway token the decision's cached building row was found by is no longer the building's."""
+
+
+class GatewayBuildings:
+    """The building row of each gateway token seen, by the token's hash (least recently used dropped).
+
+    A building row changes only when its token is rotated (its hash with it), so the row found by a
+    hash stays right as long as the hash is still the building's; every decision that uses a cached
+    row checks that in its one read (``read_recent(token_hash=...)``, a primary-key row of the same
+    statement), and a token rotated or a building removed is refused on its next request, as without
+    the cache. It saves the decision its authorisation statement: a Postgres round trip (~0.3 ms
+    after an idle gap on this machine), ~0.2 ms of SQLite.
+    """
+
+    def __init__(self, max_entries: int = 4096) -> None:
+        self._entries: OrderedDict[str, Any] = OrderedDict()
+        self._lock = threading.Lock()
+        self._max = max_entries
+
+    def get(self, token_hash: str) -> Any | None:
+        with self._lock:
+            building = self._entries.get(token_hash)
+            if building is not None:
+                self._entries.move_to_end(token_hash)
+            return building
+
+    def put(self, token_hash: str, building: Any) -> None:
+        with self._lock:
+            self._entries[token_hash] = building
+            self._entries.move_to_end(token_hash)
+            while len(self._entries) > self._max:
+                self._entries.popitem(last=False)
+
+    def drop(self, token_hash: str) -> None:
+        with self._lock:
+            self._entries.pop(token_hash, None)
 
 
 class FallbackReason:
@@ -519,16 +571,21 @@ def decide(
     max_reading_age: dt.timedelta,
     budget_s: float,
     race: DecisionRace,
+    token_hash: str | None = None,
 ) -> DecisionResult:
     """Decide the interval starting at ``at`` (UTC), falling back to the on-off rule when needed.
 
     The control law runs in the calling thread. The budget is the caller's to hold with ``race``
     (the API route answers with the offered fallback when it runs out); ``budget_s`` bounds the wait
-    for a champion that is loading, to ``_LOAD_WAIT_SHARE`` of it.
+    for a champion that is loading, to ``_LOAD_WAIT_SHARE`` of it. ``token_hash``: the gateway token
+    ``building`` was taken from a cache for; :class:`TokenRevokedError` if it is no longer the
+    building's (checked in the decision's read, before anything is decided).
     """
     deadline = time.monotonic() + budget_s * _LOAD_WAIT_SHARE
     # One statement: the readings with the champion row, then the horizon's forecasts (read_recent).
-    readings, points, champion = read_recent(session, building_id=building.id, at=at)
+    readings, points, champion, token_valid = read_recent(session, building_id=building.id, at=at, token_hash=token_hash)
+    if token_hash is not None and not token_valid:
+        raise TokenRevokedError(building.id)
     last = readings[-1] if len(readings) else None
     latest = None if last is None else LatestReading(
         ts=dt.datetime.fromtimestamp(int(last[_TS]), dt.UTC), zone_temp_c=float(last[_ZONE]),

@@ -238,3 +238,47 @@ def test_the_fast_route_serves_and_answers_as_the_documented_route(client, make_
     documented = answers()
     assert fast == documented
     assert [status for status, _ in fast] == [401, 401, 401, 401, 200, 403, 422, 422, 422, 422, 200, 200]
+
+
+def test_a_known_gateway_token_costs_no_statement_of_its_own(client, make_building, engine) -> None:
+    """The building row of a token seen before comes from the process's cache; the decision's one read
+    checks the token is still the building's (no authorisation statement)."""
+    from sqlalchemy import event
+
+    b = make_building()
+    assert client.post(b.url("/readings"), json={"readings": readings_series(96, start=T0 + timedelta(minutes=15))},
+                       headers=b.headers).status_code == 200
+    assert _decide(client, b.id, b.headers, AT.isoformat()).status_code == 200  # authorised, cached
+    statements: list[str] = []
+
+    def listen(conn, cursor, statement, *args):
+        statements.append(statement)
+
+    event.listen(engine, "before_cursor_execute", listen)
+    try:
+        assert _decide(client, b.id, b.headers, AT.isoformat()).status_code == 200
+    finally:
+        event.remove(engine, "before_cursor_execute", listen)
+    selects = [st for st in statements if st.lstrip().upper().startswith("SELECT")]
+    assert len(selects) == 1 and "gateway_token_hash" in selects[0] and "FROM readings" in selects[0], statements
+
+
+def test_a_rotated_token_is_refused_on_its_next_decision(client, make_building, admin_headers) -> None:
+    """Cached or not, a token rotated away (or used for another building) answers 403, before a 422."""
+    a, b = make_building(), make_building()
+    rows = readings_series(96, start=T0 + timedelta(minutes=15))
+    for x in (a, b):
+        assert client.post(x.url("/readings"), json={"readings": rows}, headers=x.headers).status_code == 200
+    old = a.headers
+    assert _decide(client, a.id, old, AT.isoformat()).status_code == 200  # cached now
+    assert _decide(client, b.id, old, AT.isoformat()).status_code == 403  # another building's path
+    new_token = client.post(a.url("/gateway-token"), headers=admin_headers).json()["gateway_token"]
+    r = _decide(client, a.id, old, "garbage")
+    assert r.status_code == 403 and r.json()["error"]["message"] == "unknown token"  # not the 422
+    for _ in range(2):  # and it stays refused (the cache entry is gone, not re-added)
+        r = _decide(client, a.id, old, AT.isoformat())
+        assert r.status_code == 403 and r.json()["error"]["message"] == "unknown token"
+    new = {"Authorization": f"Bearer {new_token}"}
+    assert _decide(client, a.id, new, AT.isoformat()).status_code == 200
+    assert _decide(client, a.id, new, AT.isoformat()).status_code == 200  # from the cache
+    assert _decide(client, a.id, admin_headers, AT.isoformat()).status_code == 200

@@ -100,7 +100,12 @@ def test_read_recent_matches_the_stored_rows(client, make_building, session) -> 
     ]
     r = client.post(b.url("/forecasts"), json={"issued_at": at.isoformat(), "points": points}, headers=b.headers)
     assert r.status_code == 200, r.text
-    readings, forecast, champion = decisions.read_recent(session, building_id=b.id, at=at)
+    readings, forecast, champion, token_valid = decisions.read_recent(session, building_id=b.id, at=at)
+    assert not token_valid  # no token to check
+    from service.domain.security import hash_token
+
+    assert decisions.read_recent(session, building_id=b.id, at=at, token_hash=hash_token(b.token)).token_valid
+    assert not decisions.read_recent(session, building_id=b.id, at=at, token_hash=hash_token("mgw_other")).token_valid
     stored = session.scalars(
         select(Reading).where(Reading.building_id == b.id, Reading.ts > at - decisions.RECENT, Reading.ts <= at)
         .order_by(Reading.ts)
@@ -117,4 +122,4 @@ def test_read_recent_matches_the_stored_rows(client, make_building, session) -> 
     from tests.decisions.test_champion_cache import _add_version
 
     mv_id = _add_version(session, b.id, 4, "champion", None)
-    assert decisions.read_recent(session, building_id=b.id, at=at)[2] == (mv_id, 4) == decisions.champion_ref(session, b.id)
+    assert decisions.read_recent(session, building_id=b.id, at=at).champion == (mv_id, 4) == decisions.champion_ref(session, b.id)

@@ -8,7 +8,7 @@ import logging
 import threading
 from collections.abc import Callable
 from datetime import timedelta
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Path, Query, Request, Response
 from fastapi.exceptions import RequestValidationError
@@ -39,6 +39,7 @@ from service.config import Settings
 from service.domain import decisions
 from service.domain.errors import AuthenticationRequiredError, ErrorDetail, InvalidInputError
 from service.domain.metrics import Metrics
+from service.domain.security import hash_token, tokens_equal
 
 logger = logging.getLogger(__name__)
 
@@ -122,7 +123,7 @@ async def answer_decision(request: Request, *, building_id: str, token: str, at:
     task = asyncio.ensure_future(run_in_threadpool(
         serve_decision, state.sessionmaker, token=token, building_id=building_id, at=at,
         champions=state.champions, typical_days=state.typical_days, settings=settings, metrics=state.metrics,
-        race=race, deciding=state.deciding,
+        race=race, deciding=state.deciding, gateways=state.gateways,
     ))
     done, _ = await asyncio.wait({task}, timeout=settings.decision_budget_ms / 1000.0)
     if not done:
@@ -172,6 +173,7 @@ def serve_decision(
     metrics: Metrics,
     race: decisions.DecisionRace,
     deciding: threading.BoundedSemaphore,
+    gateways: decisions.GatewayBuildings,
 ) -> tuple[bytes, decisions.DecisionResult]:
     """Authorise, decide, record and count one decision; return its JSON body.
 
@@ -187,26 +189,60 @@ def serve_decision(
     # its fallback as soon as it has read the latest reading (DecisionRace).
     with deciding, sessionmaker() as session:
         decisions.begin_decision(session)
-        building = authorize_building(
-            session, token=token, admin_token=settings.admin_token.get_secret_value(), building_id=building_id,
-            plain=True,
-        )
-        at_utc = decisions.check_decision_time(parse_at(at))
-        result = decisions.decide(
-            session,
-            building=building,
-            at=at_utc,
-            cache=champions,
-            typical_days=typical_days,
-            max_reading_age=timedelta(minutes=settings.decision_max_reading_age_min),
-            budget_s=settings.decision_budget_ms / 1000.0,
-            race=race,
-        )
+        admin_token = settings.admin_token.get_secret_value()
+        token_hash: str | None = hash_token(token)
+        # A gateway token seen before: its building row from the cache (GatewayBuildings), checked in
+        # the decision's read; else authorised through the database (and cached).
+        building = gateways.get(token_hash)  # type: ignore[arg-type]
+        cached = building is not None and building.id == building_id
+        if not cached:
+            building, token_hash = _authorize(session, gateways, token=token, admin_token=admin_token,
+                                              building_id=building_id)
+        try:
+            at_utc = decisions.check_decision_time(parse_at(at))
+        except (RequestValidationError, InvalidInputError):
+            if cached:  # 401 / 403 / 404 come before a 422: a token no longer valid answers 403
+                _authorize(session, gateways, token=token, admin_token=admin_token, building_id=building_id)
+            raise
+
+        def decide(building: Any, token_hash: str | None) -> decisions.DecisionResult:
+            return decisions.decide(
+                session,
+                building=building,
+                at=at_utc,
+                cache=champions,
+                typical_days=typical_days,
+                max_reading_age=timedelta(minutes=settings.decision_max_reading_age_min),
+                budget_s=settings.decision_budget_ms / 1000.0,
+                race=race,
+                token_hash=token_hash,
+            )
+
+        try:
+            result = decide(building, token_hash)
+        except decisions.TokenRevokedError:
+            gateways.drop(token_hash)  # type: ignore[arg-type]
+            building, token_hash = _authorize(session, gateways, token=token, admin_token=admin_token,
+                                              building_id=building_id)  # 403 now, unless valid again
+            result = decide(building, token_hash)
         result = race.finish(result)
         if race.taken:  # the loop served the fallback already: store it now
             _record(session, result)
     metrics.decisions.inc(source=result.source)
     return decision_json(result), result
+
+
+def _authorize(
+    session: Session, gateways: decisions.GatewayBuildings, *, token: str, admin_token: str, building_id: str
+) -> tuple[Any, str | None]:
+    """Authorise through the database (401 / 403 / 404 as every building route); a gateway's building
+    row goes to the cache. Returns (building, the token's hash if a gateway token, else None)."""
+    building = authorize_building(session, token=token, admin_token=admin_token, building_id=building_id, plain=True)
+    if tokens_equal(token, admin_token):
+        return building, None
+    token_hash = hash_token(token)
+    gateways.put(token_hash, building)
+    return building, token_hash
 
 
 def store_decision(sessionmaker: Callable[[], Session], result: decisions.DecisionResult) -> None:
