@@ -129,8 +129,9 @@ _ROW_BY_TOKEN_HASH = select(*Building.__table__.c).where(Building.gateway_token_
 def get_by_gateway_token(session: Session, *, token: str, plain: bool = False) -> Building | None:
     """Return the building whose gateway token this is, or None (one indexed query, no cache).
 
-    No cache on purpose: a token whose building row changed or went away is refused on the next
-    request, not after a TTL. ``plain``: the building's row (every column, read-only, attribute access
+    No cache here: a token whose building row changed or went away is refused on the next request,
+    not after a TTL (the decision keeps the rows it found, but checks each use in its one read:
+    decisions.GatewayBuildings). ``plain``: the building's row (every column, read-only, attribute access
     like a Building) through Core instead of an ORM object: 39 against 165 us (SQLite, measured),
     for the decision's hot path, which only reads it.
     """

@@ -233,7 +233,7 @@ def test_the_fast_route_serves_and_answers_as_the_documented_route(client, make_
 
     fast = answers()
     metrics = client.get("/metrics").text
-    assert f'modnn_http_requests_total{{method="GET",route="/v1/buildings/{{building_id}}/decision",status="200"}} 3' in metrics
+    assert 'modnn_http_requests_total{method="GET",route="/v1/buildings/{building_id}/decision",status="200"} 3' in metrics
     app.router.routes.remove(served)  # now the documented route answers
     documented = answers()
     assert fast == documented
