@@ -13,7 +13,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from sqlalchemy import Engine
 
 from service import __version__
-from service.api.errors import install_error_handlers
+from service.api.errors import install_error_handlers, is_database_unavailable
 from service.api.middleware import (
     BodySizeLimitMiddleware,
     RateLimitMiddleware,
@@ -25,6 +25,7 @@ from service.config import Settings
 from service.domain import decisions as decisions_domain
 from service.domain.metrics import Metrics
 from service.domain.model_views import ModelCache
+from service.domain.recorder import DecisionRecorder
 from service.storage import migrate
 from service.storage.db import make_engine, make_sessionmaker
 
@@ -84,6 +85,7 @@ def create_app(settings: Settings, *, engine: Engine | None = None) -> FastAPI:
         finally:
             if scheduler is not None:
                 await asyncio.to_thread(scheduler.shutdown)  # a run in progress goes back to the queue
+            await asyncio.to_thread(app.state.recorder.close)  # the decisions served, recorded
             if owns_engine:
                 engine.dispose()
 
@@ -104,6 +106,8 @@ def create_app(settings: Settings, *, engine: Engine | None = None) -> FastAPI:
     app.state.champions = decisions_domain.make_champion_cache(app.state.sessionmaker, max_entries=settings.champion_cache_size)
     app.state.typical_days = decisions_domain.TypicalDayCache()
     app.state.gateways = decisions_domain.GatewayBuildings()  # gateway tokens' building rows (checked per use)
+    # served decisions' records, written behind the answers in batches (service.domain.recorder)
+    app.state.recorder = DecisionRecorder(app.state.sessionmaker, is_unavailable=is_database_unavailable)
     app.state.deciding = threading.BoundedSemaphore(settings.decision_concurrency)  # decisions at once
     app.state.model_cache = ModelCache()  # dashboard views: loaded model versions, by (building, version)
 

@@ -23,7 +23,7 @@ import math
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from types import EllipsisType
 from typing import Any, NamedTuple
@@ -689,34 +689,44 @@ def decide(
     )
 
 
-def record(session: Session, *, decision: DecisionResult) -> None:
-    """Store the decision served (replacing an earlier answer for the same interval) and commit.
+def record(session: Session, *, decision: DecisionResult, served_at: dt.datetime | None = None) -> None:
+    """Store the decision served (replacing an earlier answer for the same interval) and commit."""
+    record_many(session, [(decision, served_at or utcnow())])
 
-    One upsert (INSERT ... ON CONFLICT DO UPDATE), so concurrent requests for the same interval
-    cannot collide on the primary key (a delete-then-insert did, on Postgres, under 16 clients).
+
+def record_many(session: Session, served: Sequence[tuple[DecisionResult, dt.datetime]]) -> None:
+    """Store decisions served, each with the time it was served, in one transaction, and commit.
+
+    One upsert (INSERT ... ON CONFLICT DO UPDATE) per decision (a later answer for the same interval
+    replaces an earlier one), so concurrent writers cannot collide on the primary key (a
+    delete-then-insert did, on Postgres, under 16 clients).
     """
-    # The request already read in a deferred transaction; upgrading it to a write on SQLite fails at
-    # once with "database is locked" while another writer (the training worker) holds the lock, instead
-    # of waiting on the busy timeout. begin_write starts a fresh BEGIN IMMEDIATE that queues.
+    if not served:
+        return
+    # A session that already read in a deferred transaction would fail at once on SQLite with "database
+    # is locked" while another writer (the training worker) holds the lock, instead of waiting on the
+    # busy timeout. begin_write starts a fresh BEGIN IMMEDIATE that queues.
     begin_write(session)
-    values = {
-        "building_id": decision.building_id,
-        "ts": decision.timestamp,
-        "served_at": utcnow(),
-        "source": decision.source,
-        "model_version": decision.model_version,
-        "supply_airflow_m3s": decision.supply_airflow_m3s,
-        "setpoint_c": decision.setpoint_c,
-        "hvac_power_w": decision.hvac_power_w,
-        "reason": decision.reason[:500],
-    }
+    latest: dict[tuple[str, dt.datetime], dict[str, Any]] = {}
+    for decision, served_at in served:
+        latest[(decision.building_id, decision.timestamp)] = {
+            "building_id": decision.building_id,
+            "ts": decision.timestamp,
+            "served_at": served_at,
+            "source": decision.source,
+            "model_version": decision.model_version,
+            "supply_airflow_m3s": decision.supply_airflow_m3s,
+            "setpoint_c": decision.setpoint_c,
+            "hvac_power_w": decision.hvac_power_w,
+            "reason": decision.reason[:500],
+        }
     dialect = session.get_bind().dialect.name
     # On Postgres the upsert itself turns synchronous_commit off for its transaction (set_config(...,
     # true) in its SELECT; no SET LOCAL round trip): the commit does not wait for the WAL flush (3.2 ms
     # of a 5.6 ms decision on this machine's disk, measured). The same durability as the SQLite default
     # (WAL with synchronous=NORMAL): a server crash or power loss may lose the last few hundred ms of
     # decision records (the building got its answer), never corrupt; every other write stays synchronous.
-    session.execute(_upsert_statement(dialect), values)
+    session.execute(_upsert_statement(dialect), list(latest.values()))
     session.commit()
 
 

@@ -113,6 +113,7 @@ def test_the_session_is_given_back_on_every_path(client, make_building, engine, 
     for headers, at, status in cases:
         r = _decide(client, b.id, headers, at)
         assert r.status_code == status, r.text
+        assert app.state.recorder.flush()  # its thread's session, given back too
         assert pool.checkedout() == 0, (at, status)
     assert _decide(client, b.id, b.headers, AT.isoformat()).json()["reason"].startswith("inference_error")
 
@@ -130,24 +131,28 @@ def test_a_decision_costs_one_thread_pool_call(client, make_building, monkeypatc
     monkeypatch.setattr(anyio.to_thread, "run_sync", counting)
     r = _decide(client, b.id, b.headers)
     assert r.status_code == 200
-    # authorisation and the decision (the old route made six, then two), then the record after the answer
-    assert calls == ["serve_decision", "store_decision"], calls
+    # authorisation and the decision (the old route made six, then two); the record on its own thread
+    assert calls == ["serve_decision"], calls
 
 
-def test_the_record_is_written_after_the_answer_is_sent(client, make_building, app, monkeypatch) -> None:
-    """Write-behind: the building's answer is complete before the decision's record is written, and
-    the record is there when the request is over."""
+def test_the_record_is_written_behind_the_answer_and_read_after_it(client, make_building, app, monkeypatch) -> None:
+    """The building's answer is complete before the decision's record is written (by the recorder's
+    thread, within its delay), and GET /decisions right after it sees the record."""
+    import threading
+
     b = make_building()
     rows = readings_series(96, start=T0 + timedelta(minutes=15))
     assert client.post(b.url("/readings"), json={"readings": rows}, headers=b.headers).status_code == 200
     events: list[str] = []
-    real = decisions.record
+    answered = threading.Event()
+    real = decisions.record_many
 
-    def record(session, *, decision):
-        events.append(f"record {decision.source}")
-        real(session, decision=decision)
+    def record_many(session, served):
+        assert answered.wait(5)  # the record waits for nothing the answer needs
+        events.append("record " + ",".join(d.source for d, _ in served))
+        real(session, served)
 
-    monkeypatch.setattr(decisions, "record", record)
+    monkeypatch.setattr(decisions, "record_many", record_many)
     body = bytearray()
 
     async def receive():
@@ -160,6 +165,7 @@ def test_the_record_is_written_after_the_answer_is_sent(client, make_building, a
             body.extend(message.get("body", b""))
             if not message.get("more_body", False):
                 events.append("answered")
+                answered.set()
 
     token = b.headers["Authorization"].encode()
     scope = {
@@ -169,27 +175,66 @@ def test_the_record_is_written_after_the_answer_is_sent(client, make_building, a
         "headers": [(b"authorization", token), (b"host", b"test")], "client": ("127.0.0.1", 1), "server": ("test", 80),
     }
     anyio.run(app, scope, receive, send)
+    stored = client.get(b.url("/decisions"), headers=b.headers).json()["decisions"]  # flushes the recorder
     assert events == ["status 200", "answered", "record fallback"], events
-    stored = client.get(b.url("/decisions"), headers=b.headers).json()["decisions"]
     assert [row["source"] for row in stored] == ["fallback"] and b'"source":"fallback"' in bytes(body)
 
 
-def test_a_failed_record_loses_only_the_record(client, make_building, monkeypatch, caplog) -> None:
-    """A record that fails after the answer was sent (any error, not only an unavailable database) is
-    logged; the building got its answer and the next decision is served and stored."""
+def test_records_are_written_in_batches_with_the_time_each_was_served(app, make_building) -> None:
+    """Decisions queued within the recorder's delay go in one transaction; each keeps its served_at."""
+    import dataclasses
+    import time
+
+    from service.domain.recorder import DecisionRecorder
+
+    b = make_building()
+    batches: list[int] = []
+    real = decisions.record_many
+    recorder = DecisionRecorder(app.state.sessionmaker, is_unavailable=lambda e: False, max_delay_s=0.2)
+    base = decisions._fallback(building=_Building(b.id), at=AT, latest=None, setpoint_c=24.0, reason="r")
+    try:
+        decisions.record_many = lambda session, served: (batches.append(len(served)), real(session, served))[1]
+        for k in range(5):
+            recorder.submit(dataclasses.replace(base, timestamp=AT + k * decisions.STEP))
+            time.sleep(0.01)
+        assert recorder.flush()
+        recorder.submit(dataclasses.replace(base, timestamp=AT, reason="again"))  # replaces the first
+        recorder.close()
+    finally:
+        decisions.record_many = real
+    assert batches == [5, 1]
+    with app.state.sessionmaker() as s:
+        stored = decisions.get_all(s, building_id=b.id)
+    assert [d.ts for d in stored] == [AT + k * decisions.STEP for k in range(5)]
+    assert stored[0].reason == "again" and stored[1].served_at < stored[0].served_at
+    assert all(stored[k].served_at < stored[k + 1].served_at for k in range(1, 4))
+
+
+class _Building:
+    """What _fallback reads of a building."""
+
+    def __init__(self, building_id: str) -> None:
+        self.id = building_id
+        self.hvac_supply_air_temp_c, self.hvac_airflow_min_m3s, self.hvac_airflow_max_m3s = 13.0, 0.0, 0.16
+
+
+def test_a_failed_record_loses_only_the_record(client, make_building, app, monkeypatch, caplog) -> None:
+    """A record that fails (any error, not only an unavailable database) is logged; the building got
+    its answer and the next decision is served and stored."""
     b = make_building()
     rows = readings_series(96, start=T0 + timedelta(minutes=15))
     assert client.post(b.url("/readings"), json={"readings": rows}, headers=b.headers).status_code == 200
-    real = decisions.record
+    real = decisions.record_many
 
-    def broken(session, *, decision):
+    def broken(session, served):
         raise RuntimeError("record bug")
 
-    monkeypatch.setattr(decisions, "record", broken)
+    monkeypatch.setattr(decisions, "record_many", broken)
     r = _decide(client, b.id, b.headers)
     assert r.status_code == 200 and r.json()["source"] == "fallback"
+    assert app.state.recorder.flush()
     assert "served but not recorded" in caplog.text and "record bug" in caplog.text
-    monkeypatch.setattr(decisions, "record", real)
+    monkeypatch.setattr(decisions, "record_many", real)
     assert _decide(client, b.id, b.headers).status_code == 200
     assert len(client.get(b.url("/decisions"), headers=b.headers).json()["decisions"]) == 1
 

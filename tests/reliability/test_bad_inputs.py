@@ -78,6 +78,7 @@ def stored_day(client: TestClient, make_building: Any) -> Any:
     forecast = {"issued_at": T0.isoformat(), "points": [{"timestamp": (T0 + timedelta(days=1)).isoformat(), "outdoor_temp_c": 30.0, "solar_w_m2": 0.0}]}
     assert client.post(b.url("/forecasts"), json=forecast, headers=b.headers).status_code == 200
     assert client.get(b.url("/decision"), params={"at": (T0 + timedelta(days=1)).isoformat()}, headers=b.headers).status_code == 200
+    assert client.app.state.recorder.flush()  # its record written (behind the answer)
     return b
 
 

@@ -290,12 +290,14 @@ def test_sqlite_file_unwritable_answers_503_and_recovers(
     with TestClient(app_for(settings_factory, sqlite_url)) as client:
         api = Api(client)
         assert api.decide().status_code == 200
+        assert client.app.state.recorder.flush()  # its record written (behind the answer)
         before = stored(sqlite_url, api.id)
         files = [p for p in (path, Path(f"{path}-wal"), Path(f"{path}-shm")) if p.exists()]
         with immutable(files):
             assert_503(api.post(new_batch()))
             decision = api.decide()  # the database still reads: the decision is served, not recorded
             assert decision.status_code == 200, decision.text
+            assert client.app.state.recorder.flush()  # its record tried, and lost
             ready = client.get("/readyz")
             assert ready.status_code == 503 and ready.json()["error"]["code"] == "database_read_only"
             assert client.get(f"/v1/buildings/{api.id}/readings", headers=api.headers).status_code == 200
@@ -304,6 +306,7 @@ def test_sqlite_file_unwritable_answers_503_and_recovers(
         response = api.post(new_batch())
         assert response.status_code == 200 and response.json()["inserted"] == 8
         assert api.decide().status_code == 200
+        assert client.app.state.recorder.flush()
         engine = create_engine(sqlite_url)
         with engine.connect() as conn:
             served = conn.execute(select(Decision.ts).where(Decision.building_id == api.id)).all()

@@ -16,7 +16,6 @@ from fastapi.security import HTTPAuthorizationCredentials
 from pydantic import TypeAdapter, ValidationError
 from pydantic_core import to_json
 from sqlalchemy.orm import Session
-from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
 from starlette.routing import Match, Route
 from starlette.types import Scope
@@ -27,7 +26,6 @@ from service.api.deps import (
     authorize_building,
     bearer_scheme,
 )
-from service.api.errors import is_database_unavailable
 from service.api.schemas.common import Timestamp
 from service.api.schemas.decisions import (
     DecisionPublic,
@@ -39,6 +37,7 @@ from service.config import Settings
 from service.domain import decisions
 from service.domain.errors import AuthenticationRequiredError, ErrorDetail, InvalidInputError
 from service.domain.metrics import Metrics
+from service.domain.recorder import DecisionRecorder
 from service.domain.security import hash_token, tokens_equal
 
 logger = logging.getLogger(__name__)
@@ -110,11 +109,12 @@ async def get_decision(
 
 
 async def answer_decision(request: Request, *, building_id: str, token: str, at: str) -> Response:
-    """The decision's answer: authorise, decide, answer within the budget, record after the answer."""
+    """The decision's answer: authorise, decide, answer within the budget; the record behind it."""
     # ONE thread-pool call: authorisation, then ``at`` (so 401/403/404 come before a 422 for it, as on
     # the other building routes, which validate in a dependency), the reads, the control law and the
-    # JSON; the record after the answer. The loop holds the budget (decisions.DecisionRace): past it,
-    # the fallback the thread offered is the answer, and the thread stores that one.
+    # JSON; the record is written behind the answer (DecisionRecorder). The loop holds the budget
+    # (decisions.DecisionRace): past it, the fallback the thread offered is the answer, and the one
+    # recorded.
     if not token:  # no database needed for a 401
         raise AuthenticationRequiredError("missing bearer token: send 'Authorization: Bearer <token>'")
     state = request.app.state
@@ -123,7 +123,7 @@ async def answer_decision(request: Request, *, building_id: str, token: str, at:
     task = asyncio.ensure_future(run_in_threadpool(
         serve_decision, state.sessionmaker, token=token, building_id=building_id, at=at,
         champions=state.champions, typical_days=state.typical_days, settings=settings, metrics=state.metrics,
-        race=race, deciding=state.deciding, gateways=state.gateways,
+        race=race, deciding=state.deciding, gateways=state.gateways, recorder=state.recorder,
     ))
     done, _ = await asyncio.wait({task}, timeout=settings.decision_budget_ms / 1000.0)
     if not done:
@@ -132,14 +132,7 @@ async def answer_decision(request: Request, *, building_id: str, token: str, at:
             task.add_done_callback(_log_late_failure)
             return Response(decision_json(fallback), media_type="application/json")
     # Answered in time, or still before the model (reading the database has no budget: a 503 if it fails).
-    body, served = await task
-    # The record of the answer is written right after the answer is sent (write-behind): the building
-    # does not wait for it (0.6 ms of a ~5 ms decision, measured). Starlette runs the task in the thread
-    # pool once the last byte is handed to the socket, within this request (its connection's next
-    # request does not wait for it).
-    return Response(
-        body, media_type="application/json", background=BackgroundTask(store_decision, state.sessionmaker, served)
-    )
+    return Response(await task, media_type="application/json")
 
 
 def _log_late_failure(task: asyncio.Future[bytes]) -> None:
@@ -174,13 +167,12 @@ def serve_decision(
     race: decisions.DecisionRace,
     deciding: threading.BoundedSemaphore,
     gateways: decisions.GatewayBuildings,
-) -> tuple[bytes, decisions.DecisionResult]:
-    """Authorise, decide, record and count one decision; return its JSON body.
+    recorder: DecisionRecorder,
+) -> bytes:
+    """Authorise, decide, count one decision and queue its record; return its JSON body.
 
-    Returns the body and the decision to record after it is sent (``store_decision``). What is
-    recorded and counted is what was served: this thread's decision, or the fallback the route
-    answered with when the budget ran out (``race.finish``); that one this thread records itself,
-    as no one waits for it.
+    What is recorded and counted is what was served: this thread's decision, or the fallback the
+    route answered with when the budget ran out (``race.finish``).
     """
     # At most MODNN_DECISION_CONCURRENCY decisions at once (the rest wait here, in arrival order): a
     # decision is CPU work under the GIL (its numba kernel and SQLite release it), and sixteen at once
@@ -226,10 +218,9 @@ def serve_decision(
                                               building_id=building_id)  # 403 now, unless valid again
             result = decide(building, token_hash)
         result = race.finish(result)
-        if race.taken:  # the loop served the fallback already: store it now
-            _record(session, result)
+    recorder.submit(result)  # written behind the answer (service.domain.recorder)
     metrics.decisions.inc(source=result.source)
-    return decision_json(result), result
+    return decision_json(result)
 
 
 def _authorize(
@@ -243,29 +234,6 @@ def _authorize(
     token_hash = hash_token(token)
     gateways.put(token_hash, building)
     return building, token_hash
-
-
-def store_decision(sessionmaker: Callable[[], Session], result: decisions.DecisionResult) -> None:
-    """Record a decision that has been served (the route's background task, after the answer is sent)."""
-    with sessionmaker() as session:
-        decisions.begin_decision(session)
-        _record(session, result)
-
-
-def _record(session: Session, result: decisions.DecisionResult) -> None:
-    """Store ``result``; a failure loses only the record (the building has, or will have, its answer)."""
-    try:
-        decisions.record(session, decision=result)
-    except Exception as exc:
-        session.rollback()
-        if is_database_unavailable(exc):
-            # The database reads but does not take writes (read-only, disk full, unwritable file): the
-            # building still gets its decision; only the record of it is lost (docs/reliability.md).
-            logger.warning(
-                "decision for building %s at %s served but not recorded: %s", result.building_id, result.timestamp, exc
-            )
-        else:
-            logger.exception("decision for building %s at %s served but not recorded", result.building_id, result.timestamp)
 
 
 def decision_json(result: decisions.DecisionResult) -> bytes:
@@ -304,6 +272,7 @@ def decision_json(result: decisions.DecisionResult) -> bytes:
 
 @router.get("/decisions", response_model=DecisionsPublic, responses=error_responses(401, 403, 404, 422, 503))
 def get_decisions(
+    request: Request,
     building: BuildingAccessDep,
     session: SessionDep,
     start: Annotated[Timestamp | None, Query(description="inclusive")] = None,
@@ -313,6 +282,7 @@ def get_decisions(
     """Retrieve the decisions served with ``start <= timestamp < end``, ordered by time."""
     if start is not None and end is not None and start >= end:
         raise InvalidInputError("start must be before end", [ErrorDetail(field="start", reason="must be before end")])
+    request.app.state.recorder.flush()  # every decision this process served before the request is in
     rows = decisions.get_all(session, building_id=building.id, start=start, end=end, limit=limit)
     page = [
         StoredDecisionPublic(
