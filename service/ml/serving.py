@@ -175,22 +175,61 @@ def merge_grus(a: nn.GRU | nn.GRUCell, b: nn.GRU | nn.GRUCell, cols_a, cols_b, n
     return merged
 
 
+def _add_product(x, w_t, out):
+    """out += x @ w_t[:n] for a vector ``x`` (n,): four rows of ``w_t`` per pass over ``out``'s columns
+    (vectorised by LLVM over them; no reassociation: fastmath off), then the n % 4 rows left one at a time."""
+    n, m = x.shape[0], out.shape[0]
+    k4 = n - n % 4
+    for k in range(0, k4, 4):
+        a0, a1, a2, a3 = x[k], x[k + 1], x[k + 2], x[k + 3]
+        for j in range(m):
+            out[j] += (a0 * w_t[k, j] + a1 * w_t[k + 1, j]) + (a2 * w_t[k + 2, j] + a3 * w_t[k + 3, j])
+    for k in range(k4, n):
+        a0 = x[k]
+        for j in range(m):
+            out[j] += a0 * w_t[k, j]
+
+
+def _gru_step(gi, w_hh_t, h, gh):
+    """One GRU step in place, the recurrence of both kernels (``_gru_steps``, ``_halves_gru_run``).
+
+    ``gi`` (3h,) the step's input-gate pre-activations ``x @ w_ih_t + b_ih``, ``w_hh_t`` (h + 1, 3h) the
+    recurrent weights with the recurrent bias as the last row (NumpyGRU's arrays: r and z halved), ``h``
+    (h,) the hidden state, updated in place; ``gh`` (3h,) scratch. gh = [h, 1] @ w_hh_t (the bias row,
+    then ``_add_product``: four rows of ``w_hh_t`` per pass over the 3h gates), then
+    ``sigmoid(2 a) = 1 / (1 + exp(-2 a))`` for [r, z], ``tanh(y) = sign(y) (1 - e) / (1 + e)`` with
+    ``e = exp(-2 |y|)`` for n, and ``h' = n + z * (h - n)``. Compiled (``_jit``) as a function the
+    kernels call once a step: as fast as the recurrence written out in each (numba's ``inline="always"``
+    was ~1 % slower, measured).
+    """
+    hh = h.shape[0]
+    h2, h3 = 2 * hh, 3 * hh
+    for j in range(h3):  # gh = [h, 1] @ w_hh_t: the recurrent bias is the last row, then h's rows
+        gh[j] = w_hh_t[hh, j]
+    _add_product(h, w_hh_t, gh)
+    for j in range(h2):  # [r, z]
+        gh[j] = 1.0 / (1.0 + math.exp(-2.0 * (gi[j] + gh[j])))
+    for j in range(hh):
+        y = gh[j] * gh[h2 + j] + gi[h2 + j]  # W_in x + b_in + r * (W_hn h + b_hn)
+        e = math.exp(-2.0 * abs(y))
+        n = math.copysign((1.0 - e) / (1.0 + e), y)
+        h[j] = (h[j] - n) * gh[hh + j] + n  # n + z * (h - n)
+
+
 def _gru_steps(x, h0, w_ih_t, b_ih, w_hh_t):
     """NumpyGRU's recurrence as one loop nest, compiled by numba (``_gru_kernel``); plain Python otherwise.
 
     ``x`` (B, T, in), ``h0`` (B, h) and NumpyGRU's prepared arrays, all float64 and C-ordered; returns
-    (outputs (B, T, h), last hidden (B, h)). The same equations as the numpy loop, with the r and z
-    pre-activations already halved (a): ``sigmoid(2 a) = 1 / (1 + exp(-2 a))``, and
-    ``tanh(y) = sign(y) (1 - e) / (1 + e)`` with ``e = exp(-2 |y|)`` (never overflows): one libm exp
-    (~8 ns) per gate instead of a libm tanh (~23 ns; numba calls the scalar one, numpy a SIMD one). The
-    recurrent product adds four rows of ``w_hh_t`` per pass over the gates (vectorised by LLVM over the
-    3h gates; no reassociation by the compiler: fastmath off). Differs from the numpy loop by summation
-    order and libm rounding only: ~1e-15 (tests/decisions/test_serving.py: 1e-12).
+    (outputs (B, T, h), last hidden (B, h)). The input projection of all steps first, then one
+    ``_gru_step`` per step: the same equations as the numpy loop, with the r and z pre-activations already
+    halved (a): ``sigmoid(2 a) = 1 / (1 + exp(-2 a))``, and ``tanh(y) = sign(y) (1 - e) / (1 + e)`` with
+    ``e = exp(-2 |y|)`` (never overflows): one libm exp (~8 ns) per gate instead of a libm tanh (~23 ns;
+    numba calls the scalar one, numpy a SIMD one). Differs from the numpy loop by summation order and
+    libm rounding only: ~1e-15 (tests/decisions/test_serving.py: 1e-12).
     """
     bsz, steps, n_in = x.shape
     hh = h0.shape[1]
-    h2, h3 = 2 * hh, 3 * hh
-    k4 = hh - hh % 4
+    h3 = 3 * hh
     out = np.empty((bsz, steps, hh))
     h_last = np.empty((bsz, hh))
     h = np.empty(hh)
@@ -209,23 +248,8 @@ def _gru_steps(x, h0, w_ih_t, b_ih, w_hh_t):
         for j in range(hh):
             h[j] = h0[b, j]
         for t in range(steps):
-            for j in range(h3):  # gh = [h, 1] @ w_hh_t: the recurrent bias is the last row
-                gh[j] = w_hh_t[hh, j]
-            for k in range(0, k4, 4):
-                a0, a1, a2, a3 = h[k], h[k + 1], h[k + 2], h[k + 3]
-                for j in range(h3):
-                    gh[j] += (a0 * w_hh_t[k, j] + a1 * w_hh_t[k + 1, j]) + (a2 * w_hh_t[k + 2, j] + a3 * w_hh_t[k + 3, j])
-            for k in range(k4, hh):
-                a0 = h[k]
-                for j in range(h3):
-                    gh[j] += a0 * w_hh_t[k, j]
-            for j in range(h2):  # [r, z]
-                gh[j] = 1.0 / (1.0 + math.exp(-2.0 * (gi[t, j] + gh[j])))
+            _gru_step(gi[t], w_hh_t, h, gh)
             for j in range(hh):
-                y = gh[j] * gh[h2 + j] + gi[t, h2 + j]  # W_in x + b_in + r * (W_hn h + b_hn)
-                e = math.exp(-2.0 * abs(y))
-                n = math.copysign((1.0 - e) / (1.0 + e), y)
-                h[j] = (h[j] - n) * gh[hh + j] + n  # n + z * (h - n)
                 out[b, t, j] = h[j]
         for j in range(hh):
             h_last[b, j] = h[j]
@@ -242,6 +266,11 @@ def _jit(fn):
         return numba.njit(cache=False, nogil=True, fastmath=False)(fn)
 
 
+# Without numba (or with MODNN_NO_NUMBA=1) _gru_step and the kernels stay plain Python and are not served:
+# NumpyGRU runs numpy_call and plan is plan_generic.
+if numba is not None:  # a compiled kernel's callees must be compiled functions when it compiles
+    _add_product = _jit(_add_product)
+    _gru_step = _jit(_gru_step)
 _gru_kernel = _jit(_gru_steps) if numba is not None else None
 _kernel_lock = threading.Lock()
 _kernel_state: dict[str, Any] = {}  # "ok" (bool), "seconds" (first call: compile or cache load), "error"
@@ -489,19 +518,11 @@ def _softplus_s(x):
 
 
 def _dense(x, w_t, b, out):
-    """out = x @ w_t + b for a vector ``x`` (n,) and ``w_t`` (n, m): four rows of w_t per pass (as _gru_steps)."""
-    n, m = w_t.shape
-    k4 = n - n % 4
+    """out = x @ w_t + b for a vector ``x`` (n,) and ``w_t`` (n, m): ``_add_product`` from 0, then the bias."""
+    m = w_t.shape[1]
     for j in range(m):
         out[j] = 0.0
-    for k in range(0, k4, 4):
-        a0, a1, a2, a3 = x[k], x[k + 1], x[k + 2], x[k + 3]
-        for j in range(m):
-            out[j] += (a0 * w_t[k, j] + a1 * w_t[k + 1, j]) + (a2 * w_t[k + 2, j] + a3 * w_t[k + 3, j])
-    for k in range(k4, n):
-        a0 = x[k]
-        for j in range(m):
-            out[j] += a0 * w_t[k, j]
+    _add_product(x, w_t, out)
     for j in range(m):
         out[j] += b[j]
 
@@ -528,14 +549,13 @@ def _halves_gru_run(x, h, w_ih, b_ih, w_hh, out):
     """A merged NumpyGRU as its two halves (_split_halves) over the rows of ``x`` (T, in) from ``h`` (2, hh).
 
     ``h`` is updated in place; ``out[t]`` (T, 2, hh) gets the state after step t if ``out`` has rows.
-    The arithmetic of _gru_steps for each half, without the merge's zero blocks in the recurrent product
-    (adding 0 * h_k changes nothing): with hh a multiple of 4 (rows are taken four at a time in both)
-    the result is _gru_steps' to the bit (tests/ml/test_serving.py).
+    The arithmetic of _gru_steps for each half (the same ``_gru_step`` at width hh), without the merge's
+    zero blocks in the recurrent product (adding 0 * h_k changes nothing): with hh a multiple of 4 (rows
+    are taken four at a time in both) the result is _gru_steps' to the bit (tests/ml/test_serving.py).
     """
     steps, n_in = x.shape
     hh = h.shape[1]
-    g3, g2 = 3 * hh, 2 * hh
-    k4 = hh - hh % 4
+    g3 = 3 * hh
     gi = np.empty(g3)
     gh = np.empty(g3)
     for t in range(steps):
@@ -549,23 +569,7 @@ def _halves_gru_run(x, h, w_ih, b_ih, w_hh, out):
                     gi[j] += xk * wi[k, j]
             for j in range(g3):
                 gi[j] += b_ih[p, j]
-            for j in range(g3):  # the recurrent bias is the last row
-                gh[j] = wh[hh, j]
-            for k in range(0, k4, 4):
-                a0, a1, a2, a3 = hp[k], hp[k + 1], hp[k + 2], hp[k + 3]
-                for j in range(g3):
-                    gh[j] += (a0 * wh[k, j] + a1 * wh[k + 1, j]) + (a2 * wh[k + 2, j] + a3 * wh[k + 3, j])
-            for k in range(k4, hh):
-                a0 = hp[k]
-                for j in range(g3):
-                    gh[j] += a0 * wh[k, j]
-            for j in range(g2):  # [r, z]
-                gh[j] = 1.0 / (1.0 + math.exp(-2.0 * (gi[j] + gh[j])))
-            for j in range(hh):
-                y = gh[j] * gh[g2 + j] + gi[g2 + j]
-                e = math.exp(-2.0 * abs(y))
-                n = math.copysign((1.0 - e) / (1.0 + e), y)
-                hp[j] = (hp[j] - n) * gh[hh + j] + n
+            _gru_step(gi, wh, hp, gh)
             if out.shape[0] > 0:
                 for j in range(hh):
                     out[t, p, j] = hp[j]

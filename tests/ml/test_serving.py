@@ -386,6 +386,8 @@ def test_without_the_kernel_the_plan_is_the_generic_plan(policy, rc_frame):
 
 
 def test_the_halves_kernel_is_the_merged_kernel_to_the_bit(planner):
+    """Both kernels step with the same _gru_step; this checks the split (_split_halves' columns, the merge's
+    zero blocks left out, the per-half input projection): the same bits as the merged GRU."""
     _require_numba()
     rng = np.random.default_rng(5)
     for gru, n_in, steps in ((planner.model.enc_np, 9, 47), (planner.model.dec_np, 7, 96)):
@@ -396,6 +398,22 @@ def test_the_halves_kernel_is_the_merged_kernel_to_the_bit(planner):
         out = np.empty((steps, 2, gru.h // 2))
         serving._halves_gru_run(x, h, *serving._split_halves(gru), out)
         assert np.array_equal(out.reshape(steps, gru.h), want_out[0]) and np.array_equal(h.ravel(), want_h[0])
+
+
+def test_the_compiled_gru_step_is_its_python_to_the_bit(planner):
+    """The recurrence both kernels share, compiled, is its Python body to the bit (fastmath off: no reassociation
+    or fused multiply-add), at the merged width, the halves' width and a width not a multiple of 4 (tail rows)."""
+    _require_numba()
+    rng = np.random.default_rng(11)
+    gru = planner.model.dec_np
+    odd = serving.NumpyGRU(torch.nn.GRU(5, 7, batch_first=True))
+    for w_hh_t in (gru.w_hh_t, serving._split_halves(gru)[2][1], odd.w_hh_t):
+        hh = w_hh_t.shape[0] - 1
+        gi, h0 = rng.normal(0.0, 2.0, 3 * hh), rng.normal(0.0, 0.5, hh)
+        got, want = h0.copy(), h0.copy()
+        serving._gru_step(gi, w_hh_t, got, np.empty(3 * hh))
+        serving._gru_step.py_func(gi, w_hh_t, want, np.empty(3 * hh))
+        assert np.array_equal(got, want) and not np.array_equal(got, h0)
 
 
 @pytest.mark.parametrize("nodes, nonneg", [(2, True), (1, True), (0, True), (2, False)])
