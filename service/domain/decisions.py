@@ -55,7 +55,12 @@ logger = logging.getLogger(__name__)
 
 STEP = dt.timedelta(minutes=15)
 OCCUPANCY_LOOKBACK = dt.timedelta(days=14)  # the learned typical day uses the last two weeks
-RECENT = dt.timedelta(days=1)  # rows read per decision: the history window and yesterday for persistence
+RECENT = dt.timedelta(days=1)  # the readings a decision may use: its history window and yesterday for persistence
+# The readings read with the rest (the default model's history); the older ones of RECENT only when
+# needed (a longer history, or horizon steps without a forecast, which take yesterday's weather): a
+# decision with a whole forecast reads half the rows (the day's 96 readings cost ~0.15 ms more on
+# SQLite, measured).
+HISTORY_READ = STEP * 48
 # The columns a decision reads: the reading's time as epoch seconds, then its numeric columns.
 _NUMERIC = ("zone_temp_c", "outdoor_temp_c", "solar_w_m2", "occupancy", "hvac_power_w", "supply_airflow_m3s")
 # Read with the readings, in the same statement: the champion's model version id and number (the row
@@ -75,6 +80,7 @@ _READINGS_PART = select(
     epoch_seconds(Reading.ts).label("ts_s"),
     *(getattr(Reading, c) for c in _NUMERIC),
 ).where(Reading.building_id == bindparam("building_id"), Reading.ts > bindparam("since"), Reading.ts <= bindparam("at"))
+_OLDER_READINGS = DriverStatement(_READINGS_PART)  # the same columns, for the rest of RECENT
 _FORECAST_PART = select(
     literal_column("1"),
     epoch_seconds(ForecastLatest.ts),
@@ -109,7 +115,7 @@ class LatestReading(NamedTuple):
 class RecentData(NamedTuple):
     """What a decision reads in its one statement (:func:`read_recent`)."""
 
-    readings: np.ndarray  # (n, 8): the day of readings up to ``at``, by time
+    readings: np.ndarray  # (n, 8): the readings of the HISTORY_READ up to ``at``, by time
     points: np.ndarray  # (m, 8): the winning forecast points of the FORECAST_STEPS_READ steps after ``at``
     champion: tuple[int, int] | None  # (model version id, version), as champion_ref reads it
     token_valid: bool  # whether ``token_hash`` is the building's gateway token (False if None was given)
@@ -123,7 +129,7 @@ def read_recent(
     whether ``token_hash`` still belongs to the building."""
     rows = _RECENT_READINGS.rows(
         session.connection(),
-        {"building_id": building_id, "since": at - RECENT, "at": at, "start": at + STEP,
+        {"building_id": building_id, "since": at - HISTORY_READ, "at": at, "start": at + STEP,
          "end": at + STEP * (FORECAST_STEPS_READ + 1), "token_hash": token_hash},
     )
     both = np.array(rows, dtype=np.float64).reshape(len(rows), _COLUMNS)
@@ -511,21 +517,11 @@ def _horizon_inputs(
     the first ``FORECAST_STEPS_READ`` steps after ``at``; None: read the horizon here.
     """
     tz = ZoneInfo(building.timezone)
-    n_hist = min(history_steps, len(readings))
-    secs = readings[:, _TS].astype(np.int64)
-    values = {c: readings[:, _ZONE + i] for i, c in enumerate(_NUMERIC)}
-    step_s = int(STEP.total_seconds())
-    if n_hist < history_steps or int(secs[-1] - secs[-n_hist]) != step_s * (history_steps - 1):
-        return (
-            f"{FallbackReason.MISSING_INPUTS}: the model needs {history_steps} contiguous readings "
-            f"ending at {at.isoformat()}"
-        )
-    history = frame_from_columns(secs[-n_hist:], tz, {c: v[-n_hist:] for c, v in values.items()})
     ends = fc.horizon_timestamps(at, horizon_steps)
     at_s = int(at.timestamp())
+    step_s = int(STEP.total_seconds())
 
     # Weather: the latest forecast issue per step, else the documented persistence forecast.
-    temp, solar = fc.persistence_from_arrays(at_s, secs, values["outdoor_temp_c"], values["solar_w_m2"], horizon_steps)
     if points is None or horizon_steps > FORECAST_STEPS_READ:
         rows = forecasts_domain.winning_weather(session, building_id=building.id, start=ends[0], end=ends[-1] + STEP)
         points = np.zeros((len(rows), _COLUMNS))
@@ -535,10 +531,30 @@ def _horizon_inputs(
     offset = points[:, _TS] - at_s
     k = (offset // step_s).astype(np.int64) - 1
     hit = (k >= 0) & (k < horizon_steps) & (offset == (k + 1) * step_s)
-    temp[k[hit]] = points[hit, _OUTDOOR]
-    solar[k[hit]] = points[hit, _SOLAR]
     covered = int(hit.sum())
     source = "forecast" if covered == len(ends) else ("persistence" if covered == 0 else "mixed")
+    if covered < horizon_steps or history_steps > HISTORY_READ // STEP:
+        # The rest of RECENT: yesterday's weather for the steps without a forecast, a longer history.
+        older = _OLDER_READINGS.rows(session.connection(), {"building_id": building.id, "since": at - RECENT,
+                                                            "at": at - HISTORY_READ})
+        if older:
+            readings = np.concatenate([np.array(sorted(older), dtype=np.float64), readings])
+
+    n_hist = min(history_steps, len(readings))
+    secs = readings[:, _TS].astype(np.int64)
+    values = {c: readings[:, _ZONE + i] for i, c in enumerate(_NUMERIC)}
+    if n_hist < history_steps or int(secs[-1] - secs[-n_hist]) != step_s * (history_steps - 1):
+        return (
+            f"{FallbackReason.MISSING_INPUTS}: the model needs {history_steps} contiguous readings "
+            f"ending at {at.isoformat()}"
+        )
+    history = frame_from_columns(secs[-n_hist:], tz, {c: v[-n_hist:] for c, v in values.items()})
+    if covered < horizon_steps:
+        temp, solar = fc.persistence_from_arrays(at_s, secs, values["outdoor_temp_c"], values["solar_w_m2"], horizon_steps)
+    else:
+        temp, solar = np.empty(horizon_steps), np.empty(horizon_steps)
+    temp[k[hit]] = points[hit, _OUTDOOR]
+    solar[k[hit]] = points[hit, _SOLAR]
 
     # Occupancy: a learned typical day over the lookback, conservative about arrivals.
     prob = occupancy_prob

@@ -425,3 +425,66 @@ def test_decisions_at_once_are_bounded_by_the_setting(client, make_building, app
     with concurrent.futures.ThreadPoolExecutor(2) as pool:
         bodies = [f.result().json() for f in [pool.submit(_decide, client, b) for b in buildings]]
     assert peak[0] == 2  # the bound, not something else, kept them apart
+
+
+def test_the_older_readings_are_read_only_when_needed(client, make_building, app, engine) -> None:
+    """The decision reads the last HISTORY_READ of readings with the rest; yesterday's (for the
+    persistence forecast) and a longer history in a second statement only when needed. Each case
+    gets what the whole day of readings gives."""
+    from sqlalchemy import event, select
+
+    from service.control.forecast import persistence_weather
+    from service.domain.decisions import HISTORY_READ, STEP
+    from service.storage.models import Reading
+
+    seen = {}
+
+    def plan(inputs):
+        seen["inputs"] = inputs
+        return np.zeros(96), np.full(96, 24.0)
+
+    b = make_building()
+    _post_day(client, b)
+    with app.state.sessionmaker() as s:
+        stored = list(s.scalars(select(Reading).where(Reading.building_id == b.id).order_by(Reading.ts)))
+    statements: list[str] = []
+
+    def listen(_conn, _cursor, statement, *_args):
+        if statement.lstrip().upper().startswith("SELECT"):
+            statements.append(statement)
+
+    def decide(history_steps: int) -> int:
+        """The decision's SELECTs (the champion is loaded already; the typical day is cached)."""
+        app.state.champions = _cache(plan, history_steps=history_steps)
+        assert _decide(client, b).json()["source"] == "policy"  # loads the champion, caches the rest
+        statements.clear()
+        event.listen(engine, "before_cursor_execute", listen)
+        try:
+            assert _decide(client, b).json()["source"] == "policy"
+        finally:
+            event.remove(engine, "before_cursor_execute", listen)
+        return len(statements)
+
+    # No forecast: persistence from yesterday's readings (older than HISTORY_READ for the later steps).
+    assert decide(48) == 2
+    expected_temp, expected_solar = persistence_weather(AT, stored, 96)
+    assert np.array_equal(seen["inputs"].outdoor_temp_c, expected_temp)
+    assert np.array_equal(seen["inputs"].solar_w_m2, expected_solar)
+    assert len(set(expected_temp[HISTORY_READ // STEP :].tolist())) > 1  # the older readings mattered
+    assert len(seen["inputs"].history) == 48
+    # A whole forecast: one statement, the same history.
+    points = [
+        {"timestamp": (AT + timedelta(minutes=15 * (k + 1))).isoformat(), "outdoor_temp_c": 30.0, "solar_w_m2": 0.0}
+        for k in range(96)
+    ]
+    assert client.post(b.url("/forecasts"), json={"issued_at": AT.isoformat(), "points": points},
+                       headers=b.headers).status_code in (200, 201)
+    assert decide(48) == 1
+    assert (seen["inputs"].outdoor_temp_c == 30.0).all() and seen["inputs"].forecast_source == "forecast"
+    history_48 = seen["inputs"].history
+    # A longer history than HISTORY_READ: read too, and its last 48 rows are the same.
+    assert decide(60) == 2
+    history_60 = seen["inputs"].history
+    assert len(history_60) == 60
+    assert np.array_equal(history_60.zone_temp_c[-48:], history_48.zone_temp_c)
+    assert history_60.timestamps_utc.astype(np.int64).tolist() == [int(r.ts.timestamp()) for r in stored[-60:]]

@@ -107,10 +107,10 @@ def test_read_recent_matches_the_stored_rows(client, make_building, session) -> 
     assert decisions.read_recent(session, building_id=b.id, at=at, token_hash=hash_token(b.token)).token_valid
     assert not decisions.read_recent(session, building_id=b.id, at=at, token_hash=hash_token("mgw_other")).token_valid
     stored = session.scalars(
-        select(Reading).where(Reading.building_id == b.id, Reading.ts > at - decisions.RECENT, Reading.ts <= at)
+        select(Reading).where(Reading.building_id == b.id, Reading.ts > at - decisions.HISTORY_READ, Reading.ts <= at)
         .order_by(Reading.ts)
     ).all()
-    assert readings.shape == (95, 8) and (readings[:, 0] == 0).all()
+    assert readings.shape == (47, 8) and (readings[:, 0] == 0).all()  # the last 12 h, one missing
     assert readings[:, 1].tolist() == [r.ts.timestamp() for r in stored]
     assert readings[:, 2].tolist() == [r.zone_temp_c for r in stored]
     assert readings[:, 7].tolist() == [r.supply_airflow_m3s for r in stored]
