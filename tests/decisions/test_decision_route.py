@@ -271,10 +271,14 @@ def test_the_fast_route_serves_and_answers_as_the_documented_route(client, make_
     ]
 
     def answers() -> list[tuple[int, object]]:
-        return [
+        got = [
             (r.status_code, r.json())
             for r in (client.get(b.url("/decision"), params=p, headers=h) for h, p in cases)
         ]
+        for method in ("HEAD", "POST"):  # GET only, as the documented route
+            r = client.request(method, b.url("/decision"), params={"at": AT.isoformat()}, headers=b.headers)
+            got.append((r.status_code, r.headers.get("allow")))
+        return got
 
     fast = answers()
     metrics = client.get("/metrics").text
@@ -282,7 +286,7 @@ def test_the_fast_route_serves_and_answers_as_the_documented_route(client, make_
     app.router.routes.remove(served)  # now the documented route answers
     documented = answers()
     assert fast == documented
-    assert [status for status, _ in fast] == [401, 401, 401, 401, 200, 403, 422, 422, 422, 422, 200, 200]
+    assert [status for status, _ in fast] == [401, 401, 401, 401, 200, 403, 422, 422, 422, 422, 200, 200, 405, 405]
 
 
 def test_a_known_gateway_token_costs_no_statement_of_its_own(client, make_building, engine) -> None:

@@ -52,10 +52,11 @@ async def fast_get_decision(request: Request) -> Response:
 
     The route is asked by every building every 15 minutes and answered in a few ms; FastAPI's
     parameter and dependency handling cost ~0.5 ms of it (p50 6.81 -> 6.33 and 6.11 -> 5.60 ms,
-    the two orders interleaved, measured). This plain Starlette route, registered in front of the
-    documented one (``fast_decision_route``), reads the same parameters the same way (the bearer token as HTTPBearer parses
-    it, ``at`` required, a missing one the same 422) and answers through the same
-    :func:`answer_decision`; tests/decisions/test_decision_route.py checks both give the same answers.
+    the two orders interleaved, measured). This plain Starlette route (``fast_decision_route``),
+    registered in front of the documented one, reads the same parameters the same way (the bearer
+    token as HTTPBearer parses it, ``at`` required, a missing one the same 422), takes GET only, and
+    answers through the same :func:`answer_decision`; tests/decisions/test_decision_route.py checks
+    both give the same answers.
     """
     at = request.query_params.get("at")
     if at is None:
@@ -82,6 +83,7 @@ class _PlainRoute(Route):
 fast_decision_route = _PlainRoute(
     router.prefix + "/decision", fast_get_decision, methods=["GET"], include_in_schema=False, name="decision"
 )
+fast_decision_route.methods.discard("HEAD")  # Starlette adds HEAD to a GET route; FastAPI's does not
 
 
 @router.get(
