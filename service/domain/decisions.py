@@ -4,14 +4,15 @@
 stale or missing reading, missing inputs, an inference error, a non-finite or
 out-of-bounds plan, or a policy slower than the budget all give the baseline
 on-off rule (0.5 degC band, paper Table 1) with ``source="fallback"`` and the
-reason. Only a database failure (503, mapped by the API layer) or bad request
-input (422) escape.
+reason. Only a database failure (503, mapped by the API layer), bad request
+input (422) or, for a caller that passed the gateway token's hash, a token no longer
+the building's (``TokenRevokedError``, before anything is decided) escape.
 
 Time convention: the decision for ``at`` controls the interval that STARTS at
 ``at``; the reading that ends at ``at`` is the latest measurement (DESIGN.md).
 Every decision served is stored (one row per building and interval; a repeated
-request for the same interval replaces it), so "which model controlled this
-building at time T" has an answer.
+request for the same interval replaces it; written behind the answer by
+service.domain.recorder), so "which model controlled this building at time T" has an answer.
 """
 
 from __future__ import annotations
