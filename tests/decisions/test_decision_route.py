@@ -8,6 +8,7 @@ authorisation included, in ONE thread-pool call: the bytes must equal the pydant
 
 from __future__ import annotations
 
+import concurrent.futures
 import math
 from datetime import timedelta
 
@@ -174,7 +175,10 @@ def test_the_record_is_written_behind_the_answer_and_read_after_it(client, make_
         "query_string": f"at={AT.isoformat().replace('+', '%2B')}".encode(), "root_path": "",
         "headers": [(b"authorization", token), (b"host", b"test")], "client": ("127.0.0.1", 1), "server": ("test", 80),
     }
-    anyio.run(app, scope, receive, send)
+    # In a thread of its own: an earlier test (the browser tests' driver) may have left an event loop
+    # running in this one.
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        pool.submit(anyio.run, app, scope, receive, send).result(timeout=60)
     stored = client.get(b.url("/decisions"), headers=b.headers).json()["decisions"]  # flushes the recorder
     assert events == ["status 200", "answered", "record fallback"], events
     assert [row["source"] for row in stored] == ["fallback"] and b'"source":"fallback"' in bytes(body)
