@@ -93,8 +93,7 @@ class RequestMetricsMiddleware:
             template = getattr(route, "path", None) or "unmatched"
             method = scope.get("method", "")
             self.metrics.http_requests.inc(method=method, route=template, status=str(status))
-            # The answer's latency: to its last byte, not counting background work after it (the
-            # decision's record).
+            # The answer's latency: to its last byte, not counting background tasks run after it.
             end = sent if sent is not None else time.perf_counter()
             self.metrics.http_latency.observe(end - start, method=method, route=template)
 

@@ -404,9 +404,7 @@ class DecisionRace:
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._fallback: DecisionResult | None = None
-        # -> "done" (the thread answered) | "taken" (the budget ran out, the loop served the offered
-        # fallback) | "expired" (it ran out before an offer: the loop waits for the thread's answer)
-        self._state = "running"
+        self._state = "running"  # -> "done" (the thread answered) | "expired" (the budget ran out)
 
     def offer(self, fallback: DecisionResult) -> bool:
         """The deciding thread: the answer if the budget runs out from now on (it replaces an earlier
@@ -423,13 +421,13 @@ class DecisionRace:
         with self._lock:
             if self._state != "running":
                 return None
-            self._state = "expired" if self._fallback is None else "taken"
+            self._state = "expired"
             return self._fallback
 
     def finish(self, result: DecisionResult) -> DecisionResult:
         """The deciding thread, done: return what was served, ``result`` or the fallback the loop took."""
         with self._lock:
-            if self._state != "running" and self._fallback is not None:
+            if self._state == "expired" and self._fallback is not None:
                 return self._fallback
             self._state = "done"
             return result
@@ -437,12 +435,7 @@ class DecisionRace:
     @property
     def expired(self) -> bool:
         """Whether the budget has run out (the fallback is, or is about to be, the answer)."""
-        return self._state in ("expired", "taken")
-
-    @property
-    def taken(self) -> bool:
-        """Whether the loop has served the offered fallback (no one awaits the thread's answer)."""
-        return self._state == "taken"
+        return self._state == "expired"
 
 
 # The share of the budget the deciding thread may wait for a champion that is loading: it answers

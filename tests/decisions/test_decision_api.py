@@ -28,6 +28,17 @@ def _cache(plan=None, *, fail: Exception | None = None, version: int = 3, **cont
     return ChampionCache(lookup=lambda _s, _b: (42, version), loader=loader)
 
 
+def _slow_champion(load_s: float) -> ChampionCache:
+    """Champion v4 (model version 9) whose load takes ``load_s`` seconds."""
+
+    def loader(_id):
+        time.sleep(load_s)
+        return Controller(version=4, history_steps=48, horizon_steps=96,
+                          plan=lambda i: (np.full(96, -500.0), np.full(96, 24.0)))
+
+    return ChampionCache(lookup=lambda _s, _b: (9, 4), loader=loader)
+
+
 def _post_day(client, building, **overrides):
     rows = readings_series(96, start=T0 + timedelta(minutes=15), **overrides)  # ends exactly at AT
     r = client.post(building.url("/readings"), json={"readings": rows}, headers=building.headers)
@@ -277,12 +288,7 @@ def test_other_buildings_token_is_403(client, make_building) -> None:
 def test_slow_champion_load_falls_back_then_serves_the_policy(client, make_building, app, settings) -> None:
     settings.decision_budget_ms = 100.0
 
-    def slow_loader(_id):
-        time.sleep(0.5)  # a torch import and artifact decode on a busy machine
-        return Controller(version=4, history_steps=48, horizon_steps=96,
-                          plan=lambda i: (np.full(96, -500.0), np.full(96, 24.0)))
-
-    app.state.champions = ChampionCache(lookup=lambda _s, _b: (9, 4), loader=slow_loader)
+    app.state.champions = _slow_champion(0.5)  # a torch import and artifact decode on a busy machine
     b = make_building()
     _post_day(client, b)
     started = time.monotonic()
@@ -304,12 +310,7 @@ def test_a_budget_that_runs_out_during_the_champion_load_says_model_loading(
     settings.decision_budget_ms = 100.0
     monkeypatch.setattr(decisions_domain, "_LOAD_WAIT_SHARE", 5.0)  # the thread would wait 500 ms
 
-    def slow_loader(_id):
-        time.sleep(0.6)
-        return Controller(version=4, history_steps=48, horizon_steps=96,
-                          plan=lambda i: (np.full(96, -500.0), np.full(96, 24.0)))
-
-    app.state.champions = ChampionCache(lookup=lambda _s, _b: (9, 4), loader=slow_loader)
+    app.state.champions = _slow_champion(0.6)
     b = make_building()
     _post_day(client, b)
     started = time.monotonic()
