@@ -10,6 +10,8 @@ Later routers (decisions, training runs, models, audit) use these:
 - ``AdminDep``: the admin; 403 for a gateway token.
 - ``BuildingAccessDep``: the ``{building_id}`` path building, if the caller is the
   admin or that building's gateway (403 otherwise; 404 for the admin if it does not exist).
+- ``RecordedDecisionsDep``: every decision this process served before the request is in the
+  database (the recorder flushed); declared first, before any session reads.
 - :func:`authorize_building`: that check as a function; the decision route calls it inside its one
   thread-pool call (the decision's hot path: no dependency hop).
 """
@@ -49,9 +51,21 @@ def get_session(request: Request) -> Iterator[Session]:
         yield session
 
 
+def flush_decision_records(request: Request) -> None:
+    """Wait until the decisions this process served before the request are written (DecisionRecorder).
+
+    Must run before the request's session reads anything: a SQLite read transaction sees the
+    database as it was at its first read, so a record written after the authorisation query (by the
+    flush) would be missing from the same transaction's reads. Declared as a route's first parameter,
+    FastAPI resolves it before the session and the authorisation.
+    """
+    request.app.state.recorder.flush()
+
+
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
 SessionDep = Annotated[Session, Depends(get_session)]
+RecordedDecisionsDep = Annotated[None, Depends(flush_decision_records)]
 
 bearer_scheme = HTTPBearer(
     auto_error=False,

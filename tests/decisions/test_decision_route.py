@@ -214,6 +214,42 @@ def test_records_are_written_in_batches_with_the_time_each_was_served(app, make_
     assert all(stored[k].served_at < stored[k + 1].served_at for k in range(1, 4))
 
 
+def test_the_views_of_served_decisions_see_one_served_just_before(client, make_building, app, admin_headers) -> None:
+    """GET /decisions and the dashboard's counts see a decision served just before them, although its
+    record is written only when they ask (a recorder whose delay never runs out): the record must be
+    in before their session's first read (a SQLite read transaction sees the database as of its
+    first read; flushing after the authorisation query read nothing of it, found by CI)."""
+    from service.domain.recorder import DecisionRecorder
+
+    b = make_building()
+    rows = readings_series(96, start=AT - timedelta(hours=24))
+    assert client.post(b.url("/readings"), json={"readings": rows}, headers=b.headers).status_code == 200
+    real = app.state.recorder
+    app.state.recorder = DecisionRecorder(app.state.sessionmaker, is_unavailable=lambda e: False, max_delay_s=3600)
+    try:
+        def served(at=AT) -> str:
+            r = _decide(client, b.id, b.headers, at=at.isoformat())
+            assert r.status_code == 200
+            return r.json()["source"]
+
+        source = served()
+        stored = client.get(b.url("/decisions"), headers=b.headers).json()["decisions"]
+        assert [d["source"] for d in stored] == [source]
+
+        source = served()  # the same interval again: the overview counts one decision per interval
+        overview = client.get("/v1/dashboard/buildings", headers=admin_headers).json()["buildings"]
+        counts = next(row["decisions_last_day"] for row in overview if row["id"] == b.id)
+        assert counts == {"policy": int(source == "policy"), "fallback": int(source == "fallback")}
+
+        served(AT + decisions.STEP)  # the next interval
+        series = client.get(f"/v1/dashboard/buildings/{b.id}/series", headers=admin_headers, params={
+            "start": (AT - timedelta(hours=1)).isoformat(), "end": (AT + timedelta(hours=1)).isoformat()}).json()
+        assert sum(series["decisions"]["n"]) == 2
+    finally:
+        app.state.recorder.close()
+        app.state.recorder = real
+
+
 class _Building:
     """What _fallback reads of a building."""
 

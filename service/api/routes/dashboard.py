@@ -19,7 +19,7 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import HTMLResponse, Response
 
-from service.api.deps import AdminDep, SessionDep, SettingsDep
+from service.api.deps import AdminDep, RecordedDecisionsDep, SessionDep, SettingsDep
 from service.api.schemas.common import Timestamp
 from service.api.schemas.dashboard import BuildingStatusPublic, OverviewPublic, SeriesPublic
 from service.api.schemas.errors import error_responses
@@ -100,6 +100,7 @@ def dashboard_asset(name: str, request: Request) -> Response:
     responses=error_responses(401, 403, 503),
 )
 def buildings_overview(
+    _recorded: RecordedDecisionsDep,
     _admin: AdminDep,
     session: SessionDep,
     settings: SettingsDep,
@@ -124,6 +125,7 @@ def buildings_overview(
     responses=error_responses(401, 403, 404, 422, 503),
 )
 def building_series(
+    _recorded: RecordedDecisionsDep,
     building_id: str,
     _admin: AdminDep,
     session: SessionDep,

@@ -22,6 +22,7 @@ from starlette.types import Scope
 
 from service.api.deps import (
     BuildingAccessDep,
+    RecordedDecisionsDep,
     SessionDep,
     authorize_building,
     bearer_scheme,
@@ -274,7 +275,7 @@ def decision_json(result: decisions.DecisionResult) -> bytes:
 
 @router.get("/decisions", response_model=DecisionsPublic, responses=error_responses(401, 403, 404, 422, 503))
 def get_decisions(
-    request: Request,
+    _recorded: RecordedDecisionsDep,
     building: BuildingAccessDep,
     session: SessionDep,
     start: Annotated[Timestamp | None, Query(description="inclusive")] = None,
@@ -284,7 +285,6 @@ def get_decisions(
     """Retrieve the decisions served with ``start <= timestamp < end``, ordered by time."""
     if start is not None and end is not None and start >= end:
         raise InvalidInputError("start must be before end", [ErrorDetail(field="start", reason="must be before end")])
-    request.app.state.recorder.flush()  # every decision this process served before the request is in
     rows = decisions.get_all(session, building_id=building.id, start=start, end=end, limit=limit)
     page = [
         StoredDecisionPublic(
