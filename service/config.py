@@ -69,6 +69,12 @@ class Settings(BaseSettings):
     gate_mae_max_c: float = Field(default=1.0, gt=0)  # test MAE upper bound, degC
     gate_champion_margin_c: float = Field(default=0.1, ge=0)  # may be worse than the champion by this, degC
 
+    # Model-version retention: after each training run, the artifacts (weights and control law) of
+    # versions that are not the champion, not among the newest model_keep_artifacts versions and not
+    # among the model_keep_artifacts previous champions a rollback can go back to are emptied; their
+    # rows (metrics, gate report, history, audit) stay. 0 keeps every artifact (~0.6 MB a version).
+    model_keep_artifacts: int = Field(default=10, ge=0)
+
     # --- schedule --------------------------------------------------------------------------
     retrain_cron: str = "0 2 * * *"  # nightly; crontab syntax, in the building's time zone
     retrain_every_days: int = Field(default=7, gt=0)  # retrain a building at most this often

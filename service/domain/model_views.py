@@ -80,6 +80,8 @@ def load(session: Session, cache: ModelCache, *, building: Building, version: in
     from service.ml.train import CheckpointError, load_checkpoint
 
     mv = registry.get(session, building_id=building.id, version=version, with_artifacts=True)
+    if mv.artifacts_pruned_at is not None:
+        raise registry.pruned_conflict(mv, "rebuilt for this view")
     try:
         tm = load_checkpoint(mv.artifact)
     except CheckpointError as exc:

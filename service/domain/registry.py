@@ -12,9 +12,13 @@ Invariants (DESIGN.md "Registry and gates"; MLflow aliases, TFX blessing, SageMa
 - A version that failed its gate, or has no control law (``policy_artifact``), is only
   promoted with ``force=True`` and a reason. The first version gets no free pass: the gate's
   absolute checks apply to it like to any other.
+- Retention (:func:`prune_artifacts`, after every training run): the artifacts of a version that is
+  not the champion, not among the ``keep`` newest and not among the ``keep`` previous champions the
+  rollback stack holds are emptied, and audited (``prune``); its row stays. A pruned version cannot
+  be promoted (not even forced), rolled back to or inspected: a 409 says why.
 
-The functions that choose (:func:`choose_promotion`, :func:`rollback_target`) are pure and
-tested on their own; the rest take an explicit session and commit their unit of work.
+The functions that choose (:func:`choose_promotion`, :func:`rollback_target`,
+:func:`retained_versions`) are pure and tested on their own; the rest take an explicit session and commit their unit of work.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import Any, Protocol
 
-from sqlalchemy import func, select
+from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session, undefer
 
 from service.domain.errors import ConflictError, ErrorDetail, InvalidInputError, NotFoundError
@@ -73,8 +77,8 @@ class AuditLike(Protocol):
     to_version: int | None
 
 
-def rollback_target(entries: Iterable[AuditLike]) -> int | None:
-    """Return the version a rollback goes back to, replaying the audit log in order (or None).
+def rollback_stack(entries: Iterable[AuditLike]) -> list[int]:
+    """Return the versions successive rollbacks go back to, the next one last (replaying the log in order).
 
     The log is read as a stack: each promotion pushes the champion it replaced, each rollback
     pops one. So after v1 -> v2 -> v3, rollbacks go to v2, then v1, then nowhere (not back to v3).
@@ -86,7 +90,33 @@ def rollback_target(entries: Iterable[AuditLike]) -> int | None:
                 stack.append(entry.from_version)
         elif entry.action == "rollback" and stack:
             stack.pop()
+    return stack
+
+
+def rollback_target(entries: Iterable[AuditLike]) -> int | None:
+    """Return the version a rollback goes back to (the top of :func:`rollback_stack`), or None."""
+    stack = rollback_stack(entries)
     return stack[-1] if stack else None
+
+
+def retained_versions(versions: Iterable[int], *, champion: int | None, rollback: Sequence[int], keep: int) -> set[int]:
+    """Return the versions whose artifacts retention keeps: all of them if ``keep`` is 0, else the
+    champion, the ``keep`` newest versions and the first ``keep`` distinct versions the rollback stack
+    (``rollback``, the next rollback's target last) goes back to, so ``keep`` successive rollbacks
+    find their models."""
+    versions = set(versions)
+    if keep <= 0:
+        return versions
+    kept = set(sorted(versions, reverse=True)[:keep])
+    if champion is not None:
+        kept.add(champion)
+    previous: list[int] = []
+    for v in reversed(rollback):
+        if len(previous) == keep:
+            break
+        if v not in previous:
+            previous.append(v)
+    return kept | (set(previous) & versions)
 
 
 def failing_checks(gate: dict[str, Any] | None) -> list[dict[str, Any]]:
@@ -152,6 +182,61 @@ def get_audit(session: Session, *, building_id: str, limit: int = 1000) -> Seque
         .limit(limit)
     )
     return session.scalars(stmt).all()
+
+
+def prune_artifacts(
+    session: Session, *, building_id: str, keep: int, actor: str, now: datetime | None = None
+) -> list[int]:
+    """Empty the artifacts of the versions :func:`retained_versions` does not keep; return them.
+
+    One ``prune`` audit entry names them. The caller holds :func:`lock_building` (so no promotion
+    of a version being pruned interleaves) and commits. ``keep`` 0 prunes nothing.
+    """
+    if keep <= 0:
+        return []
+    rows = session.execute(
+        select(ModelVersion.version, ModelVersion.status, ModelVersion.artifacts_pruned_at).where(
+            ModelVersion.building_id == building_id
+        )
+    ).all()
+    champion = next((int(v) for v, status, _ in rows if status == "champion"), None)
+    stack = rollback_stack(get_audit(session, building_id=building_id, limit=1_000_000))
+    kept = retained_versions((int(v) for v, _, _ in rows), champion=champion, rollback=stack, keep=keep)
+    pruned = sorted(int(v) for v, _, at in rows if at is None and int(v) not in kept)
+    if not pruned:
+        return []
+    now = now or utcnow()
+    mine = (ModelVersion.building_id == building_id, ModelVersion.version.in_(pruned))
+    session.execute(update(ModelVersion).where(*mine).values(artifact=b"", artifacts_pruned_at=now))
+    session.execute(
+        update(ModelVersion).where(*mine, ModelVersion.policy_artifact.is_not(None)).values(policy_artifact=b"")
+    )
+    names = ", ".join(f"v{v}" for v in pruned)
+    audit(
+        session,
+        building_id=building_id,
+        actor=actor,
+        action="prune",
+        from_version=None,
+        to_version=None,
+        reason=(
+            f"artifacts of {names} emptied by retention (MODNN_MODEL_KEEP_ARTIFACTS={keep}: the champion, "
+            f"the {keep} newest versions and the {keep} previous champions keep theirs)"
+        ),
+        at=now,
+    )
+    logger.info("building %s: artifacts of %s pruned (keep %d)", building_id, names, keep)
+    return pruned
+
+
+def pruned_conflict(mv: ModelVersion, what: str) -> ConflictError:
+    """The 409 for a version whose artifacts retention emptied: ``what`` it cannot be."""
+    at = mv.artifacts_pruned_at.isoformat() if mv.artifacts_pruned_at is not None else "?"
+    return ConflictError(
+        f"v{mv.version}'s artifacts were emptied by retention at {at} (MODNN_MODEL_KEEP_ARTIFACTS): "
+        f"it cannot be {what}; its metrics, gate report and history remain",
+        [ErrorDetail(field="artifact", reason="emptied by retention")],
+    )
 
 
 def next_version(session: Session, *, building_id: str) -> int:
@@ -260,6 +345,9 @@ def promote(
     current = get_champion(session, building_id=building_id, with_artifacts=False)
     if current is not None and current.id == target.id:
         raise ConflictError(f"v{version} is already the champion of building {building_id!r}")
+    if target.artifacts_pruned_at is not None:
+        session.rollback()
+        raise pruned_conflict(target, "promoted, not even forced")
     refusals = [
         ErrorDetail(field=c.get("name"), reason=str(c.get("reason", "failed")))
         for c in failing_checks(target.gate)
@@ -304,6 +392,9 @@ def rollback(session: Session, *, building_id: str, actor: str, reason: str = ""
     except NotFoundError:
         session.rollback()
         raise ConflictError(f"the previous champion v{target_version} no longer exists") from None
+    if target.artifacts_pruned_at is not None:
+        session.rollback()
+        raise pruned_conflict(target, "rolled back to (promote a version that kept its artifacts)")
     set_champion(
         session,
         new=target,

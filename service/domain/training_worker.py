@@ -367,13 +367,14 @@ def _execute(sm: sessionmaker[Session], *, run_id: str, owner: str, settings: Se
         data=(data_start, data_end, digest, len(rows)),
         policy_error=policy_error,
         seconds=time.monotonic() - started,
+        keep_artifacts=settings.model_keep_artifacts,
     )
 
 
 def _record(sm: sessionmaker[Session], *, run_id: str, owner: str, building_id: str, trained: list[Trained],
             chosen: int | None, champion_version: int | None, data: tuple[datetime, datetime, str, int],
-            policy_error: str | None, seconds: float) -> str:
-    """Store the run's versions, swap the champion and finish the run, all in one transaction."""
+            policy_error: str | None, seconds: float, keep_artifacts: int) -> str:
+    """Store the run's versions, swap the champion, apply retention and finish the run, in one transaction."""
     data_start, data_end, digest, n_readings = data
     with sm() as session:
         registry.lock_building(session, building_id=building_id)
@@ -431,6 +432,9 @@ def _record(sm: sessionmaker[Session], *, run_id: str, owner: str, building_id: 
                 reason=f"training run {run_id}: passed the gate (MAE {mae:.3f} degC) with a control law", now=now,
             )
             promoted = mv.version
+        # Retention, in the same transaction (the building is locked): the champion just chosen keeps its artifacts.
+        registry.prune_artifacts(session, building_id=building_id, keep=keep_artifacts,
+                                 actor=training.SCHEDULER_ACTOR, now=now)
         if promoted is not None:
             summary = f"v{promoted} ({rows[chosen].kind}) promoted to champion"  # type: ignore[index]
         elif policy_error is not None:

@@ -140,7 +140,7 @@ RUN_STATUSES = ("queued", "running", "succeeded", "failed")
 ACTIVE_RUN_STATUSES = ("queued", "running")
 RUN_TRIGGERS = ("manual", "schedule", "data")
 VERSION_STATUSES = ("candidate", "rejected", "champion", "retired")
-AUDIT_ACTIONS = ("promote", "force_promote", "auto_promote", "rollback", "reject")
+AUDIT_ACTIONS = ("promote", "force_promote", "auto_promote", "rollback", "reject", "prune")
 
 _ACTIVE_RUN_WHERE = text("status IN ('queued', 'running')")
 _CHAMPION_WHERE = text("status = 'champion'")
@@ -194,7 +194,9 @@ class ModelVersion(Base):
 
     ``artifact`` is ``TrainedModel.to_bytes()`` (config, weights, scalers, metrics, data window),
     ``policy_artifact`` the control law trained on this model. Both are deferred: list queries
-    never load them. Exactly one champion per building (partial unique index).
+    never load them. Exactly one champion per building (partial unique index). Retention
+    (``registry.prune_artifacts``) empties both artifacts of old versions and sets
+    ``artifacts_pruned_at``; the row, its metrics, gate report and history stay.
     """
 
     __tablename__ = "model_versions"
@@ -230,6 +232,8 @@ class ModelVersion(Base):
     policy_artifact: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True, deferred=True)
     policy_metrics: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     promoted_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)  # last promotion
+    # When retention emptied ``artifact`` (b"") and ``policy_artifact`` (b"" if there was one), or None.
+    artifacts_pruned_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
 
 
 class ModelAuditEntry(Base):
@@ -244,5 +248,5 @@ class ModelAuditEntry(Base):
     actor: Mapped[str] = mapped_column(String(100))  # Principal.actor, or "scheduler"
     action: Mapped[str] = mapped_column(String(16))  # AUDIT_ACTIONS
     from_version: Mapped[int | None] = mapped_column(Integer, nullable=True)  # champion before
-    to_version: Mapped[int | None] = mapped_column(Integer, nullable=True)  # champion after (or rejected)
+    to_version: Mapped[int | None] = mapped_column(Integer, nullable=True)  # champion after (or rejected); None for prune
     reason: Mapped[str] = mapped_column(Text, default="")

@@ -71,6 +71,7 @@ class LiveService:
     champion_version: int
     versions: list[dict[str, Any]]
     log: Path
+    database_url: str  # the service's SQLite file (a test adds a row beside the service)
 
     @property
     def headers(self) -> dict[str, str]:
@@ -157,8 +158,9 @@ def live_service(
 ) -> Iterator[LiveService]:
     """A real ``modnn serve`` (temp SQLite) with a building, its readings, a champion and served decisions."""
     tmp = tmp_path_factory.mktemp("live")
+    database_url = f"sqlite:///{tmp / 'dashboard.db'}"
     env = service_env(
-        f"sqlite:///{tmp / 'dashboard.db'}",
+        database_url,
         ADMIN_TOKEN,
         MODNN_ENV="development",
         MODNN_SCHEDULER_IN_PROCESS="true",
@@ -210,6 +212,7 @@ def live_service(
             champion_version=champions[0]["version"],
             versions=versions,
             log=log,
+            database_url=database_url,
         )
     finally:
         server.stop(timeout_s=20)

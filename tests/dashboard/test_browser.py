@@ -195,6 +195,53 @@ def test_promote_with_a_reason_appears_in_the_audit_log(
     page.screenshot(path=str(screenshots / "building-after-promote.png"), full_page=True)
 
 
+def test_a_pruned_version_shows_its_record_without_promote_or_model_charts(
+    open_page, live_service: LiveService
+) -> None:  # type: ignore[no-untyped-def]
+    """A version whose artifacts retention emptied: marked in the list without a Promote button; its
+    page says why and shows the stored training curves, not the charts that need the model."""
+    from sqlalchemy import delete, select
+    from sqlalchemy.orm import undefer
+
+    from service.storage.db import make_engine, make_sessionmaker
+    from service.storage.models import ModelVersion
+
+    engine = make_engine(live_service.database_url)
+    sm = make_sessionmaker(engine)
+    with sm() as s:  # a copy of the champion's record, as retention leaves an old version
+        champ = s.scalars(select(ModelVersion).where(ModelVersion.building_id == live_service.building_id,
+                                                     ModelVersion.status == "champion")
+                          .options(undefer(ModelVersion.artifact))).one()
+        version = max(m["version"] for m in live_service.versions) + 50
+        s.add(ModelVersion(
+            building_id=champ.building_id, version=version, kind=champ.kind, created_at=champ.created_at,
+            data_start=champ.data_start, data_end=champ.data_end, data_digest=champ.data_digest,
+            config=champ.config, metrics=champ.metrics, history=champ.history, gate=champ.gate, status="retired",
+            status_reason="test copy", artifact=b"", policy_artifact=b"", artifacts_pruned_at=champ.created_at,
+        ))
+        s.commit()
+    try:
+        page = open_page()
+        goto(page, f"#/buildings/{live_service.building_id}", "building")
+        row = page.locator(f"#models tr[data-version='{version}']")
+        assert "pruned" in row.inner_text() and row.locator("button.promote").count() == 0
+        champion_row = page.locator(f"#models tr[data-version='{live_service.champion_version}']")
+        assert "pruned" not in champion_row.inner_text()
+
+        goto(page, f"#/buildings/{live_service.building_id}/models/{version}", "model")
+        page.wait_for_selector("#pruned")
+        assert "cannot be promoted" in page.locator("#pruned").inner_text()
+        assert page.locator("button.promote").count() == 0 and page.locator("#chart-jacobian").count() == 0
+        curves = chart_points(page, "chart-training")
+        assert len(curves) == 2 and all(n >= 1 for n in curves)
+    finally:
+        with sm() as s:
+            s.execute(delete(ModelVersion).where(ModelVersion.building_id == live_service.building_id,
+                                                 ModelVersion.version == version))
+            s.commit()
+        engine.dispose()
+
+
 def test_the_token_never_reaches_the_service_log(live_service: LiveService) -> None:
     """Runs last: every page above was loaded, every API call made; the access log has their URLs."""
     log = live_service.log.read_text()

@@ -48,6 +48,11 @@ class ModelVersionSummary(BaseModel):
     )
     gate: GateReportPublic
     has_policy: bool = Field(description="a control law was trained on this model")
+    artifacts_pruned_at: datetime | None = Field(
+        default=None,
+        description="when retention (MODNN_MODEL_KEEP_ARTIFACTS) emptied the weights and control law; "
+        "a pruned version cannot be promoted, rolled back to or inspected",
+    )
 
     @classmethod
     def from_model(cls, mv: ModelVersion, *, has_policy: bool) -> ModelVersionSummary:
@@ -89,6 +94,7 @@ def _summary_fields(mv: ModelVersion) -> dict[str, Any]:
         "data_end": mv.data_end,
         "metrics": mv.metrics,
         "gate": mv.gate,
+        "artifacts_pruned_at": mv.artifacts_pruned_at,
     }
 
 
@@ -124,7 +130,7 @@ class AuditEntryPublic(BaseModel):
     id: int
     at: datetime
     actor: str = Field(examples=["admin"])
-    action: str = Field(examples=["promote"], description="promote, force_promote, auto_promote, rollback, reject")
+    action: str = Field(examples=["promote"], description="promote, force_promote, auto_promote, rollback, reject, prune")
     from_version: int | None
     to_version: int | None
     reason: str

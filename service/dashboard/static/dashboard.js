@@ -64,6 +64,8 @@
     return `${Math.round(s / 86400).toLocaleString('en')} d`;
   }
   const badge = (status) => el('span', { class: `badge ${status}`, text: String(status).replace('_', ' ') });
+  // A version whose weights and control law retention emptied (MODNN_MODEL_KEEP_ARTIFACTS): its row stays.
+  const prunedBadge = (m) => el('span', { class: 'badge pruned', text: 'pruned', title: `artifacts emptied by retention at ${m.artifacts_pruned_at}` });
 
   /** Format ISO instants as wall-clock text in a building's zone (what plotly's date axis shows). */
   function localizer(tz) {
@@ -418,11 +420,11 @@
     const rows = list.map((m) => el('tr', { class: m.status === 'champion' ? 'current' : null, 'data-version': m.version },
       el('td', {}, el('a', { href: `#/buildings/${enc}/models/${m.version}`, text: `v${m.version}` })),
       el('td', { text: m.kind }),
-      el('td', { title: m.status_reason || '' }, badge(m.status)),
+      el('td', { title: m.status_reason || '' }, badge(m.status), m.artifacts_pruned_at ? [' ', prunedBadge(m)] : null),
       el('td', { class: 'hide-narrow', text: m.created_at ? localizer(building.timezone)(m.created_at).slice(0, 16) : '–' }),
       METRICS.map(([k, , digits, narrow]) => el('td', { class: `num${narrow ? '' : ' hide-narrow'}`, text: fmt((m.metrics || {})[k], digits) })),
       el('td', { class: 'gate-cell' }, gateChips(m.gate)),
-      el('td', {}, m.status === 'champion' ? null : el('button', {
+      el('td', {}, m.status === 'champion' || m.artifacts_pruned_at ? null : el('button', {
         type: 'button', class: 'small promote', 'data-version': m.version,
         onclick: () => doPromote(building, m),
       }, 'Promote')),
@@ -500,6 +502,11 @@
     const [jacCard, jacDiv] = chartCard('chart-jacobian', 'Jacobian dT/du over the horizon', { tall: true });
     const [mmdCard, mmdDiv] = chartCard('chart-mmd', 'MMD: model pairs vs data pairs', { tall: true });
     const [curveCard, curveDiv] = chartCard('chart-training', 'Training curves', { wide: true });
+    if (model.artifacts_pruned_at) { // no model to evaluate: the stored curves only
+      main.replaceChildren(modelSummary(building, model), el('div', { class: 'charts' }, curveCard));
+      drawTrainingCurves(curveDiv, model.history || []);
+      return;
+    }
     main.replaceChildren(modelSummary(building, model), loading,
       el('div', { class: 'charts' }, trajCard, jacCard, mmdCard, predCard, curveCard));
     drawTrainingCurves(curveDiv, model.history || []);
@@ -528,8 +535,10 @@
         el('h1', { text: `v${m.version} · ${m.kind}` }), badge(m.status),
         m.gate ? el('span', { class: `badge ${m.gate.passed ? 'ok' : 'rejected'}`, text: m.gate.passed ? 'gate passed' : 'gate failed' }) : null,
         el('span', { class: 'spacer' }),
-        m.status === 'champion' ? null : el('button', { type: 'button', class: 'promote', onclick: () => doPromote(building, m) }, 'Promote')),
+        m.artifacts_pruned_at ? prunedBadge(m) : null,
+        m.status === 'champion' || m.artifacts_pruned_at ? null : el('button', { type: 'button', class: 'promote', onclick: () => doPromote(building, m) }, 'Promote')),
       m.status_reason ? el('p', { class: 'muted', text: m.status_reason }) : null,
+      m.artifacts_pruned_at ? el('p', { class: 'notice', id: 'pruned', text: `Retention emptied this version's weights and control law at ${wall(m.artifacts_pruned_at).slice(0, 16)}: it cannot be promoted, rolled back to or evaluated again. Its metrics, gate report and training curves remain.` }) : null,
       el('ul', { class: 'facts' },
         el('li', {}, 'Created ', el('b', { text: m.created_at ? wall(m.created_at).slice(0, 16) : '–' })),
         el('li', {}, 'Data ', el('b', { text: m.data_start ? `${wall(m.data_start).slice(0, 10)} → ${wall(m.data_end).slice(0, 10)}` : '–' })),
