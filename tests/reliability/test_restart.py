@@ -7,8 +7,9 @@ reload the champion from the database. While the service is gone the bridge deci
 its local baseline and buffers its readings; when it is back the bridge replays them.
 
 Afterwards: the readings table holds every interval of the run exactly once with the values
-the bridge measured, every step the bridge says the service decided has its stored decision,
-and the registry (model versions, champion, audit log) is byte-for-byte what it was.
+the bridge measured, every step the bridge says the service decided has its stored decision
+(but the one answered within the decision recorder's delay, 20 ms, before the SIGKILL, whose
+record may not have been written yet: docs/reliability.md), and the registry (model versions, champion, audit log) is byte-for-byte what it was.
 """
 
 from __future__ import annotations
@@ -176,9 +177,16 @@ def test_sigkill_restart_during_a_closed_loop_run_loses_nothing(
     with open(out / "decisions.csv") as fh:
         steps = list(csv.DictReader(fh))
     served = [st for st in steps if st["source"].startswith("service-")]
+    # A record is written behind its answer (service.domain.recorder): the decision answered in the
+    # last 20 ms before the SIGKILL may have lost its record. Only that one: the next step was decided
+    # locally, the service being gone.
+    lost = [i for i, st in enumerate(steps)
+            if st["source"].startswith("service-") and datetime.fromisoformat(st["interval_start"]) not in decided]
+    assert len(lost) <= 1 and all(steps[i + 1]["source"] == "local-baseline" for i in lost), [steps[i] for i in lost]
     for st in served:
         d = decided.get(datetime.fromisoformat(st["interval_start"]))
-        assert d is not None, st
+        if d is None:
+            continue  # the one above
         assert d.source == ("policy" if st["source"] == "service-policy" else "fallback")
         assert d.supply_airflow_m3s == pytest.approx(float(st["supply_airflow_command_m3s"]), abs=1e-9)
     policy_versions = {d.model_version for d in decided.values() if d.source == "policy"}
@@ -191,6 +199,7 @@ def test_sigkill_restart_during_a_closed_loop_run_loses_nothing(
     record = {
         "backend": "sqlite" if db_url.startswith("sqlite") else "postgres",
         "stored_at_kill": stored_at_kill,
+        "decision_records_lost_at_kill": len(lost),
         "restart_s": round(restart_s, 2),
         "controller_counts": counts,
         "readings_sent": service["readings_sent"],
