@@ -23,7 +23,6 @@ import logging
 import math
 import threading
 import time
-from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from types import EllipsisType
@@ -47,6 +46,7 @@ from service.domain import buildings as buildings_domain
 from service.domain import forecasts as forecasts_domain
 from service.domain.errors import ErrorDetail, InvalidInputError
 from service.domain.frames import frame_from_columns
+from service.domain.lru import LRU
 from service.storage.base import utcnow
 from service.storage.db import begin_write
 from service.storage.driver import DriverStatement, epoch_seconds
@@ -156,27 +156,10 @@ class GatewayBuildings:
     """
 
     def __init__(self, max_entries: int = 4096) -> None:
-        self._entries: OrderedDict[str, Any] = OrderedDict()
-        self._lock = threading.Lock()
-        self._max = max_entries
-
-    def get(self, token_hash: str) -> Any | None:
-        with self._lock:
-            building = self._entries.get(token_hash)
-            if building is not None:
-                self._entries.move_to_end(token_hash)
-            return building
-
-    def put(self, token_hash: str, building: Any) -> None:
-        with self._lock:
-            self._entries[token_hash] = building
-            self._entries.move_to_end(token_hash)
-            while len(self._entries) > self._max:
-                self._entries.popitem(last=False)
-
-    def drop(self, token_hash: str) -> None:
-        with self._lock:
-            self._entries.pop(token_hash, None)
+        self._entries: LRU[str, Any] = LRU(max_entries)
+        self.get = self._entries.get  # (token_hash) -> the building row, or None
+        self.put = self._entries.put  # (token_hash, building row)
+        self.drop = self._entries.drop  # (token_hash): a token no longer valid
 
 
 class FallbackReason:
@@ -282,12 +265,11 @@ class ChampionCache:
     ) -> None:
         self._lookup = lookup  # (session, building_id) -> (model_version_id, version) | None
         self._loader = loader  # (model_version_id) -> Controller, with a session of its own
-        self._entries: OrderedDict[int, Controller] = OrderedDict()
+        self._entries: LRU[int, Controller] = LRU(max_entries)
         self._failed: dict[int, tuple[float, str]] = {}
         self._loading: dict[int, concurrent.futures.Future[Controller | None]] = {}
         self._lock = threading.Lock()
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="modnn-load")
-        self._max = max_entries
         self._retry_s = retry_s
         # The lookup is the registry's champion row: a caller that has read that row already (the
         # decision, with its readings) may hand it over instead of a second query (``champion(found=)``).
@@ -314,9 +296,9 @@ class ChampionCache:
             return None, f"{FallbackReason.NO_CHAMPION}: no model has passed the gate for this building yet"
         mv_id, version = found
         with self._lock:
-            if mv_id in self._entries:
-                self._entries.move_to_end(mv_id)
-                return self._entries[mv_id], None
+            hit = self._entries.get(mv_id)
+            if hit is not None:
+                return hit, None
             failed = self._failed.get(mv_id)
             if failed is not None and time.monotonic() - failed[0] < self._retry_s:
                 return None, failed[1]
@@ -346,9 +328,7 @@ class ChampionCache:
                 self._loading.pop(mv_id, None)
             return None
         with self._lock:
-            self._entries[mv_id] = controller
-            while len(self._entries) > self._max:
-                self._entries.popitem(last=False)
+            self._entries.put(mv_id, controller)
             self._loading.pop(mv_id, None)
         return controller
 
@@ -360,16 +340,14 @@ class TypicalDayCache:
     """
 
     def __init__(self, max_entries: int = 1024) -> None:
-        self._entries: OrderedDict[tuple[str, dt.date], np.ndarray] = OrderedDict()
-        self._lock = threading.Lock()
-        self._max = max_entries
+        self._entries: LRU[tuple[str, dt.date], np.ndarray] = LRU(max_entries)
 
     def get(self, session: Session, *, building_id: str, tz: ZoneInfo, at: dt.datetime) -> np.ndarray:
         """Return the (96,) probability of occupancy per local slot, from the readings before ``at``."""
         key = (building_id, at.astimezone(tz).date())
-        with self._lock:
-            if key in self._entries:
-                return self._entries[key]
+        hit = self._entries.get(key)
+        if hit is not None:
+            return hit
         rows = session.execute(
             select(Reading.ts, Reading.occupancy).where(
                 Reading.building_id == building_id, Reading.ts > at - OCCUPANCY_LOOKBACK, Reading.ts <= at
@@ -377,10 +355,7 @@ class TypicalDayCache:
         ).all()
         slots = np.array([fc.slot_of_interval_end(ts, tz) for ts, _ in rows], dtype=int)
         prob = fc.typical_day_occupancy(slots, np.array([occ for _, occ in rows], dtype=float))
-        with self._lock:
-            self._entries[key] = prob
-            while len(self._entries) > self._max:
-                self._entries.popitem(last=False)
+        self._entries.put(key, prob)
         return prob
 
 

@@ -13,8 +13,6 @@ the test split of its data window, one per 15-minute step); the default is the l
 
 from __future__ import annotations
 
-import threading
-from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
@@ -23,6 +21,7 @@ from sqlalchemy.orm import Session
 
 from service.domain import registry
 from service.domain.errors import ConflictError, ErrorDetail, InvalidInputError
+from service.domain.lru import LRU
 from service.storage.models import Building
 
 DEFAULT_CACHE_SIZE = 8  # a checkpoint and a frame are a few MB at most
@@ -40,33 +39,11 @@ class LoadedVersion:
     digest_matches: bool
 
 
-class ModelCache:
+class ModelCache(LRU[tuple[str, int], LoadedVersion]):
     """A thread-safe LRU of loaded versions, keyed by (building id, version)."""
 
     def __init__(self, size: int = DEFAULT_CACHE_SIZE) -> None:
-        self.size = size
-        self._items: OrderedDict[tuple[str, int], LoadedVersion] = OrderedDict()
-        self._lock = threading.Lock()
-
-    def get(self, key: tuple[str, int]) -> LoadedVersion | None:
-        """Return the entry (now most recently used), or None."""
-        with self._lock:
-            item = self._items.get(key)
-            if item is not None:
-                self._items.move_to_end(key)
-            return item
-
-    def put(self, key: tuple[str, int], item: LoadedVersion) -> None:
-        """Store an entry, evicting the least recently used beyond ``size``."""
-        with self._lock:
-            self._items[key] = item
-            self._items.move_to_end(key)
-            while len(self._items) > self.size:
-                self._items.popitem(last=False)
-
-    def __len__(self) -> int:
-        with self._lock:
-            return len(self._items)
+        super().__init__(size)
 
 
 def load(session: Session, cache: ModelCache, *, building: Building, version: int) -> LoadedVersion:
