@@ -47,6 +47,7 @@ from service.domain import forecasts as forecasts_domain
 from service.domain.errors import ErrorDetail, InvalidInputError
 from service.domain.frames import frame_from_columns
 from service.domain.lru import LRU
+from service.domain.registry import champion_ref
 from service.storage.base import utcnow
 from service.storage.db import begin_write
 from service.storage.driver import DriverStatement, epoch_seconds
@@ -764,17 +765,6 @@ def get_all(
     if end is not None:
         q = q.where(Decision.ts < end)
     return list(session.scalars(q.order_by(Decision.ts).limit(limit)))
-
-
-def champion_ref(session: Session, building_id: str) -> tuple[int, int] | None:
-    """Return (model_version id, version number) of the building's champion, or None (one indexed row)."""
-    row = session.execute(_CHAMPION_REF, {"building_id": building_id}).first()
-    return None if row is None else (int(row[0]), int(row[1]))
-
-
-_CHAMPION_REF = select(ModelVersion.id, ModelVersion.version).where(
-    ModelVersion.building_id == bindparam("building_id"), ModelVersion.status == "champion"
-)
 
 
 def load_controller(session: Session, model_version_id: int) -> Controller:

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import Any, Protocol
 
-from sqlalchemy import func, select, update
+from sqlalchemy import bindparam, func, select, update
 from sqlalchemy.orm import Session, undefer
 
 from service.domain.errors import ConflictError, ErrorDetail, InvalidInputError, NotFoundError
@@ -165,12 +165,22 @@ def get_champion(session: Session, *, building_id: str, with_artifacts: bool = T
     return session.scalars(stmt).first()
 
 
+def champion_ref(session: Session, building_id: str) -> tuple[int, int] | None:
+    """Return (model_version id, version number) of the building's champion, or None: one row of the
+    partial unique index, no artifacts (the decisions' ChampionCache lookup)."""
+    row = session.execute(_CHAMPION_REF, {"building_id": building_id}).first()
+    return None if row is None else (int(row[0]), int(row[1]))
+
+
+_CHAMPION_REF = select(ModelVersion.id, ModelVersion.version).where(
+    ModelVersion.building_id == bindparam("building_id"), ModelVersion.status == "champion"
+)
+
+
 def get_champion_version(session: Session, *, building_id: str) -> int | None:
-    """Return the champion's version number, or None: one row of the partial unique index, no artifacts."""
-    stmt = select(ModelVersion.version).where(
-        ModelVersion.building_id == building_id, ModelVersion.status == "champion"
-    )
-    return session.scalars(stmt).first()
+    """Return the champion's version number, or None (:func:`champion_ref`)."""
+    ref = champion_ref(session, building_id)
+    return None if ref is None else ref[1]
 
 
 def get_audit(session: Session, *, building_id: str, limit: int = 1000) -> Sequence[ModelAuditEntry]:
