@@ -41,6 +41,10 @@ class Settings(BaseSettings):
     # Bearer token for building creation, training and promotion. The development default is a
     # placeholder that is refused outside development.
     admin_token: SecretStr = SecretStr("changethis")
+    # Rotation without downtime: the old admin token, still accepted beside the new one while the
+    # replicas restart and the clients (dashboard users, the provisioning scripts) switch; unset it
+    # afterwards. Held to the same strength rule as the admin token.
+    admin_token_previous: SecretStr | None = None
     cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)  # comma-separated
     max_body_bytes: int = Field(default=8 * 1024 * 1024, gt=0)  # request body limit -> 413
     max_batch_rows: int = Field(default=10_000, gt=0)  # rows per readings/forecast batch -> 413
@@ -157,7 +161,28 @@ class Settings(BaseSettings):
             )
         if weak:
             logger.warning("MODNN_ADMIN_TOKEN is a placeholder: acceptable for local development only")
+        if self.admin_token_previous is not None:
+            previous = self.admin_token_previous.get_secret_value()
+            if not previous:
+                self.admin_token_previous = None  # MODNN_ADMIN_TOKEN_PREVIOUS= (empty): none
+            elif previous == token:
+                raise ValueError("MODNN_ADMIN_TOKEN_PREVIOUS is the admin token itself: set the old token, or unset it")
+            elif (previous.strip().lower() in PLACEHOLDER_TOKENS or len(previous) < MIN_ADMIN_TOKEN_CHARS) and (
+                self.env != "development"
+            ):
+                raise ValueError(
+                    f"MODNN_ADMIN_TOKEN_PREVIOUS is a placeholder or shorter than {MIN_ADMIN_TOKEN_CHARS} "
+                    f"characters; refusing to start with MODNN_ENV={self.env}"
+                )
         return self
+
+    @property
+    def admin_tokens(self) -> tuple[str, ...]:
+        """The admin tokens accepted: MODNN_ADMIN_TOKEN, and MODNN_ADMIN_TOKEN_PREVIOUS during a rotation."""
+        token = self.admin_token.get_secret_value()
+        if self.admin_token_previous is None:
+            return (token,)
+        return (token, self.admin_token_previous.get_secret_value())
 
     @property
     def is_sqlite(self) -> bool:

@@ -18,7 +18,7 @@ Later routers (decisions, training runs, models, audit) use these:
 
 from __future__ import annotations
 
-from collections.abc import Awaitable, Callable, Iterator
+from collections.abc import Awaitable, Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
@@ -30,7 +30,7 @@ from service.config import Settings
 from service.domain import buildings
 from service.domain.errors import AuthenticationRequiredError, BatchTooLargeError, PermissionDeniedError
 from service.domain.metrics import Metrics
-from service.domain.security import tokens_equal
+from service.domain.security import is_admin_token
 from service.storage.models import Building
 
 
@@ -98,21 +98,21 @@ def get_principal(
 ) -> Principal:
     """Resolve the bearer token to a principal (401 if missing, 403 if unknown)."""
     token = credentials.credentials if credentials is not None else ""
-    principal, _ = resolve_token(session, token=token, admin_token=settings.admin_token.get_secret_value())
+    principal, _ = resolve_token(session, token=token, admin_tokens=settings.admin_tokens)
     return principal
 
 
 def resolve_token(
-    session: Session, *, token: str, admin_token: str, plain: bool = False
+    session: Session, *, token: str, admin_tokens: Sequence[str], plain: bool = False
 ) -> tuple[Principal, Building | None]:
     """The one statement of who a bearer token is: (the admin, None) or (a gateway, its building).
 
-    401 if missing, 403 if unknown (constant-time comparison with the admin token; a gateway token is
-    looked up by its hash, one indexed query).
+    401 if missing, 403 if unknown (constant-time comparison with the admin tokens, the current one and
+    during a rotation the previous one; a gateway token is looked up by its hash, one indexed query).
     """
     if not token:
         raise AuthenticationRequiredError("missing bearer token: send 'Authorization: Bearer <token>'")
-    if tokens_equal(token, admin_token):
+    if is_admin_token(token, admin_tokens):
         return Principal(role="admin"), None
     building = buildings.get_by_gateway_token(session, token=token, plain=plain)
     if building is None:
@@ -143,7 +143,7 @@ def get_accessible_building(
     return authorize_building(
         session,
         token=credentials.credentials if credentials is not None else "",
-        admin_token=settings.admin_token.get_secret_value(),
+        admin_tokens=settings.admin_tokens,
         building_id=building_id,
     )
 
@@ -152,7 +152,7 @@ BuildingAccessDep = Annotated[Building, Depends(get_accessible_building)]
 
 
 def authorize_building(
-    session: Session, *, token: str, admin_token: str, building_id: str, plain: bool = False
+    session: Session, *, token: str, admin_tokens: Sequence[str], building_id: str, plain: bool = False
 ) -> Building:
     """Return the path building if ``token`` may use it (every building route and the decision's).
 
@@ -162,7 +162,7 @@ def authorize_building(
     building found by the token's hash IS the path building. ``plain``: a gateway's building comes
     back as its read-only row (``buildings.get_by_gateway_token``), for a caller that only reads it.
     """
-    principal, building = resolve_token(session, token=token, admin_token=admin_token, plain=plain)
+    principal, building = resolve_token(session, token=token, admin_tokens=admin_tokens, plain=plain)
     if principal.is_admin:
         return buildings.get(session, building_id=building_id)
     assert building is not None

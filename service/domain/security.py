@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
+from collections.abc import Sequence
 
 GATEWAY_TOKEN_PREFIX = "mgw_"
 
@@ -26,3 +27,9 @@ def hash_token(token: str) -> str:
 def tokens_equal(given: str, expected: str) -> bool:
     """Compare two secrets in constant time."""
     return hmac.compare_digest(given.encode("utf-8"), expected.encode("utf-8"))
+
+
+def is_admin_token(given: str, admin_tokens: Sequence[str]) -> bool:
+    """Whether ``given`` is one of the accepted admin tokens (each compared in constant time, all of them)."""
+    matches = [tokens_equal(given, token) for token in admin_tokens]
+    return any(matches)

@@ -50,6 +50,8 @@ def settings_to_json(settings: Settings) -> str:
     """Serialise settings for the child (secrets included: this goes through a pipe, never argv or env)."""
     data = settings.model_dump(mode="json")
     data["admin_token"] = settings.admin_token.get_secret_value()
+    if settings.admin_token_previous is not None:
+        data["admin_token_previous"] = settings.admin_token_previous.get_secret_value()
     return json.dumps(data)
 
 

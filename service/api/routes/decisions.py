@@ -6,7 +6,7 @@ import asyncio
 import datetime as dt
 import logging
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from datetime import timedelta
 from typing import Annotated, Any
 
@@ -39,7 +39,7 @@ from service.domain import decisions
 from service.domain.errors import AuthenticationRequiredError, ErrorDetail, InvalidInputError
 from service.domain.metrics import Metrics
 from service.domain.recorder import DecisionRecorder
-from service.domain.security import hash_token, tokens_equal
+from service.domain.security import hash_token, is_admin_token
 
 logger = logging.getLogger(__name__)
 
@@ -184,20 +184,20 @@ def serve_decision(
     # its fallback as soon as it has read the latest reading (DecisionRace).
     with deciding, sessionmaker() as session:
         decisions.begin_decision(session)
-        admin_token = settings.admin_token.get_secret_value()
+        admin_tokens = settings.admin_tokens
         token_hash: str | None = hash_token(token)
         # A gateway token seen before: its building row from the cache (GatewayBuildings), checked in
         # the decision's read; else authorised through the database (and cached).
         building = gateways.get(token_hash)  # type: ignore[arg-type]
         cached = building is not None and building.id == building_id
         if not cached:
-            building, token_hash = _authorize(session, gateways, token=token, admin_token=admin_token,
+            building, token_hash = _authorize(session, gateways, token=token, admin_tokens=admin_tokens,
                                               building_id=building_id)
         try:
             at_utc = decisions.check_decision_time(parse_at(at))
         except (RequestValidationError, InvalidInputError):
             if cached:  # 401 / 403 / 404 come before a 422: a token no longer valid answers 403
-                _authorize(session, gateways, token=token, admin_token=admin_token, building_id=building_id)
+                _authorize(session, gateways, token=token, admin_tokens=admin_tokens, building_id=building_id)
             raise
 
         def decide(building: Any, token_hash: str | None) -> decisions.DecisionResult:
@@ -217,7 +217,7 @@ def serve_decision(
             result = decide(building, token_hash)
         except decisions.TokenRevokedError:
             gateways.drop(token_hash)  # type: ignore[arg-type]
-            building, token_hash = _authorize(session, gateways, token=token, admin_token=admin_token,
+            building, token_hash = _authorize(session, gateways, token=token, admin_tokens=admin_tokens,
                                               building_id=building_id)  # 403 now, unless valid again
             result = decide(building, token_hash)
         result = race.finish(result)
@@ -227,12 +227,12 @@ def serve_decision(
 
 
 def _authorize(
-    session: Session, gateways: decisions.GatewayBuildings, *, token: str, admin_token: str, building_id: str
+    session: Session, gateways: decisions.GatewayBuildings, *, token: str, admin_tokens: Sequence[str], building_id: str
 ) -> tuple[Any, str | None]:
     """Authorise through the database (401 / 403 / 404 as every building route); a gateway's building
     row goes to the cache. Returns (building, the token's hash if a gateway token, else None)."""
-    building = authorize_building(session, token=token, admin_token=admin_token, building_id=building_id, plain=True)
-    if tokens_equal(token, admin_token):
+    building = authorize_building(session, token=token, admin_tokens=admin_tokens, building_id=building_id, plain=True)
+    if is_admin_token(token, admin_tokens):
         return building, None
     token_hash = hash_token(token)
     gateways.put(token_hash, building)
