@@ -114,6 +114,11 @@ class Settings(BaseSettings):
     # Decisions computed at once per process (the rest queue in arrival order): a decision is CPU work
     # under the GIL, and many at once all finish late (README "Decision latency").
     decision_concurrency: int = Field(default=2, gt=0)
+    # The decision records are written behind the answers, batched over this many ms (a process
+    # killed within it loses the records of what it answered in that time: docs/reliability.md).
+    # 0 writes each record before its answer leaves: none lost, for the write's time in every answer
+    # (+0.23 ms p50 on SQLite, measured interleaved against 20).
+    decision_record_delay_ms: float = Field(default=20.0, ge=0)
 
     @field_validator("cors_origins", mode="before")
     @classmethod

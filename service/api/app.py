@@ -107,7 +107,11 @@ def create_app(settings: Settings, *, engine: Engine | None = None) -> FastAPI:
     app.state.typical_days = decisions_domain.TypicalDayCache()
     app.state.gateways = decisions_domain.GatewayBuildings()  # gateway tokens' building rows (checked per use)
     # served decisions' records, written behind the answers in batches (service.domain.recorder)
-    app.state.recorder = DecisionRecorder(app.state.sessionmaker, is_unavailable=is_database_unavailable)
+    app.state.recorder = DecisionRecorder(
+        app.state.sessionmaker,
+        is_unavailable=is_database_unavailable,
+        max_delay_s=settings.decision_record_delay_ms / 1000.0,
+    )
     app.state.deciding = threading.BoundedSemaphore(settings.decision_concurrency)  # decisions at once
     app.state.model_cache = ModelCache()  # dashboard views: loaded model versions, by (building, version)
 
