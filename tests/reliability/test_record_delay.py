@@ -11,6 +11,7 @@ import signal
 from datetime import datetime, timedelta
 
 import httpx
+import pytest
 from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session
 
@@ -19,8 +20,13 @@ from tests.conftest import ADMIN_TOKEN, T0, readings_series
 from tests.procs import ServeProcess, service_env
 
 
-def test_with_no_delay_a_record_survives_a_kill_right_after_its_answer(db_url: str, engine: Engine, tmp_path) -> None:  # type: ignore[no-untyped-def]
-    env = service_env(db_url, ADMIN_TOKEN, MODNN_DECISION_RECORD_DELAY_MS="0", MODNN_SCHEDULER_IN_PROCESS="false",
+@pytest.mark.parametrize("delay_ms", ["0", "10000"])
+def test_with_no_delay_a_record_survives_a_kill_right_after_its_answer(  # type: ignore[no-untyped-def]
+    db_url: str, engine: Engine, tmp_path, delay_ms: str
+) -> None:
+    """With 0 every answered decision is stored; with a window longer than the test (the control),
+    the kill loses them all: what the setting buys."""
+    env = service_env(db_url, ADMIN_TOKEN, MODNN_DECISION_RECORD_DELAY_MS=delay_ms, MODNN_SCHEDULER_IN_PROCESS="false",
                       MODNN_FIRST_TRAINING_DAYS="3650")
     server = ServeProcess(env, tmp_path / "serve.log").start()
     try:
@@ -43,4 +49,4 @@ def test_with_no_delay_a_record_survives_a_kill_right_after_its_answer(db_url: s
         server.stop()
     with Session(engine) as s:
         stored = s.scalars(select(Decision.ts).where(Decision.building_id == b["id"]).order_by(Decision.ts)).all()
-    assert stored == answered
+    assert stored == (answered if delay_ms == "0" else [])
