@@ -49,11 +49,11 @@ import httpx
 from benchmarks.ingest_bench import (
     ADMIN_TOKEN,
     DEFAULT_POSTGRES_URL,
-    REPO,
     Server,
     _drop_postgres_database,
     _postgres_database,
 )
+from service.procs import REPO, service_env
 
 ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
 CLIMATES = ("usa_co_denver", "usa_az_phoenix", "usa_fl_miami", "usa_il_chicago")
@@ -303,8 +303,7 @@ def run_fleet(args: argparse.Namespace) -> dict[str, Any]:
         workers: list[subprocess.Popen[bytes]] = []
         poller: RunPoller | None = None
         try:
-            child_env = {k: v for k, v in os.environ.items() if not k.startswith("MODNN_")}
-            child_env.update(env_extra, MODNN_DATABASE_URL=url, MODNN_ADMIN_TOKEN=ADMIN_TOKEN, MODNN_ENV="production")
+            child_env = service_env(url, ADMIN_TOKEN, **env_extra)
             # Migrated once before any replica starts (two replicas migrating one fresh database would race).
             subprocess.run([py, "-m", "service.cli", "migrate", "--database-url", url], cwd=REPO, check=True,
                            env=child_env, stdout=subprocess.DEVNULL)

@@ -16,9 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -28,16 +26,11 @@ from pathlib import Path
 
 import httpx
 
+from service.procs import ServeProcess, service_env
+
 ADMIN_TOKEN = "bench-admin-token-0123456789abcdef"
 DEFAULT_POSTGRES_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
 T0 = datetime(2020, 1, 1, tzinfo=UTC)
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _batch(start_step: int, rows: int) -> bytes:
@@ -58,52 +51,27 @@ def _batch(start_step: int, rows: int) -> bytes:
     return json.dumps({"readings": readings}).encode()
 
 
-class Server:
-    """A ``modnn serve`` child process on a free loopback port."""
+class Server(ServeProcess):
+    """A started ``modnn serve`` child on a free loopback port: access log off, as in production.
+
+    Ready on /readyz (60 s). Its output goes to a log in a temporary directory: quoted by the
+    error if it does not start, echoed to stderr by ``stop()`` if it is not empty, then removed.
+    """
 
     def __init__(self, database_url: str, extra_env: dict[str, str] | None = None) -> None:
-        self.port = _free_port()
-        env = {k: v for k, v in os.environ.items() if not k.startswith("MODNN_")}
-        env.update(MODNN_DATABASE_URL=database_url, MODNN_ADMIN_TOKEN=ADMIN_TOKEN, MODNN_ENV="production")
-        env.update(extra_env or {})
-        self.proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "service.cli",
-                "serve",
-                "--host",
-                "127.0.0.1",
-                "--port",
-                str(self.port),
-                "--log-level",
-                "warning",
-                "--no-access-log",
-            ],
-            cwd=REPO,
-            env=env,
-        )
-        self.base = f"http://127.0.0.1:{self.port}"
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise SystemExit(f"modnn serve exited with {self.proc.returncode}")
-            try:
-                if httpx.get(f"{self.base}/readyz", timeout=1).status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            time.sleep(0.1)
-        self.stop()
-        raise SystemExit("modnn serve did not become ready")
+        self._log_dir = tempfile.TemporaryDirectory(prefix="modnn-bench-serve-")
+        env = service_env(database_url, ADMIN_TOKEN, **(extra_env or {}))
+        super().__init__(env, Path(self._log_dir.name) / "serve.log", ready_path="/readyz", timeout_s=60.0,
+                         stop_timeout_s=15.0)
+        self.start()
 
-    def stop(self) -> None:
-        self.proc.terminate()
-        try:
-            self.proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
+    def stop(self, timeout_s: float | None = None) -> int | None:
+        code = super().stop(timeout_s)
+        logged = self.log()
+        if logged.strip():
+            print(f"modnn serve on port {self.port} logged:\n{logged[-4000:]}", file=sys.stderr, flush=True)
+        self._log_dir.cleanup()
+        return code
 
 
 def _post_all(

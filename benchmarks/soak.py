@@ -24,11 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import socket
 import statistics
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -39,15 +35,10 @@ from typing import Any
 
 import httpx
 
+from service.procs import ServeProcess, ServiceProcessError, log_tail, service_env
+
 ADMIN_TOKEN = "soak-admin-token-0123456789abcdef"
-REPO = Path(__file__).resolve().parents[1]
 STEP = timedelta(minutes=15)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def rss_mb(pid: int) -> float:
@@ -59,48 +50,15 @@ def rss_mb(pid: int) -> float:
     raise RuntimeError(f"no VmRSS for pid {pid}")
 
 
-class Server:
-    """A ``modnn serve`` child process on a free loopback port (access log off, as in production)."""
-
-    def __init__(self, database_url: str, log_path: Path) -> None:
-        self.port = _free_port()
-        self.base = f"http://127.0.0.1:{self.port}"
-        env = {k: v for k, v in os.environ.items() if not k.startswith("MODNN_")}
-        env.update(
-            MODNN_DATABASE_URL=database_url,
-            MODNN_ADMIN_TOKEN=ADMIN_TOKEN,
-            MODNN_ENV="production",
-            MODNN_SCHEDULER_IN_PROCESS="false",  # no training in the middle of a memory measurement
-            MODNN_FIRST_TRAINING_DAYS="3650",
-        )
-        self.log_path = log_path
-        with open(log_path, "ab") as log:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
-                 "--log-level", "warning", "--no-access-log"],
-                cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT,
-            )
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"modnn serve exited with {self.proc.returncode}: {log_path.read_text()[-2000:]}")
-            try:
-                if httpx.get(f"{self.base}/readyz", timeout=2).status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            time.sleep(0.1)
-        self.stop()
-        raise RuntimeError("modnn serve did not become ready")
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+def serve_process(database_url: str, log_path: Path) -> ServeProcess:
+    """The soaked ``modnn serve`` (not started): access log off, as in production; ready on /readyz."""
+    env = service_env(
+        database_url,
+        ADMIN_TOKEN,
+        MODNN_SCHEDULER_IN_PROCESS="false",  # no training in the middle of a memory measurement
+        MODNN_FIRST_TRAINING_DAYS="3650",
+    )
+    return ServeProcess(env, log_path, ready_path="/readyz", timeout_s=90.0, stop_timeout_s=15.0)
 
 
 @dataclass
@@ -192,10 +150,12 @@ def run(*, duration_s: float = 600.0, gateways: int = 20, interval_s: float = 0.
     assert work is not None
     work.mkdir(parents=True, exist_ok=True)
     url = database_url or f"sqlite:///{work / 'soak.db'}"
-    server = Server(url, work / "serve.log")
+    server = serve_process(url, work / "serve.log")
     shared = Shared()
     rss: list[tuple[float, float]] = []
     try:
+        server.start()
+        assert server.proc is not None
         admin = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
         buildings = []
         with httpx.Client(base_url=server.base, timeout=10.0) as http:
@@ -220,7 +180,8 @@ def run(*, duration_s: float = 600.0, gateways: int = 20, interval_s: float = 0.
         end = t0 + warmup_s + duration_s
         while time.monotonic() < end and not shared.stop.is_set():
             if server.proc.poll() is not None:
-                raise RuntimeError(f"modnn serve died: {server.log_path.read_text()[-2000:]}")
+                raise ServiceProcessError(f"modnn serve died (exit {server.proc.returncode})", server.log_path,
+                                          log_tail(server.log_path, 2000))
             elapsed = time.monotonic() - t0 - warmup_s
             if elapsed >= 0:
                 rss.append((elapsed, rss_mb(server.proc.pid)))
@@ -229,7 +190,7 @@ def run(*, duration_s: float = 600.0, gateways: int = 20, interval_s: float = 0.
         shared.stop.set()
         for th in threads:
             th.join(15)
-        log_tail = server.log_path.read_text()[-4000:]
+        server_log = log_tail(server.log_path)
     finally:
         server.stop()
         if tmp is not None:
@@ -270,7 +231,7 @@ def run(*, duration_s: float = 600.0, gateways: int = 20, interval_s: float = 0.
         "rss_mb": {"start": round(rss_start, 1), "end": round(rss_end, 1), "max": round(max(m for _, m in rss), 1),
                    "growth": round(rss_end - rss_start, 1), "growth_second_half": round(rss_half, 1),
                    "series": [(round(t, 1), round(m, 1)) for t, m in rss[:: max(1, len(rss) // 60)]]},
-        "server_log_tracebacks": log_tail.count("Traceback"),
+        "server_log_tracebacks": server_log.count("Traceback"),
     }
 
 

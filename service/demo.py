@@ -25,7 +25,6 @@ the bridge's pure KPI function so both runs are scored by the same code.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import datetime as dt
 import json
 import logging
@@ -33,16 +32,16 @@ import os
 import secrets
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
 from collections import Counter
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import httpx
+
+from service.procs import ServeProcess
 
 logger = logging.getLogger(__name__)
 
@@ -88,51 +87,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-report-figures", action="store_true", help="skip the PNG figures")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _etc_zone(utc_offset_h: float) -> str:
     """The IANA fixed-offset zone of a standard-time offset (POSIX sign: UTC-7 is Etc/GMT+7)."""
     if utc_offset_h != int(utc_offset_h):
         raise ValueError(f"weather file offset {utc_offset_h} h is not a whole hour")
     return f"Etc/GMT{-int(utc_offset_h):+d}"
-
-
-@contextlib.contextmanager
-def _service(env: dict[str, str], port: int, log_path: Path) -> Iterator[str]:
-    """Run ``modnn serve`` as a real process; yield its base URL; stop it afterwards."""
-    log = log_path.open("w")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
-        env=env,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 90
-        while True:
-            if proc.poll() is not None:
-                raise RuntimeError(f"modnn serve exited with {proc.returncode}; see {log_path}")
-            try:
-                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"modnn serve not ready after 90 s; see {log_path}")
-            time.sleep(0.2)
-        yield url
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-        log.close()
 
 
 def _bridge_cmd(args: argparse.Namespace, controller: str, out: Path) -> list[str]:
@@ -182,7 +141,6 @@ def run(args: argparse.Namespace) -> int:
         env["MODNN_TRAINING_MAX_SECONDS"] = str(args.max_train_seconds)
     if args.policy_max_seconds is not None:
         env["MODNN_POLICY_MAX_SECONDS"] = str(args.policy_max_seconds)
-    port = args.port or _free_port()
     admin_h = {"Authorization": f"Bearer {admin}"}
 
     print(f"modnn demo: {args.weather} {args.start}..{args.end} seed {args.seed} -> {out}", file=sys.stderr)
@@ -196,7 +154,12 @@ def run(args: argparse.Namespace) -> int:
         stdout=subprocess.DEVNULL,
         stderr=(out / "full_airflow.log").open("w"),
     )
-    with _service(env, port, out / "service.log") as url, httpx.Client(base_url=url, timeout=30) as api:
+    # `modnn serve` with its own defaults (log level info, access log on), the environment above as it
+    # is, and the caller's cwd (a .env there applies); up to 90 s for /readyz, SIGKILL 30 s after SIGTERM.
+    service = ServeProcess(env, out / "service.log", port=args.port or None, log_level="info", access_log=True,
+                           ready_path="/readyz", timeout_s=90.0, stop_timeout_s=30.0, cwd=Path.cwd())
+    with service, httpx.Client(base_url=service.base, timeout=30) as api:
+        url = service.base
         building = _check(
             api.post(
                 "/v1/buildings",
