@@ -133,6 +133,9 @@ def run(args: argparse.Namespace) -> int:
             "MODNN_SCHEDULER_IN_PROCESS": "true",
             # Simulated time is 2017: the wall-clock cron must not add runs the data trigger did not ask for.
             "MODNN_RETRAIN_CRON": "off",
+            # The report rebuilds the FIRST champion's views (jacobian, consistency) after the summer's
+            # two dozen versions: keep every artifact (retention would empty v1's past 10 promotions).
+            "MODNN_MODEL_KEEP_ARTIFACTS": "0",
         }
     )
     if args.max_epochs is not None:

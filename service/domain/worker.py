@@ -38,6 +38,7 @@ from sqlalchemy.orm import Session, sessionmaker
 import service
 from service.config import Settings
 from service.domain import training
+from service.procs import stop_process
 from service.storage.models import TrainingRun
 
 logger = logging.getLogger(__name__)
@@ -211,11 +212,4 @@ def _last_line(text: str) -> str:
 
 def _kill(proc: subprocess.Popen[bytes]) -> None:
     """Terminate the child, then kill it if it does not exit within KILL_GRACE_S."""
-    if proc.poll() is not None:
-        return
-    proc.terminate()
-    try:
-        proc.wait(timeout=KILL_GRACE_S)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
+    stop_process(proc, KILL_GRACE_S)
