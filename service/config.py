@@ -117,7 +117,7 @@ class Settings(BaseSettings):
     # The decision records are written behind the answers, batched over this many ms (a process
     # killed within it loses the records of what it answered in that time: docs/reliability.md).
     # 0 writes each record before its answer leaves: none lost, for the write's time in every answer
-    # (+0.23 ms p50 on SQLite, measured interleaved against 20).
+    # (p50 +0.2 ms on SQLite, +0.5 ms on Postgres: measured interleaved against 20).
     decision_record_delay_ms: float = Field(default=20.0, ge=0)
 
     @field_validator("cors_origins", mode="before")

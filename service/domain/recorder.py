@@ -15,7 +15,7 @@ calls :meth:`flush` first); another replica sees it ``max_delay_s`` later at mos
 database that stopped taking writes under load) makes :meth:`submit` write in the caller's thread
 instead of growing without bound. ``max_delay_s`` 0 (``MODNN_DECISION_RECORD_DELAY_MS=0``) writes every
 record in the caller's thread, before the answer leaves: nothing is lost to a kill, for the write's
-time in every answer (+0.23 ms p50 on SQLite, measured).
+time in every answer (p50 +0.2 ms on SQLite, +0.5 ms on Postgres, measured).
 """
 
 from __future__ import annotations
