@@ -10,7 +10,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import sys
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from service.config import Settings
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -20,6 +25,31 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "scheduler": ("service.domain.cli_scheduler", "Run the retraining scheduler / training worker."),
     "demo": ("service.demo", "Closed-loop virtual testbed: EnergyPlus through the service for a summer."),
 }
+
+
+def add_log_level(parser: argparse.ArgumentParser) -> None:
+    """The ``--log-level`` option of the long-running commands (``serve``, ``scheduler``)."""
+    parser.add_argument(
+        "--log-level",
+        default="info",
+        choices=["critical", "error", "warning", "info", "debug"],
+        help="log level",
+    )
+
+
+def configure_and_load_settings(args: argparse.Namespace, command: str) -> Settings | None:
+    """Configure logging at ``args.log_level`` and read the settings; None (after saying why on
+    stderr, as ``modnn <command>: invalid settings: ...``) if they are invalid."""
+    from pydantic import ValidationError
+
+    from service.config import Settings
+
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return Settings()
+    except ValidationError as exc:
+        print(f"modnn {command}: invalid settings:\n{exc}", file=sys.stderr)
+        return None
 
 
 def _usage() -> str:

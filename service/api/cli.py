@@ -3,12 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import logging
-import sys
 
-from pydantic import ValidationError
-
-from service.config import Settings
+from service.cli import add_log_level, configure_and_load_settings
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -21,23 +17,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="do not run the retraining scheduler and training worker in this process "
         "(overrides MODNN_SCHEDULER_IN_PROCESS; run `modnn scheduler` instead)",
     )
-    parser.add_argument(
-        "--log-level",
-        default="info",
-        choices=["critical", "error", "warning", "info", "debug"],
-        help="log level",
-    )
+    add_log_level(parser)
     parser.add_argument("--no-access-log", action="store_true", help="do not log every request")
 
 
 def run(args: argparse.Namespace) -> int:
-    logging.basicConfig(
-        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-    )
-    try:
-        settings = Settings()
-    except ValidationError as exc:
-        print(f"modnn serve: invalid settings:\n{exc}", file=sys.stderr)
+    settings = configure_and_load_settings(args, "serve")
+    if settings is None:
         return 2
     # Imported here so that a settings error answers before the web stack is imported.
     import uvicorn

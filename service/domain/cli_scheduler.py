@@ -14,30 +14,18 @@ import sys
 import threading
 from types import FrameType
 
-from pydantic import ValidationError
-
-from service.config import Settings
+from service.cli import add_log_level, configure_and_load_settings
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-worker", action="store_true", help="only queue runs; do not execute any")
     parser.add_argument("--no-triggers", action="store_true", help="only execute queued runs; queue none")
-    parser.add_argument(
-        "--log-level",
-        default="info",
-        choices=["critical", "error", "warning", "info", "debug"],
-        help="log level",
-    )
+    add_log_level(parser)
 
 
 def run(args: argparse.Namespace) -> int:
-    logging.basicConfig(
-        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-    )
-    try:
-        settings = Settings()
-    except ValidationError as exc:
-        print(f"modnn scheduler: invalid settings:\n{exc}", file=sys.stderr)
+    settings = configure_and_load_settings(args, "scheduler")
+    if settings is None:
         return 2
     from service.domain.scheduler import Scheduler
     from service.storage import migrate
