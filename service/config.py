@@ -28,6 +28,11 @@ MIN_ADMIN_TOKEN_CHARS = 16
 MODEL_KINDS = ("modnn", "lstm")
 
 
+def _is_weak_token(token: str) -> bool:
+    """A placeholder (``changethis``, ...) or shorter than MIN_ADMIN_TOKEN_CHARS: refused outside development."""
+    return token.strip().lower() in PLACEHOLDER_TOKENS or len(token) < MIN_ADMIN_TOKEN_CHARS
+
+
 class Settings(BaseSettings):
     """Settings of one service process; every field is ``MODNN_<FIELD>`` in the environment."""
 
@@ -158,7 +163,7 @@ class Settings(BaseSettings):
         if self.scheduler_in_process is None:
             self.scheduler_in_process = self.is_sqlite
         token = self.admin_token.get_secret_value()
-        weak = token.strip().lower() in PLACEHOLDER_TOKENS or len(token) < MIN_ADMIN_TOKEN_CHARS
+        weak = _is_weak_token(token)
         if weak and self.env != "development":
             raise ValueError(
                 f"MODNN_ADMIN_TOKEN is missing, a placeholder or shorter than {MIN_ADMIN_TOKEN_CHARS} "
@@ -172,9 +177,7 @@ class Settings(BaseSettings):
                 self.admin_token_previous = None  # MODNN_ADMIN_TOKEN_PREVIOUS= (empty): none
             elif previous == token:
                 raise ValueError("MODNN_ADMIN_TOKEN_PREVIOUS is the admin token itself: set the old token, or unset it")
-            elif (previous.strip().lower() in PLACEHOLDER_TOKENS or len(previous) < MIN_ADMIN_TOKEN_CHARS) and (
-                self.env != "development"
-            ):
+            elif _is_weak_token(previous) and self.env != "development":
                 raise ValueError(
                     f"MODNN_ADMIN_TOKEN_PREVIOUS is a placeholder or shorter than {MIN_ADMIN_TOKEN_CHARS} "
                     f"characters; refusing to start with MODNN_ENV={self.env}"

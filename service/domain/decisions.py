@@ -48,7 +48,6 @@ from service.domain.errors import ErrorDetail, InvalidInputError
 from service.domain.frames import frame_from_columns
 from service.domain.lru import LRU
 from service.domain.registry import champion_ref
-from service.storage.base import utcnow
 from service.storage.db import begin_write
 from service.storage.driver import DriverStatement, epoch_seconds
 from service.storage.models import Building, Decision, ForecastLatest, ModelVersion, Reading
@@ -673,11 +672,6 @@ def decide(
         reason=f"champion v{controller.version} control law (weather: {inputs.forecast_source})",
         plan=plan,
     )
-
-
-def record(session: Session, *, decision: DecisionResult, served_at: dt.datetime | None = None) -> None:
-    """Store the decision served (replacing an earlier answer for the same interval) and commit."""
-    record_many(session, [(decision, served_at or utcnow())])
 
 
 def record_many(session: Session, served: Sequence[tuple[DecisionResult, dt.datetime]]) -> None:

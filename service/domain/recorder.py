@@ -11,7 +11,8 @@ What it keeps of the guarantees (docs/reliability.md): every decision served is 
 database refuses the write (then it is logged, as before) or the process dies within ``max_delay_s``
 of serving it (the building got its answer; the same window as Postgres' asynchronous commit of the
 record). A reader in this process sees every decision served before it asked (``GET /decisions``
-calls :meth:`flush` first); another replica sees it ``max_delay_s`` later at most. A full queue (a
+and the dashboard's views call :meth:`flush` before their first read: api.deps.RecordedDecisionsDep);
+another replica sees it ``max_delay_s`` later at most. A full queue (a
 database that stopped taking writes under load) makes :meth:`submit` write in the caller's thread
 instead of growing without bound. ``max_delay_s`` 0 (``MODNN_DECISION_RECORD_DELAY_MS=0``) writes every
 record in the caller's thread, before the answer leaves: nothing is lost to a kill, for the write's

@@ -18,7 +18,8 @@ Invariants (DESIGN.md "Registry and gates"; MLflow aliases, TFX blessing, SageMa
   be promoted (not even forced), rolled back to or inspected: a 409 says why.
 
 The functions that choose (:func:`choose_promotion`, :func:`rollback_target`,
-:func:`retained_versions`) are pure and tested on their own; the rest take an explicit session and commit their unit of work.
+:func:`retained_versions`) are pure and tested on their own; the rest take an explicit session
+and commit their unit of work.
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """The stored record of a decision: one prepared upsert, and on Postgres an asynchronous commit for
-that transaction only (decisions.record)."""
+that transaction only (decisions.record_many)."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from sqlalchemy import text
 
 from service.domain import decisions
 from service.domain.decisions import DecisionResult
+from service.storage.base import utcnow
 from tests.conftest import T0
 
 AT = T0 + timedelta(days=1)
@@ -24,8 +25,8 @@ def _result(building_id: str, power: float) -> DecisionResult:
 def test_record_upserts_and_keeps_other_transactions_synchronous(make_building, app, backend) -> None:
     b = make_building()
     with app.state.sessionmaker() as session:
-        decisions.record(session, decision=_result(b.id, -1000.0))
-        decisions.record(session, decision=dataclasses.replace(_result(b.id, -500.0), source="fallback"))
+        decisions.record_many(session, [(_result(b.id, -1000.0), utcnow())])
+        decisions.record_many(session, [(dataclasses.replace(_result(b.id, -500.0), source="fallback"), utcnow())])
         stored = decisions.get_all(session, building_id=b.id)
         assert [(d.hvac_power_w, d.source) for d in stored] == [(-500.0, "fallback")]
         if backend == "postgres":
