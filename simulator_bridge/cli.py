@@ -4,6 +4,8 @@
     modnn-bridge run --controller service --out out/svc --service-url http://127.0.0.1:8000 \\
         --building-id 1 --token GATEWAY_TOKEN [--timeout 2.0] [--wait-for-training]
     modnn-bridge run --controller constant --airflow 0.08 --out out/const --start 2017-07-01 --end 2017-07-07
+    modnn-bridge run --controller thermostat --setpoint 23.5 --out out/thermostat
+    modnn-bridge run --controller pi --setpoint 23.75 [--kp 0.16] [--ki 0.16] --out out/pi
     modnn-bridge provision --service-url http://127.0.0.1:8000 --admin-token-env MODNN_ADMIN_TOKEN \\
         --name "house A" --timezone Etc/GMT+7 --credentials data/credentials.json
     modnn-bridge run --controller service --service-url http://127.0.0.1:8000 \\
@@ -25,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from .building import HouseConfig
+from .controllers import PI_KI_M3S_PER_KH, PI_KP_M3S_PER_K
 from .weather import bundled_weather_names
 
 
@@ -53,7 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
         "run", help="simulate the house for a period and write readings.csv, kpis.json, a plot"
     )
     run.add_argument(
-        "--controller", default="baseline", help="baseline | service | constant (default baseline)"
+        "--controller",
+        default="baseline",
+        help="baseline | service | constant | thermostat | pi (default baseline)",
     )
     run.add_argument("--out", type=Path, help="output directory (required)")
     run.add_argument("--start", type=_date, default=date(2017, 6, 1), help="first day (default 2017-06-01)")
@@ -77,6 +82,30 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--airflow", type=float, default=0.08, help="m3/s for --controller constant (default 0.08)"
+    )
+    run.add_argument(
+        "--setpoint",
+        type=float,
+        default=24.0,
+        help="degC, the constant setpoint of --controller thermostat / pi, all day (default 24.0)",
+    )
+    run.add_argument(
+        "--deadband",
+        type=float,
+        default=0.5,
+        help="degC, on-off band centred on the setpoint (baseline, thermostat; default 0.5)",
+    )
+    run.add_argument(
+        "--kp",
+        type=float,
+        default=PI_KP_M3S_PER_K,
+        help=f"m3/s per K, proportional gain of --controller pi (default {PI_KP_M3S_PER_K})",
+    )
+    run.add_argument(
+        "--ki",
+        type=float,
+        default=PI_KI_M3S_PER_KH,
+        help=f"m3/s per K*h, integral gain of --controller pi (default {PI_KI_M3S_PER_KH})",
     )
     run.add_argument("--service-url", help="service base URL (service controller)")
     run.add_argument("--building-id", help="building id in the service (service controller)")
@@ -211,6 +240,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             weather=args.weather,
             house=house,
             airflow_m3s=args.airflow,
+            setpoint_c=args.setpoint,
+            deadband_c=args.deadband,
+            kp_m3s_per_k=args.kp,
+            ki_m3s_per_kh=args.ki,
             service_url=args.service_url,
             building_id=args.building_id,
             token=args.token,

@@ -10,7 +10,13 @@ Decision sources recorded per step (and counted in kpis.json):
 - "service-fallback": the service answered with its own safe fallback,
 - "local-baseline": the bridge's on-off baseline decided (the baseline
   controller, or the service controller when the service failed this step),
-- "local-constant": the constant-airflow test controller.
+- "local-constant": the constant-airflow test controller,
+- "local-thermostat": the on-off thermostat at a constant setpoint (reference),
+- "local-pi": the PI loop at a constant setpoint (reference).
+
+The two reference controllers are what a building owner would install instead of
+a model-based controller; `modnn demo` scores the service against them on the same
+house, weather, seed and days.
 """
 
 from __future__ import annotations
@@ -26,7 +32,21 @@ SOURCE_POLICY = "service-policy"
 SOURCE_SERVICE_FALLBACK = "service-fallback"
 SOURCE_LOCAL_BASELINE = "local-baseline"
 SOURCE_CONSTANT = "local-constant"
-DECISION_SOURCES = (SOURCE_POLICY, SOURCE_SERVICE_FALLBACK, SOURCE_LOCAL_BASELINE, SOURCE_CONSTANT)
+SOURCE_THERMOSTAT = "local-thermostat"
+SOURCE_PI = "local-pi"
+DECISION_SOURCES = (
+    SOURCE_POLICY,
+    SOURCE_SERVICE_FALLBACK,
+    SOURCE_LOCAL_BASELINE,
+    SOURCE_CONSTANT,
+    SOURCE_THERMOSTAT,
+    SOURCE_PI,
+)
+
+STEP_HOURS = 0.25  # one control interval
+# PI tuning measured on the testbed house (CONTROL.md): airflow per K of error and per K*h of integral.
+PI_KP_M3S_PER_K = 0.16
+PI_KI_M3S_PER_KH = 0.16
 
 
 @dataclass(frozen=True)
@@ -72,6 +92,16 @@ def clip_airflow(airflow_m3s: float) -> float:
     return min(MAX_AIRFLOW_M3S, max(0.0, float(airflow_m3s)))
 
 
+def on_off(temp_c: float, setpoint_c: float, half_band_c: float, was_on: bool) -> bool:
+    """On-off rule with a centred band: on above setpoint + half band, off below setpoint - half band,
+    otherwise keep the previous state."""
+    if temp_c > setpoint_c + half_band_c:
+        return True
+    if temp_c < setpoint_c - half_band_c:
+        return False
+    return was_on
+
+
 class BaselineController:
     """On-off control with a deadband (paper Table 1: 0.5 C).
 
@@ -87,16 +117,110 @@ class BaselineController:
 
     def decide(self, ctx: StepContext, reason: str = "on-off baseline") -> Decision:
         """Return the on-off decision for ctx's interval."""
-        if ctx.zone_temp_c > ctx.setpoint_c + self.half_band_c:
-            on = True
-        elif ctx.zone_temp_c < ctx.setpoint_c - self.half_band_c:
-            on = False
-        else:
-            on = ctx.previous_airflow_m3s > 0.0
+        on = on_off(ctx.zone_temp_c, ctx.setpoint_c, self.half_band_c, ctx.previous_airflow_m3s > 0.0)
         return Decision(self.on_airflow_m3s if on else 0.0, ctx.setpoint_c, SOURCE_LOCAL_BASELINE, reason)
 
     def on_reading(self, reading: dict[str, Any]) -> None:
         """Ignore readings (the baseline needs only the zone temperature)."""
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
+class ThermostatController:
+    """Reference: on-off at one constant setpoint all day, occupied or not.
+
+    The same centred band as the baseline (hold the state inside it) and full airflow
+    when on; only the setpoint differs: it ignores the 24 / 32 C occupancy schedule.
+    """
+
+    def __init__(
+        self,
+        setpoint_c: float = 24.0,
+        deadband_c: float = 0.5,
+        on_airflow_m3s: float = MAX_AIRFLOW_M3S,
+    ) -> None:
+        if deadband_c < 0:
+            raise ValueError("the deadband must be >= 0")
+        self.setpoint_c = float(setpoint_c)
+        self.half_band_c = deadband_c / 2.0
+        self.on_airflow_m3s = clip_airflow(on_airflow_m3s)
+
+    def decide(self, ctx: StepContext) -> Decision:
+        """Return the on-off decision at the constant setpoint."""
+        on = on_off(ctx.zone_temp_c, self.setpoint_c, self.half_band_c, ctx.previous_airflow_m3s > 0.0)
+        return Decision(
+            self.on_airflow_m3s if on else 0.0,
+            self.setpoint_c,
+            SOURCE_THERMOSTAT,
+            f"thermostat {self.setpoint_c:g} C {'on' if on else 'off'}",
+        )
+
+    def on_reading(self, reading: dict[str, Any]) -> None:
+        """Ignore readings (the thermostat needs only the zone temperature)."""
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
+class PIController:
+    """Reference: PI loop on the zone temperature -> supply airflow, one constant setpoint all day.
+
+    Evaluated once per 15-minute interval on the zone temperature at the interval's start:
+
+        e_k = T_k - setpoint                                  (K; > 0 when too warm)
+        I_k = clamp(I_{k-1} + e_k * dt, 0, airflow_max / ki)   (K*h, dt = 0.25 h)
+        u_k = clip(kp * e_k + ki * I_k, 0, airflow_max)        (m3/s)
+
+    Anti-windup is the clamp on the integral: the integral term alone can never ask for
+    more than full airflow (nor for less than none), so after a long saturation the
+    airflow comes off its bound as soon as the error changes sign, instead of waiting
+    for an integral wound far past the bound to unwind. `anti_windup=False` drops the
+    clamp (only to show what it prevents).
+    """
+
+    def __init__(
+        self,
+        setpoint_c: float = 24.0,
+        kp_m3s_per_k: float = PI_KP_M3S_PER_K,
+        ki_m3s_per_kh: float = PI_KI_M3S_PER_KH,
+        *,
+        airflow_max_m3s: float = MAX_AIRFLOW_M3S,
+        dt_h: float = STEP_HOURS,
+        anti_windup: bool = True,
+    ) -> None:
+        if kp_m3s_per_k < 0 or ki_m3s_per_kh < 0:
+            raise ValueError("PI gains must be >= 0")
+        self.setpoint_c = float(setpoint_c)
+        self.kp = float(kp_m3s_per_k)
+        self.ki = float(ki_m3s_per_kh)
+        self.airflow_max_m3s = clip_airflow(airflow_max_m3s)
+        self.dt_h = float(dt_h)
+        self.anti_windup = anti_windup
+        self.integral_max_kh = self.airflow_max_m3s / self.ki if self.ki > 0 else 0.0
+        self.integral_kh = 0.0  # K*h
+
+    def step(self, zone_temp_c: float) -> float:
+        """Advance the loop by one interval and return its airflow, m3/s."""
+        error_k = zone_temp_c - self.setpoint_c
+        integral = self.integral_kh + error_k * self.dt_h
+        if self.anti_windup:
+            integral = min(self.integral_max_kh, max(0.0, integral))
+        self.integral_kh = integral
+        return min(self.airflow_max_m3s, max(0.0, self.kp * error_k + self.ki * integral))
+
+    def decide(self, ctx: StepContext) -> Decision:
+        """Return the PI airflow for ctx's interval (one call per interval: it integrates)."""
+        airflow = self.step(ctx.zone_temp_c)
+        return Decision(
+            airflow,
+            self.setpoint_c,
+            SOURCE_PI,
+            f"pi {self.setpoint_c:g} C, integral {self.integral_kh:.3f} K*h",
+        )
+
+    def on_reading(self, reading: dict[str, Any]) -> None:
+        """Ignore readings (the loop uses the zone temperature at the interval's start)."""
 
     def close(self) -> None:
         """Nothing to release."""
@@ -124,6 +248,8 @@ ControllerFactory = Callable[[Any], Controller]
 CONTROLLERS: dict[str, ControllerFactory] = {
     "baseline": lambda cfg: BaselineController(cfg.deadband_c),
     "constant": lambda cfg: ConstantController(cfg.airflow_m3s),
+    "thermostat": lambda cfg: ThermostatController(cfg.setpoint_c, cfg.deadband_c),
+    "pi": lambda cfg: PIController(cfg.setpoint_c, cfg.kp_m3s_per_k, cfg.ki_m3s_per_kh),
 }
 
 

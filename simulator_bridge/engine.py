@@ -40,7 +40,15 @@ from .building import (
     HouseConfig,
     build_epjson,
 )
-from .controllers import BaselineController, Controller, Decision, StepContext, make_controller
+from .controllers import (
+    PI_KI_M3S_PER_KH,
+    PI_KP_M3S_PER_K,
+    BaselineController,
+    Controller,
+    Decision,
+    StepContext,
+    make_controller,
+)
 from .occupancy import OccupancySchedule
 from .outputs import READING_COLUMNS  # noqa: F401  (re-exported: the CSV columns)
 from .weather import WeatherFile, read_epw, resolve_weather
@@ -81,7 +89,7 @@ class SimulationConfig:
     """Everything one run needs; `validate()` raises ValueError with a message for the CLI."""
 
     out_dir: Path | None = None  # readings.csv, kpis.json, decisions.csv, plot, eplus/; None = no files
-    controller: str = "baseline"  # baseline | service | constant (see controllers.CONTROLLERS)
+    controller: str = "baseline"  # baseline | service | constant | thermostat | pi (controllers.CONTROLLERS)
     start: date = date(2017, 6, 1)  # first simulated day
     end: date = date(2017, 8, 31)  # last simulated day, inclusive
     seed: int = 0  # occupancy draws
@@ -91,6 +99,9 @@ class SimulationConfig:
     unoccupied_setpoint_c: float = 32.0
     deadband_c: float = 0.5  # baseline on-off band, centred on the setpoint
     airflow_m3s: float = 0.08  # constant controller
+    setpoint_c: float = 24.0  # thermostat / pi controllers: their constant setpoint, all day
+    kp_m3s_per_k: float = PI_KP_M3S_PER_K  # pi controller, proportional gain
+    ki_m3s_per_kh: float = PI_KI_M3S_PER_KH  # pi controller, integral gain
     service_url: str | None = None
     building_id: str | None = None
     token: str | None = None
@@ -130,6 +141,12 @@ class SimulationConfig:
             raise ValueError("timeout must be positive")
         if not 0.0 <= self.airflow_m3s <= MAX_AIRFLOW_M3S:
             raise ValueError(f"airflow must be within [0, {MAX_AIRFLOW_M3S}] m3/s")
+        if self.deadband_c < 0:
+            raise ValueError("deadband must be >= 0")
+        if self.kp_m3s_per_k < 0 or self.ki_m3s_per_kh < 0:
+            raise ValueError("PI gains --kp and --ki must be >= 0")
+        if not 10.0 <= self.setpoint_c <= 35.0:
+            raise ValueError("setpoint must be within [10, 35] C")
         if self.plot_day is not None and not self.start <= self.plot_day <= self.end:
             raise ValueError(f"plot day {self.plot_day} is outside {self.start}..{self.end}")
 

@@ -96,7 +96,10 @@ def run_cli(*args: str) -> subprocess.CompletedProcess:
         (["--start", "2017-07-02", "--end", "2017-07-01"], "end 2017-07-01 is before start 2017-07-02"),
         (["--controller", "service"], "the service controller needs --service-url, --building-id, --token"),
         (["--controller", "service", "--service-url", "http://x", "--token", "t"], "needs --building-id"),
-        (["--controller", "nope"], "unknown controller 'nope'; valid: baseline, constant, service"),
+        (
+            ["--controller", "nope"],
+            "unknown controller 'nope'; valid: baseline, constant, pi, service, thermostat",
+        ),
         (["--start", "June"], "not a date (YYYY-MM-DD): 'June'"),
         (["--house", "colour=3"], "unknown house option(s) ['colour']"),
         (["--airflow", "0.5", "--controller", "constant"], "airflow must be within [0, 0.16]"),
