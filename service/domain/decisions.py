@@ -30,7 +30,7 @@ from typing import Any, NamedTuple
 from zoneinfo import ZoneInfo
 
 import numpy as np
-from sqlalchemy import bindparam, cast, func, literal_column, select, union_all
+from sqlalchemy import bindparam, case, cast, func, literal_column, select, union_all
 from sqlalchemy.dialects.postgresql import insert as postgresql_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
@@ -95,8 +95,13 @@ _CHAMPION_PART = select(
 ).where(ModelVersion.building_id == bindparam("building_id"), ModelVersion.status == "champion")
 # A row (kind 3) if the gateway token (by its hash) is still this building's: the check that lets a
 # decision use the building row it cached for the token (GatewayBuildings) without a statement of its own.
+# It carries the building's control settings (the operator may change them at any time: the cached row's
+# would be stale): mode (1 = mpc), comfort weight, peak price, demand weight, comfort margin.
 _TOKEN_PART = select(
-    literal_column("3"), _ZERO, _ZERO, _ZERO, _ZERO, _ZERO, _ZERO, _ZERO
+    literal_column("3"),
+    case((Building.control_mode == "mpc", 1.0), else_=0.0),
+    Building.control_comfort_weight, Building.control_peak_price, Building.control_demand_weight,
+    Building.control_comfort_margin_c, _ZERO, _ZERO,
 ).where(Building.id == bindparam("building_id"), Building.gateway_token_hash == bindparam("token_hash"))
 _RECENT_READINGS = DriverStatement(union_all(_READINGS_PART, _FORECAST_PART, _CHAMPION_PART, _TOKEN_PART))
 # Columns of the array it gives (a reading row's; a champion row has id and version in _TS, _ZONE).
@@ -120,6 +125,7 @@ class RecentData(NamedTuple):
     points: np.ndarray  # (m, 8): the winning forecast points of the FORECAST_STEPS_READ steps after ``at``
     champion: tuple[int, int] | None  # (model version id, version), as champion_ref reads it
     token_valid: bool  # whether ``token_hash`` is the building's gateway token (False if None was given)
+    control: buildings_domain.ControlSettings | None = None  # the building's, read with the token check
 
 
 def read_recent(
@@ -137,7 +143,13 @@ def read_recent(
     both = both[np.lexsort((both[:, _TS], both[:, _KIND]))]
     n_readings, n_points, n_champion = (int(i) for i in np.searchsorted(both[:, _KIND], (1.0, 2.0, 3.0)))
     champion = None if n_champion == n_points else (int(both[n_points, _TS]), int(both[n_points, _ZONE]))
-    return RecentData(both[:n_readings], both[n_readings:n_points], champion, n_champion < len(both))
+    control = None
+    if n_champion < len(both):
+        t = both[n_champion]
+        control = buildings_domain.ControlSettings(
+            mode="mpc" if t[_TS] == 1.0 else "policy", comfort_weight=float(t[_ZONE]), peak_price=float(t[_OUTDOOR]),
+            demand_weight=float(t[_SOLAR]), comfort_margin_c=float(t[_OCCUPANCY]))
+    return RecentData(both[:n_readings], both[n_readings:n_points], champion, n_champion < len(both), control)
 
 
 class TokenRevokedError(Exception):
@@ -214,6 +226,10 @@ class HorizonInputs:
     price: np.ndarray  # relative energy price per step
     forecast_source: str  # "forecast" | "persistence" | "mixed"
     ends: list[dt.datetime]  # the steps' interval ends (fc.horizon_timestamps)
+    peak: np.ndarray | None = None  # bool per step: inside the peak window
+    control: buildings_domain.ControlSettings = field(default_factory=buildings_domain.ControlSettings)
+    comfort: buildings_domain.ComfortBand = field(default_factory=buildings_domain.ComfortBand)
+    hvac: buildings_domain.HvacLimits = field(default_factory=buildings_domain.HvacLimits)
 
 
 def loading_reason(version: int) -> str:
@@ -222,7 +238,11 @@ def loading_reason(version: int) -> str:
 
 
 class Controller:
-    """A loaded champion: its version and a ``plan(inputs) -> (hvac_power_w (K,), zone_temp_c (K,))``."""
+    """A loaded champion: its version and a ``plan(inputs) -> (hvac_power_w (K,), zone_temp_c (K,))``.
+
+    ``mpc_plan``: the same for the exact MPC on the champion's model (None if the model is not affine);
+    :meth:`plan_for` serves the one the building's control mode asks for.
+    """
 
     def __init__(
         self,
@@ -232,14 +252,23 @@ class Controller:
         horizon_steps: int,
         plan: Callable[[HorizonInputs], tuple[np.ndarray, np.ndarray]],
         air_heat_capacity_j_m3k: float = DEFAULT_AIR_HEAT_CAPACITY_J_M3K,
+        mpc_plan: Callable[[HorizonInputs], tuple[np.ndarray, np.ndarray]] | None = None,
     ) -> None:
         self.version = version
         self.history_steps = history_steps
         self.horizon_steps = horizon_steps
         self.plan = plan
+        self.mpc_plan = mpc_plan
         # rho * cp of the building's supply air the control law was trained with (estimated from its
         # readings): the plan's power -> airflow conversion must use the same, or every step under-delivers.
         self.air_heat_capacity_j_m3k = air_heat_capacity_j_m3k
+
+    def plan_for(self, inputs: HorizonInputs) -> tuple[np.ndarray, np.ndarray, str]:
+        """(hvac_power_w, zone_temp_c, what planned): the MPC when the building asks for it and the model
+        allows it, else the control law."""
+        if inputs.control.mode == "mpc" and self.mpc_plan is not None:
+            return (*self.mpc_plan(inputs), "MPC")
+        return (*self.plan(inputs), "control law")
 
 
 class ChampionCache:
@@ -479,12 +508,15 @@ def _horizon_inputs(
     history_steps: int,
     horizon_steps: int,
     points: np.ndarray | None = None,
+    control: buildings_domain.ControlSettings | None = None,
 ) -> HorizonInputs | str:
     """Assemble the control law's inputs, or return a fallback reason if something is missing.
 
     ``readings``, ``points``: the arrays of :func:`read_recent`; ``points`` the winning forecast points of
-    the first ``FORECAST_STEPS_READ`` steps after ``at``; None: read the horizon here.
+    the first ``FORECAST_STEPS_READ`` steps after ``at``; None: read the horizon here. ``control``: the
+    building's control settings as read with the readings (None: the building row's).
     """
+    control = control if control is not None else buildings_domain.control_of(building)
     tz = ZoneInfo(building.timezone)
     ends = fc.horizon_timestamps(at, horizon_steps)
     at_s = int(at.timestamp())
@@ -529,7 +561,10 @@ def _horizon_inputs(
     prob = occupancy_prob
     peak = buildings_domain.peak_of(building)
     ends_s = at_s + step_s * np.arange(1, horizon_steps + 1, dtype=np.int64)
-    horizon_slots, price = fc.horizon_calendar(ends_s, tz, peak_start=peak.start, peak_end=peak.end)
+    horizon_slots, in_peak = fc.horizon_calendar(ends_s, tz, peak_start=peak.start, peak_end=peak.end,
+                                                 peak_price=1.0, offpeak_price=0.0)
+    in_peak = in_peak > 0.5
+    price = np.where(in_peak, control.peak_price, 1.0)
     mask = fc.occupied_mask(prob, horizon_slots)
     comfort = buildings_domain.comfort_of(building)
     upper = fc.comfort_upper_c(mask, occupied_upper_c=comfort.occupied_upper_c, unoccupied_upper_c=comfort.unoccupied_upper_c)
@@ -543,6 +578,10 @@ def _horizon_inputs(
         price=price,
         forecast_source=source,
         ends=ends,
+        peak=in_peak,
+        control=control,
+        comfort=comfort,
+        hvac=buildings_domain.hvac_of(building),
     )
 
 
@@ -568,7 +607,8 @@ def decide(
     """
     deadline = time.monotonic() + budget_s * _LOAD_WAIT_SHARE
     # One statement: the readings with the champion row, then the horizon's forecasts (read_recent).
-    readings, points, champion, token_valid = read_recent(session, building_id=building.id, at=at, token_hash=token_hash)
+    readings, points, champion, token_valid, control = read_recent(session, building_id=building.id, at=at,
+                                                                   token_hash=token_hash)
     if token_hash is not None and not token_valid:
         raise TokenRevokedError(building.id)
     last = readings[-1] if len(readings) else None
@@ -617,6 +657,7 @@ def decide(
         history_steps=controller.history_steps,
         horizon_steps=controller.horizon_steps,
         points=points,
+        control=control,
     )
     if isinstance(inputs, str):
         return fallback(inputs)
@@ -624,7 +665,7 @@ def decide(
     if race.expired:
         return timeout  # the loop has answered with it: no plan now
     try:
-        power_w, temp_c = controller.plan(inputs)
+        power_w, temp_c, planned_by = controller.plan_for(inputs)
     except Exception as exc:
         logger.exception("inference failed for building %s", building.id)
         return fallback(f"{FallbackReason.INFERENCE_ERROR}: {type(exc).__name__}: {exc}")
@@ -669,7 +710,7 @@ def decide(
         ),
         source="policy",
         model_version=controller.version,
-        reason=f"champion v{controller.version} control law (weather: {inputs.forecast_source})",
+        reason=f"champion v{controller.version} {planned_by} (weather: {inputs.forecast_source})",
         plan=plan,
     )
 
@@ -788,19 +829,52 @@ def make_controller(policy: Any, *, version: int, planner: Any = None) -> Contro
     once per loaded champion: frozen copies, merged GRUs, cached envelope responses, checked against
     the reference model at load.
     """
+    from service.control.mpc import MpcWeights
+    from service.ml.mpc_planner import MpcPlanner, NotAffineError
     from service.ml.serving import ServingPlanner
 
     planner = planner if planner is not None else ServingPlanner(policy)
+    cfg = policy.config
 
     def plan(inputs: HorizonInputs) -> tuple[np.ndarray, np.ndarray]:
+        # The control law sees the prices it was trained with (its own peak price), whatever the building's.
+        price = inputs.price if inputs.peak is None else np.where(inputs.peak, cfg.peak_price, 1.0)
         return planner.plan(
             inputs.history,  # type: ignore[arg-type]
             outdoor_temp_c=inputs.outdoor_temp_c,
             solar_w_m2=inputs.solar_w_m2,
             occupancy=inputs.occupancy,
             upper_c=inputs.comfort_upper_c,
-            price=inputs.price,
+            price=price,
         )
+
+    try:
+        mpc_planner: MpcPlanner | None = MpcPlanner(planner)
+    except NotAffineError as err:
+        logger.info("champion v%s serves its control law only: %s", version, err)
+        mpc_planner = None
+
+    def mpc_plan(inputs: HorizonInputs) -> tuple[np.ndarray, np.ndarray]:
+        assert mpc_planner is not None
+        c, band, hvac = inputs.control, inputs.comfort, inputs.hvac
+        weights = MpcWeights(comfort_weight=c.comfort_weight, demand_weight=c.demand_weight,
+                             comfort_margin_c=c.comfort_margin_c, cop=cfg.cop)
+        result = mpc_planner.plan(
+            inputs.history,  # type: ignore[arg-type]
+            weights=weights,
+            outdoor_temp_c=inputs.outdoor_temp_c,
+            solar_w_m2=inputs.solar_w_m2,
+            occupancy=inputs.occupancy,
+            occupied_upper_c=band.occupied_upper_c,
+            unoccupied_upper_c=band.unoccupied_upper_c,
+            lower_c=band.occupied_lower_c,
+            price=inputs.price,
+            peak=inputs.peak if inputs.peak is not None else inputs.price > 1.0,
+            supply_temp_c=hvac.supply_air_temp_c,
+            airflow_max_m3s=hvac.airflow_max_m3s,
+            air_heat_capacity_j_m3k=policy.air_heat_capacity_j_m3k,
+        )
+        return result.hvac_power_w, result.temp_c
 
     return Controller(
         version=version,
@@ -808,6 +882,7 @@ def make_controller(policy: Any, *, version: int, planner: Any = None) -> Contro
         horizon_steps=planner.horizon_steps,
         plan=plan,
         air_heat_capacity_j_m3k=policy.air_heat_capacity_j_m3k,
+        mpc_plan=mpc_plan if mpc_planner is not None else None,
     )
 
 
