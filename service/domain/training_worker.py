@@ -35,6 +35,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.config import Settings
+from service.domain import buildings as buildings_domain
 from service.domain import registry, training
 from service.domain.frames import frame_for_building
 from service.ml.data import NUMERIC_COLUMNS, DataError, ReadingsFrame, time_split, window_starts
@@ -264,7 +265,25 @@ def train_policy(tm: TrainedModel, frame: ReadingsFrame, building: Building, set
     from service.ml.policy import train_policy as _train
 
     tp = _train(tm, frame, policy_config(building, settings), progress=progress)
-    return tp.to_bytes(), _jsonable(dict(tp.evaluation))
+    evaluation = dict(tp.evaluation)
+    evaluation["optimality_gap"] = policy_optimality_gap(tp, frame, building)
+    return tp.to_bytes(), _jsonable(evaluation)
+
+
+def policy_optimality_gap(tp: Any, frame: ReadingsFrame, building: Building) -> dict[str, Any]:
+    """The control law's plans against the exact MPC's under the building's control settings (test days);
+    a failure is logged and reported, never fails the run."""
+    from service.control.mpc import MpcWeights
+    from service.ml.mpc_planner import optimality_gap
+
+    c = buildings_domain.control_of(building)
+    weights = MpcWeights(comfort_weight=c.comfort_weight, demand_weight=c.demand_weight,
+                         comfort_margin_c=c.comfort_margin_c, cop=tp.config.cop)
+    try:
+        return optimality_gap(tp, frame, weights)
+    except Exception as exc:  # an evaluation, not a gate
+        logger.exception("optimality gap of the control law failed")
+        return {"windows": 0, "note": f"{type(exc).__name__}: {exc}"}
 
 
 def execute(sm: sessionmaker[Session], *, run_id: str, owner: str, settings: Settings,

@@ -9,11 +9,15 @@ load checks the premise on a second random window and refuses a model that is no
 
 from __future__ import annotations
 
+from dataclasses import asdict
+from typing import Any
+
 import numpy as np
 
 from service.control import mpc
 from service.ml import metrics as M
-from service.ml.data import ReadingsFrame, Windows
+from service.ml.data import ReadingsFrame, Windows, time_split, window_starts
+from service.ml.policy import TrainedPolicy, forecast_inputs, typical_occupancy
 from service.ml.serving import ServingPlanner, _random_windows
 
 AFFINE_RTOL = 1e-6  # largest Jacobian difference between two windows, relative to its largest entry
@@ -78,3 +82,65 @@ class MpcPlanner:
     def plan(self, history: ReadingsFrame, *, weights: mpc.MpcWeights, **problem_kw) -> mpc.MpcPlan:
         """Solve the decision's LP (:meth:`problem`'s arguments) with the operator's ``weights``."""
         return mpc.solve(self.problem(history, **problem_kw), weights)
+
+
+def optimality_gap(tp: TrainedPolicy, frame: ReadingsFrame, weights: mpc.MpcWeights, *, stride: int = 8,
+                   max_windows: int = 240) -> dict[str, Any]:
+    """How far the control law's plans are from the exact MPC's on the frozen model, on the test days.
+
+    At every ``stride``-th test window (the served inputs: typical-day occupancy, the price signal)
+    both plans are scored by the MPC's objective (:func:`service.control.mpc.objective`, ``weights``);
+    ``ratio`` = the policy's objective / the optimum's, over windows whose optimum costs anything.
+    Also the LP's solve time. Empty (``windows`` 0) for a model that is not affine.
+    """
+    tm, cfg = tp.model, tp.config
+    mc, sc = tm.model_config, tm.scalers
+    split = time_split(frame, tm.config.test_fraction, tm.config.val_fraction)
+    rows = window_starts(frame, mc.history_steps, mc.horizon_steps, split.test_start, len(frame), stride)
+    if len(rows) > max_windows:
+        rows = rows[np.linspace(0, len(rows) - 1, max_windows).round().astype(int)]
+    out: dict[str, Any] = {"windows": 0, "weights": asdict(weights)}
+    if len(rows) == 0:
+        return out
+    w = tm.windows(frame, rows)
+    gain = M.jacobian_dT_du(tm.model, w, sc, index=0) / 1000.0
+    other = M.jacobian_dT_du(tm.model, w, sc, index=len(w) - 1) / 1000.0
+    scale = float(np.max(np.abs(gain)))
+    if not scale > 0 or float(np.max(np.abs(gain - other))) > AFFINE_RTOL * scale:
+        return {**out, "note": f"the {tm.kind} model is not affine in u: no exact MPC"}
+    gain = np.maximum(gain, 0.0)
+    rec = mpc.recurrence(gain)
+    prob = typical_occupancy(frame, 0, split.test_start)
+    w_in, upper_in, price = forecast_inputs(w, prob, cfg)
+    u_policy, _ = tp.plan_windows(w_in, upper_in, price)  # (B, F) W
+    free = tm.predict_windows(w_in.with_u(np.zeros_like(w.fut_u)))
+    kv = tp.air_heat_capacity_j_m3k * cfg.airflow_max_m3s
+    k = mc.horizon_steps
+    ratios, extra, solve_ms = [], [], []
+    for i in range(len(w)):
+        problem = mpc.MpcProblem(
+            free_temp_c=free[i], gain_c_per_w=gain, zone_temp_c=float(sc.t_inv(w.hist_temp[i, -1])),
+            occupied_upper_c=np.full(k, cfg.occupied_upper_c), unoccupied_upper_c=np.full(k, cfg.unoccupied_upper_c),
+            occupancy_prob=np.clip(w_in.fut_int[i, :, 0], 0.0, 1.0), price=price[i], peak=price[i] > 1.0,
+            max_cooling_w=kv * max(cfg.unoccupied_upper_c - cfg.supply_temp_c, 0.0), delivery_w_per_k=kv,
+            supply_temp_c=cfg.supply_temp_c, lower_c=None if cfg.lower_c is None else np.full(k, cfg.lower_c),
+            gain_recurrence=rec)
+        best = mpc.solve(problem, weights)
+        solve_ms.append(1000.0 * best.solve_s)
+        # The policy's plan as it would be served: what the airflow limit delivers along its own trajectory.
+        c_pol = -u_policy[i]
+        temp = problem.free_temp_c - gain @ c_pol
+        before = np.concatenate([[problem.zone_temp_c], temp[:-1]])
+        c_pol = np.minimum(c_pol, np.maximum(kv * (before - cfg.supply_temp_c), 0.0))
+        cost = mpc.objective(problem, weights, c_pol)
+        extra.append(cost - best.objective)
+        if best.objective > 1e-3:
+            ratios.append(cost / best.objective)
+    r = np.asarray(ratios)
+    return {
+        **out, "windows": len(w), "stride_steps": stride,
+        "ratio_median": float(np.median(r)) if len(r) else None,
+        "ratio_p90": float(np.percentile(r, 90)) if len(r) else None,
+        "extra_cost_mean": float(np.mean(extra)),
+        "solve_ms_median": float(np.median(solve_ms)), "solve_ms_p99": float(np.percentile(solve_ms, 99)),
+    }

@@ -135,3 +135,20 @@ def test_training_fits_the_air_conversion_and_bounds_from_the_readings(policy, r
     cfg = policy.config
     assert policy.u_max_w >= k * cfg.airflow_max_m3s * (cfg.unoccupied_upper_c - cfg.supply_temp_c) - 1e-6
     assert load_policy(policy.to_bytes()).config.air_heat_capacity_j_m3k == k
+
+
+def test_optimality_gap_against_the_exact_mpc(policy, rc_frame, trained_lstm):
+    from service.control.mpc import MpcWeights
+    from service.ml.mpc_planner import optimality_gap
+    from service.ml.policy import TrainedPolicy
+
+    gap = optimality_gap(policy, rc_frame, MpcWeights(), stride=16)
+    assert gap["windows"] > 0
+    # The optimum is the least objective of any plan: no window has the policy cheaper than it.
+    assert gap["ratio_median"] >= 1.0 - 1e-6 and gap["ratio_p90"] >= gap["ratio_median"]
+    assert gap["extra_cost_mean"] >= -1e-6
+    assert gap["solve_ms_median"] > 0
+    # The LSTM has no constant Jacobian: no exact MPC, said so.
+    lstm_policy = TrainedPolicy(net=policy.net, model=trained_lstm, config=policy.config, history=[], evaluation={})
+    none = optimality_gap(lstm_policy, rc_frame, MpcWeights(), stride=16)
+    assert none["windows"] == 0 and "not affine" in none["note"]
