@@ -12,11 +12,16 @@ One command runs a summer of an EnergyPlus house controlled by the service:
    run after ``first_training_days`` of readings and then every
    ``retrain_every_days``, and the bridge waits for each run (the simulated
    building does not run ahead while the model trains);
-4. the same seed with the local baseline controller, in parallel, and with full
-   airflow all the time (the comfort the air system can reach at best, and
-   what that costs: the bound against which the control goals are read);
-5. a comparison on the days after the first champion, and a report
-   (``report.md``, ``kpis.json``, PNG figures in the spirit of the paper).
+4. the same seed, weather and days with local controllers, EnergyPlus-only runs
+   of a few seconds each, two at a time beside the service loop (``local_runs()``):
+   the setback baseline (on-off 24 C occupied / 32 C away, the paper's baseline),
+   full airflow all the time (the comfort the air system can reach at best, and
+   what that costs), and the reference controllers an owner would install
+   instead (``reference_runs()``: PI loops and on-off thermostats at constant
+   setpoints);
+5. a comparison on the days after the first champion (every controller in one
+   table, dominance on comfort and energy by ``simulator_bridge.pareto``), and a
+   report (``report.md``, ``kpis.json``, PNG figures in the spirit of the paper).
 
 The harness reads the bridge's output files and the service's JSON API; it uses
 the bridge's pure KPI function so both runs are scored by the same code.
@@ -34,14 +39,19 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import httpx
 
 from service.procs import ServeProcess
+
+if TYPE_CHECKING:
+    from simulator_bridge.pareto import ControlPoint
 
 logger = logging.getLogger(__name__)
 
@@ -56,6 +66,102 @@ PAPER = {
 
 
 FULL_AIRFLOW_M3S = 0.16  # the reference run's airflow: the testbed house's largest (DESIGN.md)
+PI_SETPOINTS_C = (23.5, 23.75, 23.9)  # the reference PI loops (issue 17)
+THERMOSTAT_SETPOINTS_C = (23.0, 23.5, 24.0)  # the reference on-off thermostats
+LOCAL_RUNS_PARALLEL = 2  # local EnergyPlus runs at a time (a 2-core machine also runs the service loop)
+MODNN_LABEL = "ModNN service"  # whatever the service serves: the control-law network or an MPC
+
+
+@dataclass(frozen=True)
+class LocalRun:
+    """One EnergyPlus-only run of a local bridge controller beside the service loop."""
+
+    name: str  # output folder under --out, key in kpis.json's comparison
+    label: str  # the report's row label
+    controller: str  # modnn-bridge run --controller
+    args: tuple[str, ...] = ()  # further modnn-bridge run options
+    short: str = ""  # the figure's point label (default: the label)
+
+
+def reference_runs() -> list[LocalRun]:
+    """The reference controllers the ModNN service is judged against: constant setpoints all day."""
+    runs = [
+        LocalRun(f"pi_{sp:g}", f"PI {sp:g} C all day", "pi", ("--setpoint", f"{sp:g}"), short=f"PI {sp:g}")
+        for sp in PI_SETPOINTS_C
+    ]
+    runs += [
+        LocalRun(f"thermostat_{sp:g}", f"on-off {sp:g} C all day", "thermostat", ("--setpoint", f"{sp:g}"),
+                 short=f"on-off {sp:g}")
+        for sp in THERMOSTAT_SETPOINTS_C
+    ]
+    return runs
+
+
+def local_runs() -> list[LocalRun]:
+    """Every local run of the demo: the setback baseline, full airflow, then the references."""
+    return [
+        LocalRun("baseline", "setback on-off 24 C occupied / 32 C away (the paper's baseline)", "baseline",
+                 short="setback 24 / 32"),
+        LocalRun("full_airflow", "full airflow every interval (the air system's comfort bound)", "constant",
+                 ("--airflow", str(FULL_AIRFLOW_M3S)), short="full airflow"),
+        *reference_runs(),
+    ]
+
+
+class LocalRunner:
+    """Runs bridge commands as subprocesses, at most ``parallel`` at a time, from a background thread.
+
+    ``start()`` returns at once (the runs overlap the service loop); ``wait()`` returns each run's
+    exit code; ``stop()`` terminates what still runs and starts nothing more (the harness's finally).
+    """
+
+    def __init__(self, commands: dict[str, tuple[list[str], Path]], parallel: int = LOCAL_RUNS_PARALLEL) -> None:
+        self.commands = commands  # name -> (argv, log file)
+        self.parallel = max(1, parallel)
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self._lock = threading.Lock()
+        self._stopping = False
+        self._thread = threading.Thread(target=self._loop, name="demo-local-runs", daemon=True)
+
+    def start(self) -> LocalRunner:
+        self._thread.start()
+        return self
+
+    def _loop(self) -> None:
+        pending = list(self.commands)
+        while True:
+            with self._lock:
+                if self._stopping:
+                    return
+                running = sum(1 for p in self.procs.values() if p.poll() is None)
+                while pending and running < self.parallel:
+                    name = pending.pop(0)
+                    argv, log = self.commands[name]
+                    with log.open("w") as fh:
+                        self.procs[name] = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=fh)
+                    running += 1
+                if not pending:
+                    return
+            time.sleep(0.1)
+
+    def wait(self) -> dict[str, int]:
+        """Wait for every run; return name -> exit code (-1 for a run never started)."""
+        self._thread.join()
+        return {name: (self.procs[name].wait() if name in self.procs else -1) for name in self.commands}
+
+    def stop(self) -> None:
+        with self._lock:
+            self._stopping = True
+            procs = list(self.procs.values())
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -147,16 +253,49 @@ def run(args: argparse.Namespace) -> int:
     admin_h = {"Authorization": f"Bearer {admin}"}
 
     print(f"modnn demo: {args.weather} {args.start}..{args.end} seed {args.seed} -> {out}", file=sys.stderr)
-    baseline = subprocess.Popen(  # noqa: SIM115 (waited for below)
-        [*_bridge_cmd(args, "baseline", out / "baseline"), "--quiet"],
-        stdout=subprocess.DEVNULL,
-        stderr=(out / "baseline.log").open("w"),
-    )
-    full_airflow = subprocess.Popen(  # noqa: SIM115 (waited for below)
-        [*_bridge_cmd(args, "constant", out / "full_airflow"), "--airflow", str(FULL_AIRFLOW_M3S), "--quiet"],
-        stdout=subprocess.DEVNULL,
-        stderr=(out / "full_airflow.log").open("w"),
-    )
+    runs = local_runs()
+    local = LocalRunner(
+        {r.name: ([*_bridge_cmd(args, r.controller, out / r.name), *r.args, "--quiet"], out / f"{r.name}.log")
+         for r in runs}
+    ).start()
+    try:
+        code, state = _service_loop(args, env, admin_h, weather, tz_name, out)
+        if code != 0:
+            return code
+        exit_codes = local.wait()
+    finally:
+        local.stop()
+    failed = [name for name, rc in exit_codes.items() if rc != 0]
+    if failed:
+        print(f"modnn demo: local run(s) {', '.join(failed)} failed; see {out}/<name>.log", file=sys.stderr)
+        return 1
+
+    rows = {r.name: bridge_kpis.read_readings_csv(out / r.name / "readings.csv") for r in runs}
+    base_rows = rows["baseline"]
+    ctrl_rows = bridge_kpis.read_readings_csv(out / "modnn" / "readings.csv")
+    first_policy = state["first_policy_day"]
+    after = (lambda d: d > first_policy) if first_policy else (lambda d: False)
+    comparison = {name: bridge_kpis.compute_kpis(r, days=after) for name, r in rows.items()}
+    comparison["modnn"] = bridge_kpis.compute_kpis(ctrl_rows, days=after)
+    comparison["baseline_whole_period"] = bridge_kpis.compute_kpis(base_rows)
+    comparison["modnn_whole_period"] = bridge_kpis.compute_kpis(ctrl_rows)
+    wall_s = time.monotonic() - started
+    report = _kpis_json(args, state, comparison, wall_s)
+    if not args.no_report_figures and first_policy:
+        state["figures"]["control_day"] = _control_day_figure(base_rows, ctrl_rows, comparison, out)
+        state["figures"]["control_pareto"] = _pareto_figure(report, out)
+    report["wall_seconds"] = round(time.monotonic() - started, 1)
+    (out / "kpis.json").write_text(json.dumps(report, indent=2))
+    (out / "report.md").write_text(_report_md(args, report, state))
+    print(_summary(report), file=sys.stderr)
+    print(f"report: {out / 'report.md'}; kpis: {out / 'kpis.json'}; wall {report['wall_seconds'] / 60:.1f} min",
+          file=sys.stderr)
+    return 0
+
+
+def _service_loop(args: argparse.Namespace, env: dict[str, str], admin_h: dict[str, str], weather: Any,
+                  tz_name: str, out: Path) -> tuple[int, dict[str, Any]]:
+    """The service-controlled summer: serve, create the building, run the bridge, collect. (exit code, state)"""
     # `modnn serve` with its own defaults (log level info, access log on), the environment above as it
     # is, and the caller's cwd (a .env there applies); up to 90 s for /readyz, SIGKILL 30 s after SIGTERM.
     service = ServeProcess(env, out / "service.log", port=args.port or None, log_level="info", access_log=True,
@@ -181,40 +320,13 @@ def run(args: argparse.Namespace) -> int:
         )
         if controlled.returncode != 0:
             print(f"modnn demo: the service-controlled run failed (exit {controlled.returncode})", file=sys.stderr)
-            return 1
+            return 1, {}
         if args.challenger != "none":
             _train_challenger(api, bid, admin_h, args.challenger)
         state = _collect(api, bid, admin_h, weather.location.tzinfo)
         if not args.no_report_figures:
             state["figures"] = _figures(api, bid, admin_h, state, out)
-    if baseline.wait() != 0:
-        print(f"modnn demo: the baseline run failed; see {out / 'baseline.log'}", file=sys.stderr)
-        return 1
-    if full_airflow.wait() != 0:
-        print(f"modnn demo: the full-airflow run failed; see {out / 'full_airflow.log'}", file=sys.stderr)
-        return 1
-
-    base_rows = bridge_kpis.read_readings_csv(out / "baseline" / "readings.csv")
-    ctrl_rows = bridge_kpis.read_readings_csv(out / "modnn" / "readings.csv")
-    full_rows = bridge_kpis.read_readings_csv(out / "full_airflow" / "readings.csv")
-    first_policy = state["first_policy_day"]
-    after = (lambda d: d > first_policy) if first_policy else (lambda d: False)
-    comparison = {
-        "baseline": bridge_kpis.compute_kpis(base_rows, days=after),
-        "modnn": bridge_kpis.compute_kpis(ctrl_rows, days=after),
-        "full_airflow": bridge_kpis.compute_kpis(full_rows, days=after),
-        "baseline_whole_period": bridge_kpis.compute_kpis(base_rows),
-        "modnn_whole_period": bridge_kpis.compute_kpis(ctrl_rows),
-    }
-    if not args.no_report_figures and first_policy:
-        state["figures"]["control_day"] = _control_day_figure(base_rows, ctrl_rows, comparison, out)
-    wall_s = time.monotonic() - started
-    report = _kpis_json(args, state, comparison, wall_s)
-    (out / "kpis.json").write_text(json.dumps(report, indent=2))
-    (out / "report.md").write_text(_report_md(args, report, state))
-    print(_summary(report), file=sys.stderr)
-    print(f"report: {out / 'report.md'}; kpis: {out / 'kpis.json'}; wall {wall_s / 60:.1f} min", file=sys.stderr)
-    return 0
+    return 0, state
 
 
 def _reference_modnn(models: list[dict[str, Any]]) -> dict[str, Any] | None:
@@ -386,16 +498,16 @@ def _control_day_figure(base_rows: list[dict[str, str]], ctrl_rows: list[dict[st
     hours = [i * 0.25 + 0.25 for i in range(len(b))]
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
     ax1.plot(hours, [float(r["zone_temp_c"]) for r in b], color="black", label="baseline on-off")
-    ax1.plot(hours[: len(c)], [float(r["zone_temp_c"]) for r in c], color="red", label="ModNN control law")
+    ax1.plot(hours[: len(c)], [float(r["zone_temp_c"]) for r in c], color="red", label=MODNN_LABEL)
     ax1.plot(hours, [24.0 if float(r["occupancy"]) > 0 else 32.0 for r in b], color="gray", ls="--",
              label="setpoint (occupied 24 / unoccupied 32)")
     ax1.set_ylabel("zone temperature, degC")
     ax1.set_ylim(20, 33)
     ax1.legend(fontsize=7)
-    ax1.set_title(f"{day}: baseline {per_day[day]:.1f} degC*h vs ModNN "
+    ax1.set_title(f"{day}: baseline {per_day[day]:.1f} degC*h vs {MODNN_LABEL} "
                   f"{comparison['modnn']['occupied_violation_ch_per_day'].get(day, float('nan')):.2f} degC*h")
     ax2.plot(hours, [-float(r["hvac_power_w"]) / 1000 for r in b], color="black", label="baseline")
-    ax2.plot(hours[: len(c)], [-float(r["hvac_power_w"]) / 1000 for r in c], color="red", label="ModNN")
+    ax2.plot(hours[: len(c)], [-float(r["hvac_power_w"]) / 1000 for r in c], color="red", label=MODNN_LABEL)
     ax2.axvspan(15, 18, color="orange", alpha=0.15, label="peak 15:00-18:00")
     ax2.set_ylabel("cooling, kW")
     ax2.set_xlabel("hour of day")
@@ -404,6 +516,87 @@ def _control_day_figure(base_rows: list[dict[str, str]], ctrl_rows: list[dict[st
     fig.savefig(out / "control_day.png", dpi=110)
     plt.close(fig)
     return "control_day.png"
+
+
+def _pareto_figure(report: dict[str, Any], out: Path) -> str:
+    """Every controller as a point: occupied violation per day vs cooling energy (marker area: mean daily
+    peak-window load), and a second panel with that load against the violation."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+    from matplotlib.ticker import FixedLocator, FuncFormatter, NullFormatter
+
+    runs = {run.name: run for run in local_runs()}
+    rows = [(n, k) for n, _, k in control_rows(report) if k.get("occupied_violation_ch_per_day_mean") is not None]
+    colors = {"pi": "tab:blue", "thermostat": "tab:orange", "baseline": "black", "constant": "gray"}
+    front = set((report.get("control_comparison") or {}).get("reference_front", []))
+    peak_max = max((k["mean_daily_peak_15_18_w"] or 0.0 for _, k in rows), default=0.0) or 1.0
+    floor = 0.01  # degC*h per day: a log axis cannot show 0
+    dpi = 110
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 5), dpi=dpi)
+    points: list[tuple[float, float, float, str, bool]] = []  # x, energy, peak, label, is the ModNN service
+    for name, k in rows:
+        run = runs.get(name)
+        color = "red" if name == "modnn" else colors.get(run.controller if run else "", "gray")
+        marker = "*" if name == "modnn" else ("s" if name in front else "o")
+        x = max(floor, k["occupied_violation_ch_per_day_mean"])
+        y, peak = k["cooling_energy_kwh"], k["mean_daily_peak_15_18_w"] or 0.0
+        ax1.scatter([x], [y], s=30 + 200 * peak / peak_max, color=color, marker=marker, alpha=0.8,
+                    edgecolors="black", linewidths=0.5, zorder=3)
+        ax2.scatter([x], [peak], s=70, color=color, marker=marker, edgecolors="black", linewidths=0.5, zorder=3)
+        points.append((x, y, peak, MODNN_LABEL if run is None else (run.short or run.label), name == "modnn"))
+    refs = report.get("references") or {}
+    pts = sorted((refs[n]["occupied_violation_ch_per_day_mean"], refs[n]["cooling_energy_kwh"]) for n in front
+                 if n in refs)
+    if len(pts) > 1:
+        ax1.step([max(floor, p[0]) for p in pts], [p[1] for p in pts], where="post", color="tab:blue", ls="--",
+                 lw=0.8, zorder=2)
+    for ax, ys in ((ax1, [p[1] for p in points]), (ax2, [p[2] for p in points])):
+        ax.set_xscale("log")
+        ax.xaxis.set_major_locator(FixedLocator([0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1, 2, 5, 10, 20, 50]))
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.set_xlabel("occupied violation, degC*h per day (mean, log scale)")
+        ax.grid(alpha=0.3, which="both")
+        _label_points(ax, [p[0] for p in points], ys, [p[3] for p in points], [p[4] for p in points])
+    ax1.set_ylabel("cooling energy, kWh")
+    ax1.set_title(f"{report['modnn']['days']} days after the first champion; marker area: mean daily peak "
+                  "15:00-18:00", fontsize=9)
+    ax2.set_ylabel("mean daily peak cooling 15:00-18:00, W")
+    ax2.set_title("peak-window load", fontsize=9)
+    legend = [Line2D([], [], marker="*", color="red", ls="", markersize=10, label=MODNN_LABEL),
+              Line2D([], [], marker="o", color="tab:blue", ls="", label="PI, constant setpoint"),
+              Line2D([], [], marker="o", color="tab:orange", ls="", label="on-off, constant setpoint"),
+              Line2D([], [], marker="o", color="black", ls="", label="setback baseline"),
+              Line2D([], [], marker="o", color="gray", ls="", label="full airflow"),
+              Line2D([], [], marker="s", color="white", markeredgecolor="black", ls="--",
+                     label="reference front (no other reference better on both)")]
+    ax1.legend(handles=legend, fontsize=7, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(out / "control_pareto.png", dpi=dpi)
+    plt.close(fig)
+    return "control_pareto.png"
+
+
+def _label_points(ax: Any, xs: list[float], ys: list[float], labels: list[str], bold: list[bool],
+                  gap_px: float = 11.0) -> None:
+    """Label each point to its right; labels closer than gap_px vertically are pushed apart (with a leader)."""
+    import numpy as np
+
+    ax.autoscale_view()
+    disp = ax.transData.transform(np.column_stack([xs, ys]))
+    placed: dict[int, float] = {}
+    last = -np.inf
+    for i in sorted(range(len(xs)), key=lambda i: disp[i][1]):  # bottom to top
+        placed[i] = max(disp[i][1], last + gap_px)
+        last = placed[i]
+    for i, label in enumerate(labels):
+        dy = placed[i] - disp[i][1]
+        ax.annotate(label, (xs[i], ys[i]), xytext=(14, dy - 3), textcoords="offset pixels", fontsize=7,
+                    fontweight="bold" if bold[i] else "normal",
+                    arrowprops={"arrowstyle": "-", "lw": 0.4, "color": "gray"} if dy > 1 else None)
 
 
 def _model_metrics(m: dict[str, Any] | None) -> dict[str, Any] | None:
@@ -440,6 +633,11 @@ def _kpis_json(args: argparse.Namespace, state: dict[str, Any], comparison: dict
 
     base, ctrl = slim(comparison["baseline"]), slim(comparison["modnn"])
     full = slim(comparison["full_airflow"]) if "full_airflow" in comparison else None
+    references = {
+        r.name: {"label": r.label, "controller": r.controller, "args": list(r.args), **slim(comparison[r.name])}
+        for r in reference_runs()
+        if r.name in comparison
+    }
     total = sum(state["sources"].values()) or 1
     models = state["models"]
     return {
@@ -452,6 +650,10 @@ def _kpis_json(args: argparse.Namespace, state: dict[str, Any], comparison: dict
         "modnn": ctrl,
         # reference: full airflow in every interval (the comfort bound of the air system and its energy)
         "full_airflow": full,
+        # what an owner would install instead: PI loops and on-off thermostats at constant setpoints
+        "references": references,
+        "control_comparison": control_comparison(ctrl, references),
+        "targets": control_targets(ctrl, references),
         "reduction": {
             "occupied_violation_pct": _pct(ctrl["occupied_violation_ch"], base["occupied_violation_ch"]),
             "mean_daily_peak_15_18_pct": _pct(ctrl["mean_daily_peak_15_18_w"], base["mean_daily_peak_15_18_w"]),
@@ -469,6 +671,54 @@ def _kpis_json(args: argparse.Namespace, state: dict[str, Any], comparison: dict
                          "modnn": slim(comparison["modnn_whole_period"])},
         "paper": PAPER,
         "wall_seconds": round(wall_s, 1),
+    }
+
+
+def _point(name: str, k: dict[str, Any]) -> ControlPoint | None:
+    """A slimmed KPI record as a Pareto point (None when it covers no day)."""
+    from simulator_bridge.pareto import ControlPoint
+
+    if k.get("occupied_violation_ch_per_day_mean") is None:
+        return None
+    return ControlPoint(name, k["occupied_violation_ch_per_day_mean"], k["cooling_energy_kwh"],
+                        k.get("mean_daily_peak_15_18_w"))
+
+
+def control_comparison(modnn: dict[str, Any], references: dict[str, dict[str, Any]]) -> dict[str, Any] | None:
+    """The ModNN service against each reference controller (simulator_bridge.pareto), on slimmed KPIs."""
+    from simulator_bridge.pareto import compare_with_references
+
+    candidate = _point("modnn", modnn)
+    if candidate is None:
+        return None
+    points = [p for p in (_point(name, k) for name, k in references.items()) if p is not None]
+    return compare_with_references(candidate, points)
+
+
+# Issue 17's targets, read against this run's own reference controllers.
+TARGET_VIOLATION_CH_PER_DAY = 0.5
+TARGET_ENERGY_REFERENCE = "pi_23.9"  # cooling energy at most this reference's
+TARGET_PEAK_REFERENCE = "pi_23.9"  # mean daily peak-window load at least TARGET_PEAK_CUT below this one's
+TARGET_PEAK_CUT = 0.30
+
+
+def control_targets(modnn: dict[str, Any], references: dict[str, dict[str, Any]]) -> dict[str, Any] | None:
+    """Each target's threshold, the ModNN service's value and whether it is reached."""
+    v = modnn.get("occupied_violation_ch_per_day_mean")
+    energy_ref, peak_ref = references.get(TARGET_ENERGY_REFERENCE), references.get(TARGET_PEAK_REFERENCE)
+    if v is None or energy_ref is None or peak_ref is None:
+        return None
+    energy_max = energy_ref["cooling_energy_kwh"]
+    peak_max = round((1.0 - TARGET_PEAK_CUT) * peak_ref["mean_daily_peak_15_18_w"], 1)
+    return {
+        "occupied_violation_ch_per_day": {"max": TARGET_VIOLATION_CH_PER_DAY, "value": v,
+                                          "reached": v <= TARGET_VIOLATION_CH_PER_DAY},
+        "cooling_energy_kwh": {"max": energy_max, "of": TARGET_ENERGY_REFERENCE,
+                               "value": modnn["cooling_energy_kwh"],
+                               "reached": modnn["cooling_energy_kwh"] <= energy_max},
+        "mean_daily_peak_15_18_w": {"max": peak_max, "of": f"{1 - TARGET_PEAK_CUT:.0%} of {TARGET_PEAK_REFERENCE}",
+                                    "value": modnn["mean_daily_peak_15_18_w"],
+                                    "reached": modnn["mean_daily_peak_15_18_w"] <= peak_max},
     }
 
 
@@ -494,11 +744,10 @@ def _more(pct: float | None) -> str:
 
 def _report_md(args: argparse.Namespace, r: dict[str, Any], state: dict[str, Any]) -> str:
     m, lstm = r["models"]["modnn"] or {}, r["models"]["lstm"] or {}
-    b, c, red = r["baseline"], r["modnn"], r["reduction"]
-    f = r.get("full_airflow") or {}
+    c = r["modnn"]
     figs = state.get("figures", {})
     lines = [
-        "# Closed-loop virtual testbed: ModNN control vs the on-off baseline",
+        "# Closed-loop virtual testbed: the ModNN service against reference controllers",
         "",
         f"Command: `modnn demo --seed {args.seed} --start {args.start} --end {args.end} --weather {args.weather}`"
         f" (wall time {r['wall_seconds'] / 60:.1f} min on this machine).",
@@ -520,33 +769,9 @@ def _report_md(args: argparse.Namespace, r: dict[str, Any], state: dict[str, Any
         f"| gate | {'passed' if m.get('gate_passed') else 'rejected ' + str(m.get('failed_checks'))} | | "
         f"{'passed' if lstm.get('gate_passed') else 'rejected ' + str(lstm.get('failed_checks'))} | |",
         "",
-        "## Control (days after the first champion)",
-        "",
-        "| KPI | baseline on-off | ModNN control law | change | full airflow always (reference) |",
-        "| --- | --- | --- | --- | --- |",
-        f"| occupied violation, degC*h | {_fmt(b['occupied_violation_ch'], 1)} | {_fmt(c['occupied_violation_ch'], 1)} "
-        f"| {_less(red['occupied_violation_pct'])} | {_fmt(f.get('occupied_violation_ch'), 1)} |",
-        f"| per day: mean / median / max, degC*h | {_fmt(b['occupied_violation_ch_per_day_mean'])} / "
-        f"{_fmt(b['occupied_violation_ch_daily_median'])} / {_fmt(b['occupied_violation_ch_daily_max'])} | "
-        f"{_fmt(c['occupied_violation_ch_per_day_mean'])} / {_fmt(c['occupied_violation_ch_daily_median'])} / "
-        f"{_fmt(c['occupied_violation_ch_daily_max'])} | | {_fmt(f.get('occupied_violation_ch_per_day_mean'))} / "
-        f"{_fmt(f.get('occupied_violation_ch_daily_median'))} / {_fmt(f.get('occupied_violation_ch_daily_max'))} |",
-        f"| cooling energy, kWh | {_fmt(b['cooling_energy_kwh'], 0)} | {_fmt(c['cooling_energy_kwh'], 0)} | "
-        f"{_more(red['cooling_energy_change_pct'])} | {_fmt(f.get('cooling_energy_kwh'), 0)} |",
-        f"| peak 15-min cooling in 15:00-18:00, W | {_fmt(b['peak_15_18_w'], 0)} | {_fmt(c['peak_15_18_w'], 0)} | "
-        f"{_less(red['peak_15_18_pct'])} | {_fmt(f.get('peak_15_18_w'), 0)} |",
-        f"| mean daily peak in 15:00-18:00, W | {_fmt(b['mean_daily_peak_15_18_w'], 0)} | "
-        f"{_fmt(c['mean_daily_peak_15_18_w'], 0)} | {_less(red['mean_daily_peak_15_18_pct'])} | "
-        f"{_fmt(f.get('mean_daily_peak_15_18_w'), 0)} |",
-        "",
-        "Full airflow always is not a controller to use: it is the most comfort this air system can give "
-        "(every interval at the largest airflow) and the energy that comfort costs, so the goals below can "
-        "be read against what the house allows.",
-        "",
-        "Paper (section 3.5, one example day): baseline 14 degC*h, LSTM 89, ModNN 0.57; up to 78 % peak-load "
-        "reduction. Goals of this project: ModNN at or below 1 degC*h per day on average, at least 50 % less "
-        "mean daily peak-window load, at most 10 % more cooling energy than the baseline.",
-        "",
+    ]
+    lines += _control_section(r, figs)
+    lines += [
         "## Training runs",
         "",
         "| run | trigger | status | error |",
@@ -570,9 +795,113 @@ def _report_md(args: argparse.Namespace, r: dict[str, Any], state: dict[str, Any
     return "\n".join(lines) + "\n"
 
 
+def control_rows(r: dict[str, Any]) -> list[tuple[str, str, dict[str, Any]]]:
+    """(name, label, slimmed KPIs) of every controller of the report, the ModNN service first."""
+    labels = {run.name: run.label for run in local_runs()}
+    rows = [("modnn", MODNN_LABEL, r["modnn"])]
+    rows += [(name, ref["label"], ref) for name, ref in (r.get("references") or {}).items()]
+    rows += [(name, labels[name], r[name]) for name in ("baseline", "full_airflow") if r.get(name)]
+    return rows
+
+
+def _versus(comp: dict[str, Any] | None, name: str) -> str:
+    """How the ModNN service stands against one reference: "better / worse / better"."""
+    entry = next((e for e in (comp or {}).get("per_reference", []) if e["name"] == name), None)
+    if entry is None:
+        return ""
+    return " / ".join(entry[k] or "-" for k in ("violation", "energy", "peak"))
+
+
+def _control_section(r: dict[str, Any], figs: dict[str, str] | None = None) -> list[str]:
+    """The report's control section: every controller in one table, the verdict, the targets."""
+    c, b, red = r["modnn"], r["baseline"], r["reduction"]
+    comp, targets = r.get("control_comparison"), r.get("targets")
+    refs = r.get("references") or {}
+    lines = [
+        "## Control (days after the first champion)",
+        "",
+        f"Same house, weather, seed and days for every controller ({c['days']} days). Lower is better in every "
+        f"column. The reference controllers hold one setpoint all day; the setback baseline is on-off at 24 C "
+        f"occupied / 32 C away. The last column says how the {MODNN_LABEL} stands against each reference on "
+        "occupied violation / cooling energy / mean daily peak.",
+        "",
+        "| controller | occupied violation, degC*h per day (mean) | cooling energy, kWh | mean daily peak "
+        f"15:00-18:00, W | peak 15-min 15:00-18:00, W | {MODNN_LABEL} vs it |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, label, k in control_rows(r):
+        shown = f"**{label}**" if name == "modnn" else label
+        lines.append(f"| {shown} | {_fmt(k.get('occupied_violation_ch_per_day_mean'))} | "
+                     f"{_fmt(k.get('cooling_energy_kwh'), 0)} | {_fmt(k.get('mean_daily_peak_15_18_w'), 0)} | "
+                     f"{_fmt(k.get('peak_15_18_w'), 0)} | {_versus(comp, name) if name in refs else ''} |")
+    lines.append("")
+    if comp and comp.get("best_reference"):
+        best = refs[comp["best_reference"]]
+        lines.append(
+            f"Best reference controller: **{best['label']}** (no other reference is better on both violation and "
+            f"energy, and it is the nearest to the {MODNN_LABEL}'s point): {MODNN_LABEL} "
+            f"{_fmt(c['occupied_violation_ch_per_day_mean'])} vs {_fmt(best['occupied_violation_ch_per_day_mean'])} "
+            f"degC*h per day, {_fmt(c['cooling_energy_kwh'], 0)} vs {_fmt(best['cooling_energy_kwh'], 0)} kWh, "
+            f"{_fmt(c['mean_daily_peak_15_18_w'], 0)} vs {_fmt(best['mean_daily_peak_15_18_w'], 0)} W mean daily "
+            f"peak ({_versus(comp, comp['best_reference'])})."
+        )
+        lines.append("")
+        better = comp["references_better_on_both"]
+        if better:
+            lines.append(f"Better than the {MODNN_LABEL} on both occupied violation and cooling energy: "
+                         f"**{', '.join(refs[n]['label'] for n in better)}**.")
+        else:
+            lines.append(f"No reference controller is better than the {MODNN_LABEL} on both occupied violation "
+                         "and cooling energy.")
+        lines.append("")
+    lines += [
+        f"Against the setback baseline (the paper's baseline): occupied violation "
+        f"{_less(red['occupied_violation_pct'])}, mean daily peak {_less(red['mean_daily_peak_15_18_pct'])}, "
+        f"peak 15-min {_less(red['peak_15_18_pct'])}, cooling energy {_more(red['cooling_energy_change_pct'])} "
+        f"({_fmt(b['occupied_violation_ch'], 1)} -> {_fmt(c['occupied_violation_ch'], 1)} degC*h in all; per day "
+        f"median / max {_fmt(c['occupied_violation_ch_daily_median'])} / {_fmt(c['occupied_violation_ch_daily_max'])}"
+        ").",
+        "",
+    ]
+    if targets:
+        t_v, t_e, t_p = (targets[k] for k in ("occupied_violation_ch_per_day", "cooling_energy_kwh",
+                                              "mean_daily_peak_15_18_w"))
+        lines += [
+            "Targets (issue 17): occupied violation at most "
+            f"{_fmt(t_v['max'])} degC*h per day ({_fmt(t_v['value'])}: {'reached' if t_v['reached'] else 'not reached'}); "
+            f"cooling energy at most {refs[t_e['of']]['label']}'s {_fmt(t_e['max'], 0)} kWh ({_fmt(t_e['value'], 0)}: "
+            f"{'reached' if t_e['reached'] else 'not reached'}); mean daily 15:00-18:00 peak at most "
+            f"{_fmt(t_p['max'], 0)} W, {TARGET_PEAK_CUT * 100:.0f} % below {refs[TARGET_PEAK_REFERENCE]['label']}'s "
+            f"({_fmt(t_p['value'], 0)}: {'reached' if t_p['reached'] else 'not reached'}).",
+            "",
+        ]
+    if figs and "control_pareto" in figs:
+        lines += [f"![every controller: occupied violation, cooling energy, peak-window load]({figs['control_pareto']})",
+                  ""]
+    lines += [
+        "Full airflow every interval is not a controller to use: it is the most comfort this air system can give "
+        "and the energy that comfort costs, so the other rows can be read against what the house allows.",
+        "",
+        "Paper (section 3.5, one example day): baseline 14 degC*h, LSTM 89, ModNN 0.57; up to 78 % peak-load "
+        "reduction against its setback baseline.",
+        "",
+    ]
+    return lines
+
+
 def _summary(r: dict[str, Any]) -> str:
     b, c = r["baseline"], r["modnn"]
-    return (
+    comp, refs = r.get("control_comparison") or {}, r.get("references") or {}
+    best = refs.get(comp.get("best_reference") or "")
+    versus = ""
+    if best is not None:
+        beaten = comp["references_better_on_both"]
+        versus = (
+            f"best reference {best['label']}: {best['occupied_violation_ch_per_day_mean']:.2f} degC*h/day, "
+            f"{best['cooling_energy_kwh']:.0f} kWh vs ModNN {c['occupied_violation_ch_per_day_mean']:.2f}, "
+            f"{c['cooling_energy_kwh']:.0f}; better on both: {', '.join(beaten) or 'none'}; "
+        )
+    return versus + (
         f"after the first champion ({c['days']} days): occupied violation baseline {b['occupied_violation_ch']:.1f} "
         f"vs ModNN {c['occupied_violation_ch']:.1f} degC*h; energy {b['cooling_energy_kwh']:.0f} vs "
         f"{c['cooling_energy_kwh']:.0f} kWh; mean daily peak 15-18 {b['mean_daily_peak_15_18_w']:.0f} vs "

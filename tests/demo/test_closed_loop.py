@@ -105,3 +105,29 @@ def test_readings_complete_and_kpis_written(demo_out):
     assert report["models"]["modnn"]["status"] == "champion"
     assert report["decisions"]["by_source"]["policy"] > 0
     assert (out / "report.md").read_text().startswith("# Closed-loop virtual testbed")
+
+
+def test_reference_controllers_ran_on_the_same_days_and_are_in_the_report(demo_out):
+    from service.demo import reference_runs
+
+    out, _ = demo_out
+    report = json.loads((out / "kpis.json").read_text())
+    refs = report["references"]
+    runs = reference_runs()
+    assert set(refs) == {r.name for r in runs}
+    for r in runs:
+        assert refs[r.name]["days"] == report["modnn"]["days"] == report["baseline"]["days"] > 0
+        counts = json.loads((out / r.name / "kpis.json").read_text())["controller_counts"]
+        assert counts == {f"local-{r.controller}": STEPS}, (r.name, counts)
+    # Physics on the same days: a lower constant setpoint costs energy and buys comfort.
+    for kind, setpoints in (("thermostat", ("23", "23.5", "24")), ("pi", ("23.5", "23.75", "23.9"))):
+        ks = [refs[f"{kind}_{sp}"] for sp in setpoints]
+        assert ks[0]["cooling_energy_kwh"] > ks[1]["cooling_energy_kwh"] > ks[2]["cooling_energy_kwh"], kind
+        assert ks[0]["occupied_violation_ch"] <= ks[1]["occupied_violation_ch"] <= ks[2]["occupied_violation_ch"]
+    comp = report["control_comparison"]
+    assert comp["best_reference"] in refs and comp["best_reference"] in comp["reference_front"]
+    assert len(comp["per_reference"]) == len(runs)
+    md = (out / "report.md").read_text()
+    for r in runs:
+        assert f"| {r.label} |" in md, r.label
+    assert "| **ModNN service** |" in md and "Best reference controller:" in md
