@@ -24,8 +24,11 @@ import numpy as np
 
 from service.control import forecast as fc
 from service.control import mpc, rules
-from service.ml import metrics as M
-from service.ml.data import frame_from_records
+from service.domain.frames import frame_from_columns
+from service.ml.data import NUMERIC_COLUMNS, frame_from_records
+from service.ml.mpc_planner import MpcPlanner
+from service.ml.policy import PolicyConfig, TrainedPolicy, _build_net
+from service.ml.serving import ServingPlanner
 from service.ml.train import TrainConfig, TrainedModel, train_and_evaluate
 from simulator_bridge import kpis as bridge_kpis
 from simulator_bridge.building import MAX_AIRFLOW_M3S
@@ -60,16 +63,24 @@ class MpcStudyController:
 
     # -- model ---------------------------------------------------------------------------
     def _train(self, day: date) -> None:
+        if self.first_model_day is not None:  # the KPIs so far, for a long run's progress
+            first = self.first_model_day
+            k = bridge_kpis.compute_kpis(self.readings, days=lambda d: d > first)
+            if k["days"]:
+                print(f"  so far ({k['days']} days): {k['occupied_violation_ch'] / k['days']:.2f} degC*h/day, "
+                      f"{k['cooling_energy_kwh']:.0f} kWh, mean daily peak {1000 * k['peak_cooling_kw_daily_mean']:.0f} W, "
+                      f"solve p50 {1000 * np.median(self.solve_s):.1f} ms", file=sys.stderr)
         frame = frame_from_records(self.readings)
         cfg = TrainConfig(max_train_seconds=self.args.train_seconds, seed=self.args.train_seed)
         t0 = time.monotonic()
         tm = train_and_evaluate(frame, "modnn", cfg)
-        w = tm.windows(frame, np.array([len(frame) - HORIZON - 1]))
-        self.gain = M.jacobian_dT_du(tm.model, w, tm.scalers) / 1000.0  # degC per W of heating
-        self.rec = mpc.recurrence(self.gain)
         k = rules.estimate_air_heat_capacity(frame.zone_temp_c, frame.supply_airflow_m3s, frame.hvac_power_w,
                                              supply_temp_c=SUPPLY_AIR_TEMP_C)
         self.k_air = k or self.k_air
+        pcfg = PolicyConfig(air_heat_capacity_j_m3k=self.k_air)
+        policy = TrainedPolicy(net=_build_net(tm, pcfg).eval(), model=tm, config=pcfg, history=[], evaluation={})
+        self.planner = MpcPlanner(ServingPlanner(policy))  # the decision path's MPC (the net is not used)
+        self.gain = self.planner.gain_c_per_w
         self.model = tm
         self.trainings.append({"day": day.isoformat(), "readings": len(frame), "mae": tm.metrics.get("mae_c"),
                                "seconds": time.monotonic() - t0, "k_air": self.k_air})
@@ -101,7 +112,7 @@ class MpcStudyController:
     def _mpc(self, ctx: StepContext) -> Decision:
         tm, a = self.model, self.args
         assert tm is not None and self.gain is not None
-        hist = frame_from_records(self.readings[-HIST:])
+        hist = self._history()
         pts = self.weather.forecast_points(ctx.interval_start, HORIZON)
         tout = np.array([p["outdoor_temp_c"] for p in pts])
         solar = np.array([p["solar_w_m2"] for p in pts])
@@ -111,8 +122,7 @@ class MpcStudyController:
         prob = np.nan_to_num(self._prob[slots], nan=1.0)
         price = np.array([a.peak_price if 15 <= (e - timedelta(minutes=15)).hour < 18 else 1.0 for e in ends])
         peak = price > 1.0
-        free = tm.predict(hist, outdoor_temp_c=tout, solar_w_m2=solar, occupancy=prob,
-                          hvac_power_w=np.zeros(HORIZON))
+        free = self.planner.free_response(hist, outdoor_temp_c=tout, solar_w_m2=solar, occupancy=prob)
         # Offset-free correction: the last step's one-step error, as a heat input through the model's gain.
         if a.offset_free and self.last_pred is not None and self.last_pred[0] == self.readings[-1]["timestamp"]:
             err = ctx.zone_temp_c - self.last_pred[1]
@@ -125,14 +135,10 @@ class MpcStudyController:
             prob_w = mask.astype(float)
         else:
             prob_w = np.maximum(prob, a.prob_floor)
-        problem = mpc.MpcProblem(
-            free_temp_c=free, gain_c_per_w=self.gain, zone_temp_c=ctx.zone_temp_c,
-            occupied_upper_c=np.full(HORIZON, 24.0), unoccupied_upper_c=np.full(HORIZON, 32.0),
-            occupancy_prob=prob_w, price=price, peak=peak,
-            max_cooling_w=self.k_air * MAX_AIRFLOW_M3S * (32.0 - SUPPLY_AIR_TEMP_C),
-            delivery_w_per_k=self.k_air * MAX_AIRFLOW_M3S, supply_temp_c=SUPPLY_AIR_TEMP_C,
-            lower_c=np.full(HORIZON, 20.0), gain_recurrence=self.rec,
-        )
+        problem = self.planner.problem(
+            hist, outdoor_temp_c=tout, solar_w_m2=solar, occupancy=prob_w, occupied_upper_c=24.0,
+            unoccupied_upper_c=32.0, lower_c=20.0, price=price, peak=peak, supply_temp_c=SUPPLY_AIR_TEMP_C,
+            airflow_max_m3s=MAX_AIRFLOW_M3S, air_heat_capacity_j_m3k=self.k_air, free_temp_c=free)
         plan = mpc.solve(problem, self.weights)
         self.solve_s.append(plan.solve_s)
         c0 = float(plan.cooling_w[0])
@@ -147,6 +153,12 @@ class MpcStudyController:
         self.log.append({"t": ctx.interval_start.isoformat(), "zone": ctx.zone_temp_c, "pred1": t1,
                          "plan_c0": c0, "bias_w": self.bias_w, "pred4": float(plan.temp_c[3])})
         return Decision(airflow, 24.0 if ctx.occupied else 32.0, "service-policy", "mpc")
+
+    def _history(self):
+        rows = self.readings[-HIST:]
+        secs = np.array([int(datetime.fromisoformat(r["timestamp"]).timestamp()) for r in rows])
+        cols = {c: np.array([float(r[c]) for r in rows]) for c in NUMERIC_COLUMNS}
+        return frame_from_columns(secs, self.weather.location.tzinfo, cols)
 
     def on_reading(self, reading: dict[str, Any]) -> None:
         self.readings.append(reading)

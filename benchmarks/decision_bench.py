@@ -196,6 +196,20 @@ def _pct(xs: list[float], q: float) -> float:
     return xs[min(len(xs) - 1, int(round(q * (len(xs) - 1))))]
 
 
+def _mpc_latency(http: httpx.Client, base: str, bid: str, gw: dict[str, str], at: str, requests: int) -> dict:
+    """The same decision in the building's "mpc" control mode (the exact MPC: the free response and the LP)."""
+    r = http.put(f"/v1/buildings/{bid}/control", json={"mode": "mpc", "reason": "benchmark"}, headers=ADMIN)
+    r.raise_for_status()
+    served: list[str] = []
+    dec = _latencies(base, f"/v1/buildings/{bid}/decision", {"at": at}, gw, 1, requests, served)
+    reason = http.get(f"/v1/buildings/{bid}/decision", params={"at": at}, headers=gw).json()["reason"]
+    http.put(f"/v1/buildings/{bid}/control", json={"mode": "policy", "reason": "benchmark"}, headers=ADMIN)
+    out = {"decision_p50_ms": round(statistics.median(dec), 2), "decision_p99_ms": round(_pct(dec, 0.99), 2),
+           "requests": len(dec), "fallbacks": sum(s != "policy" for s in served), "reason": reason}
+    print(f"   1 client, mpc mode: {out}", flush=True)
+    return out
+
+
 def bench(database_url: str, rows: list[dict], *, requests: int) -> dict:
     server = Server(database_url, extra_env=SERVER_ENV)
     try:
@@ -236,6 +250,7 @@ def bench(database_url: str, rows: list[dict], *, requests: int) -> dict:
                 }
                 print(f"  {clients:>2} clients: {result[f'{clients}_clients']}", flush=True)
             result["sources"] = sorted(sources)
+            result["mpc_1_client"] = _mpc_latency(http, server.base, bid, gw, at, requests)
             return result
     finally:
         server.stop()

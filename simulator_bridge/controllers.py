@@ -28,6 +28,7 @@ from typing import Any, Protocol
 
 from .building import MAX_AIRFLOW_M3S
 
+PREDICTION_LEADS = (1, 4, 16)  # steps ahead of a plan's predicted temperature kept in decisions.csv
 SOURCE_POLICY = "service-policy"
 SOURCE_SERVICE_FALLBACK = "service-fallback"
 SOURCE_LOCAL_BASELINE = "local-baseline"
@@ -69,6 +70,10 @@ class Decision:
     source: str  # one of DECISION_SOURCES
     reason: str = ""
     latency_ms: float | None = None  # service round trips of this step, if any
+    # The plan's predicted zone temperature PREDICTION_LEADS steps ahead (degC; None where the plan has
+    # none) and its planned power of this interval (W): the closed loop's prediction error, measured.
+    predicted_zone_temp_c: tuple[float | None, ...] = ()
+    planned_power_w: float | None = None
 
 
 class Controller(Protocol):

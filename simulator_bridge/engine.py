@@ -163,6 +163,8 @@ class StepRecord:
     supply_airflow_command_m3s: float
     latency_ms: float | None
     reason: str
+    predicted_zone_temp_c: tuple[float | None, ...] = ()  # Decision.predicted_zone_temp_c
+    planned_power_w: float | None = None
 
 
 @dataclass
@@ -290,6 +292,8 @@ class _Run:
                     supply_airflow_command_m3s=airflow,
                     latency_ms=decision.latency_ms,
                     reason=decision.reason,
+                    predicted_zone_temp_c=decision.predicted_zone_temp_c,
+                    planned_power_w=decision.planned_power_w,
                 )
             )
         else:

@@ -8,6 +8,8 @@ from datetime import date, datetime, time, timedelta
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from .controllers import PREDICTION_LEADS
+
 if TYPE_CHECKING:
     from .engine import SimulationResult
 
@@ -30,6 +32,10 @@ DECISION_COLUMNS = (
     "supply_airflow_command_m3s",
     "latency_ms",
     "reason",
+    # the plan's predicted zone temperature at the end of this interval, 1 h and 4 h ahead, and its
+    # planned power of this interval (the service's plans only; empty otherwise)
+    *(f"predicted_{k}_zone_temp_c" for k in PREDICTION_LEADS),
+    "planned_power_w",
 )
 STEP = timedelta(minutes=15)
 
@@ -40,6 +46,10 @@ def write_readings_csv(rows: Sequence[Mapping[str, Any]], path: Path) -> None:
         writer = csv.DictWriter(fh, fieldnames=READING_COLUMNS, extrasaction="ignore", lineterminator="\n")
         writer.writeheader()
         writer.writerows(rows)
+
+
+def _num(v: float | None) -> str | float:
+    return "" if v is None else round(v, 4)
 
 
 def write_outputs(result: SimulationResult, out_dir: Path) -> dict[str, str]:
@@ -63,6 +73,9 @@ def write_outputs(result: SimulationResult, out_dir: Path) -> dict[str, str]:
                     s.supply_airflow_command_m3s,
                     "" if s.latency_ms is None else round(s.latency_ms, 3),
                     s.reason,
+                    *(_num(s.predicted_zone_temp_c[i] if i < len(s.predicted_zone_temp_c) else None)
+                      for i in range(len(PREDICTION_LEADS))),
+                    _num(s.planned_power_w),
                 ]
             )
     cfg = result.config

@@ -39,6 +39,7 @@ import httpx
 
 from .controllers import (
     CONTROLLERS,
+    PREDICTION_LEADS,
     SOURCE_POLICY,
     SOURCE_SERVICE_FALLBACK,
     BaselineController,
@@ -302,7 +303,10 @@ class ServiceController:
                 )
         source = SOURCE_POLICY if body.get("source") == "policy" else SOURCE_SERVICE_FALLBACK
         reason = str(body.get("reason") or body.get("source") or "")
-        return Decision(airflow, setpoint, source, reason)
+        plan = body.get("plan") if isinstance(body.get("plan"), list) else []
+        predicted = tuple(_plan_value(plan, k - 1, "predicted_zone_temp_c") for k in PREDICTION_LEADS)
+        return Decision(airflow, setpoint, source, reason, predicted_zone_temp_c=predicted if plan else (),
+                        planned_power_w=_plan_value(plan, 0, "hvac_power_w"))
 
     def _maybe_wait_for_training(self, body: dict[str, Any]) -> None:
         run = body.get("training_run")
@@ -348,3 +352,11 @@ def _make_service_controller(cfg: Any) -> ServiceController:
 
 
 CONTROLLERS["service"] = _make_service_controller
+
+
+def _plan_value(plan: list[Any], i: int, key: str) -> float | None:
+    """A finite number of the plan's step ``i``, or None."""
+    if i >= len(plan) or not isinstance(plan[i], dict):
+        return None
+    v = plan[i].get(key)
+    return float(v) if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) else None

@@ -138,6 +138,16 @@ def test_fallback_source_and_utc_valid_until() -> None:
     assert (d.source, d.reason) == ("service-fallback", "no_champion")
 
 
+def test_the_plan_s_predictions_and_planned_power_are_kept() -> None:
+    plan = [{"predicted_zone_temp_c": 24.0 + 0.01 * k, "hvac_power_w": -900.0 + k} for k in range(96)]
+    plan[15]["predicted_zone_temp_c"] = None  # a step without a prediction stays empty
+    d = controller(ok_handler(plan=plan))[0].decide(ctx())
+    assert d.predicted_zone_temp_c == (24.0, 24.03, None)  # 1, 4 and 16 steps ahead
+    assert d.planned_power_w == -900.0
+    none = controller(ok_handler())[0].decide(ctx())  # a fallback has no plan
+    assert none.predicted_zone_temp_c == () and none.planned_power_w is None
+
+
 def test_rejected_readings_are_dropped_and_counted_not_resent_forever() -> None:
     def handler(request: httpx.Request) -> httpx.Response:
         if request.url.path.endswith("/readings"):
