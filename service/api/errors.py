@@ -101,6 +101,9 @@ UNAVAILABLE_WRITE_MESSAGES: dict[tuple[str, str], str] = {
     ("POST", "/v1/buildings/{building_id}/gateway-token"): _UNCONFIRMED
     + "the token may have been replaced without the new one reaching you: retry (each retry issues a "
     "new token and retires the one before; only the token of the answered request works)",
+    ("PUT", "/v1/buildings/{building_id}/control"): _UNCONFIRMED
+    + "the change may have taken effect; retrying the same request is safe (values already in force change "
+    "nothing and add no audit entry)",
     ("POST", "/v1/buildings/{building_id}/training-runs"): _UNCONFIRMED
     + "the run may have been queued: check GET .../training-runs before retrying "
     "(a retry answers 409 while it is queued or running, else queues another run)",

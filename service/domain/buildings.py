@@ -1,24 +1,33 @@
 """Buildings: creation (with its gateway token), lookup, and the settings later issues read.
 
-A building's comfort band, HVAC limits and peak window are stored flat on the
-``buildings`` row; :func:`comfort_of`, :func:`hvac_of` and :func:`peak_of` give them
-back as small frozen records for the decision and training code.
+A building's comfort band, HVAC limits, peak window and control settings are stored flat on
+the ``buildings`` row; :func:`comfort_of`, :func:`hvac_of`, :func:`peak_of` and
+:func:`control_of` give them back as small frozen records for the decision and training code.
+The control settings (the operator's trade-off between comfort, energy and peak load) are
+changed by :func:`update_control`, validated and audited like a promotion.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import logging
+import math
 import uuid
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from datetime import time
+from typing import Any
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 from sqlalchemy import bindparam, select
 from sqlalchemy.orm import Session
 
+from service.domain import registry
 from service.domain.errors import ErrorDetail, InvalidInputError, NotFoundError
 from service.domain.security import hash_token, new_gateway_token, tokens_equal
 from service.storage.models import Building
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -48,6 +57,92 @@ class PeakWindow:
     end: time = time(18, 0)
 
 
+# --- control settings (issue 17, "Operator's trade-off") -------------------------------------------
+
+CONTROL_MODES = ("policy", "mpc")  # the control-law network, or the exact MPC on the champion model
+
+# The defaults, in one place, to be changed from evidence (the closed-loop Pareto figure of
+# comfort against energy and peak load). A change here applies to buildings created afterwards;
+# a stored building keeps its values (migration 0006 filled the rows that existed before it).
+DEFAULT_CONTROL_MODE = "policy"
+DEFAULT_COMFORT_WEIGHT = 50.0  # energy-cost units per degC*h of planned violation above the band
+DEFAULT_PEAK_PRICE = 3.0  # relative energy price inside the peak window (1 outside)
+DEFAULT_DEMAND_WEIGHT = 0.0  # energy-cost units per kW of the highest planned peak-window cooling
+DEFAULT_COMFORT_MARGIN_C = 0.3  # degC below the band's upper bound the plan aims for
+
+
+@dataclass(frozen=True)
+class Bound:
+    """An inclusive range of a numeric setting; ``low_open``: the value must be strictly above ``low``."""
+
+    low: float
+    high: float
+    low_open: bool = False
+
+    def text(self) -> str:
+        """Return the range as the error messages and the API docs state it."""
+        return f"{'>' if self.low_open else '>='} {self.low:g} and <= {self.high:g}"
+
+    def contains(self, value: float) -> bool:
+        """Tell whether a finite ``value`` lies in the range."""
+        above = value > self.low if self.low_open else value >= self.low
+        return above and value <= self.high
+
+
+# The valid range of each numeric control setting (every value must also be finite).
+CONTROL_BOUNDS: dict[str, Bound] = {
+    "comfort_weight": Bound(0.0, 10_000.0, low_open=True),
+    "peak_price": Bound(1.0, 100.0),
+    "demand_weight": Bound(0.0, 10_000.0),
+    "comfort_margin_c": Bound(0.0, 2.0),
+}
+
+
+@dataclass(frozen=True)
+class ControlSettings:
+    """How the controller trades comfort against energy and peak load (the MPC's prices).
+
+    Costs are in energy-cost units: relative price x kWh of electric energy, the price being 1
+    outside the peak window and ``peak_price`` inside it. Ranges: :data:`CONTROL_BOUNDS`.
+    """
+
+    mode: str = DEFAULT_CONTROL_MODE  # CONTROL_MODES: "policy" (control-law network) | "mpc"
+    comfort_weight: float = DEFAULT_COMFORT_WEIGHT  # cost per degC*h of planned violation above the band
+    peak_price: float = DEFAULT_PEAK_PRICE  # relative energy price inside the peak window
+    demand_weight: float = DEFAULT_DEMAND_WEIGHT  # cost per kW of the highest planned peak-window cooling
+    comfort_margin_c: float = DEFAULT_COMFORT_MARGIN_C  # degC below the upper bound the plan aims for
+
+
+CONTROL_FIELDS = tuple(f.name for f in dataclasses.fields(ControlSettings))
+
+
+def control_problems(values: Mapping[str, Any], *, field_prefix: str = "") -> list[ErrorDetail]:
+    """Return what is wrong with these control settings (any subset of the fields), one detail per field."""
+    problems = []
+    for name, value in values.items():
+        field = f"{field_prefix}{name}"
+        if name not in CONTROL_FIELDS:
+            problems.append(ErrorDetail(field=field, reason="unknown field"))
+        elif name == "mode":
+            if value not in CONTROL_MODES:
+                problems.append(ErrorDetail(field=field, reason=f"must be one of {', '.join(CONTROL_MODES)}"))
+        elif isinstance(value, bool) or not isinstance(value, int | float):
+            problems.append(ErrorDetail(field=field, reason="must be a number"))
+        elif not math.isfinite(value):
+            problems.append(ErrorDetail(field=field, reason="must be a finite number"))
+        elif not CONTROL_BOUNDS[name].contains(value):
+            problems.append(ErrorDetail(field=field, reason=f"must be {CONTROL_BOUNDS[name].text()}"))
+    return problems
+
+
+def validate_control(settings: ControlSettings, *, field_prefix: str = "") -> ControlSettings:
+    """Return ``settings`` if every field is valid, else raise InvalidInputError naming each bad field."""
+    problems = control_problems(dataclasses.asdict(settings), field_prefix=field_prefix)
+    if problems:
+        raise InvalidInputError(f"{len(problems)} invalid field(s); nothing was changed", problems)
+    return settings
+
+
 def validate_timezone(name: str) -> str:
     """Return ``name`` if it is an IANA time zone zoneinfo knows, else raise ValueError."""
     try:
@@ -65,9 +160,12 @@ def create(
     comfort: ComfortBand | None = None,
     hvac: HvacLimits | None = None,
     peak: PeakWindow | None = None,
+    control: ControlSettings | None = None,
 ) -> tuple[Building, str]:
     """Create a building; return it and its gateway token (shown once, stored only as a hash)."""
     comfort, hvac, peak = comfort or ComfortBand(), hvac or HvacLimits(), peak or PeakWindow()
+    control = validate_control(control or ControlSettings(), field_prefix="control.")
+    control = dataclasses.replace(control, **{k: float(getattr(control, k)) for k in CONTROL_BOUNDS})
     try:
         validate_timezone(timezone)
     except ValueError as exc:
@@ -86,6 +184,11 @@ def create(
         hvac_airflow_max_m3s=hvac.airflow_max_m3s,
         peak_start=peak.start,
         peak_end=peak.end,
+        control_mode=control.mode,
+        control_comfort_weight=control.comfort_weight,
+        control_peak_price=control.peak_price,
+        control_demand_weight=control.demand_weight,
+        control_comfort_margin_c=control.comfort_margin_c,
         gateway_token_hash=hash_token(token),
     )
     session.add(building)
@@ -168,3 +271,59 @@ def hvac_of(building: Building) -> HvacLimits:
 def peak_of(building: Building) -> PeakWindow:
     """Return the building's peak window."""
     return PeakWindow(start=building.peak_start, end=building.peak_end)
+
+
+def control_of(building: Building) -> ControlSettings:
+    """Return the building's control settings (from the ORM object or a plain row of every column)."""
+    return ControlSettings(
+        mode=building.control_mode,
+        comfort_weight=building.control_comfort_weight,
+        peak_price=building.control_peak_price,
+        demand_weight=building.control_demand_weight,
+        comfort_margin_c=building.control_comfort_margin_c,
+    )
+
+
+def update_control(
+    session: Session, *, building_id: str, changes: Mapping[str, Any], actor: str, reason: str
+) -> ControlSettings:
+    """Change some of the building's control settings and audit it; return the settings now in force.
+
+    ``changes`` holds only the fields to change; the others keep their value. All or nothing: a bad
+    value raises InvalidInputError naming each bad field and nothing is written. The change and its
+    audit entry (action ``control_settings``, ``details`` {field: {"from", "to"}} of the fields that
+    changed) are one transaction, with the building row locked so the "from" values are the ones
+    replaced. A request that changes nothing writes nothing (no audit entry).
+    """
+    reason = reason.strip()
+    problems = control_problems(changes)
+    if not reason:
+        problems.append(ErrorDetail(field="reason", reason="must not be empty"))
+    if problems:
+        raise InvalidInputError(f"{len(problems)} invalid field(s); nothing was changed", problems)
+    building = registry.lock_building(session, building_id=building_id)
+    before = control_of(building)
+    after = dataclasses.replace(before, **{k: v if k == "mode" else float(v) for k, v in changes.items()})
+    diff = {
+        name: {"from": getattr(before, name), "to": getattr(after, name)}
+        for name in CONTROL_FIELDS
+        if getattr(before, name) != getattr(after, name)
+    }
+    if not diff:
+        session.rollback()
+        return before
+    for name, change in diff.items():
+        setattr(building, f"control_{name}", change["to"])
+    registry.audit(
+        session,
+        building_id=building_id,
+        actor=actor,
+        action="control_settings",
+        from_version=None,
+        to_version=None,
+        reason=reason,
+        details=diff,
+    )
+    session.commit()
+    logger.info("building %s: control settings %s changed by %s", building_id, diff, actor)
+    return after

@@ -266,7 +266,11 @@ def lock_building(session: Session, *, building_id: str) -> Building:
     ``FOR UPDATE``, so concurrent promotions, rollbacks and run outcomes of one building queue.
     """
     begin_write(session)
-    building = session.scalars(select(Building).where(Building.id == building_id).with_for_update()).first()
+    # populate_existing: the row as locked, not the copy an earlier read of the request (the
+    # authorisation) left in the session, so a caller that reads the building's settings sees the last ones.
+    building = session.scalars(
+        select(Building).where(Building.id == building_id).with_for_update().execution_options(populate_existing=True)
+    ).first()
     if building is None:
         raise NotFoundError(f"building {building_id!r} not found")
     return building
@@ -282,8 +286,9 @@ def audit(
     to_version: int | None,
     reason: str,
     at: datetime | None = None,
+    details: dict[str, Any] | None = None,
 ) -> ModelAuditEntry:
-    """Append one entry to the audit log (flushed, not committed)."""
+    """Append one entry to the audit log (flushed, not committed); ``details``: what changed, as JSON."""
     entry = ModelAuditEntry(
         building_id=building_id,
         at=at or utcnow(),
@@ -292,6 +297,7 @@ def audit(
         from_version=from_version,
         to_version=to_version,
         reason=reason,
+        details=details,
     )
     session.add(entry)
     session.flush()

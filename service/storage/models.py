@@ -44,6 +44,13 @@ class Building(Base):
     hvac_airflow_max_m3s: Mapped[float] = mapped_column(Double)
     peak_start: Mapped[time] = mapped_column(Time)  # local wall-clock time in the building's zone
     peak_end: Mapped[time] = mapped_column(Time)
+    # Control settings (service.domain.buildings.ControlSettings: meaning, ranges and defaults; the
+    # domain writes every column, the server defaults only filled the rows that predate migration 0006).
+    control_mode: Mapped[str] = mapped_column(String(16))  # "policy" | "mpc"
+    control_comfort_weight: Mapped[float] = mapped_column(Double)  # cost per degC*h above the band
+    control_peak_price: Mapped[float] = mapped_column(Double)  # relative energy price in the peak window
+    control_demand_weight: Mapped[float] = mapped_column(Double)  # cost per kW of peak-window cooling
+    control_comfort_margin_c: Mapped[float] = mapped_column(Double)  # degC below the upper bound aimed for
     # sha256 hex of the gateway token; the token itself is shown once at creation and never stored.
     gateway_token_hash: Mapped[str] = mapped_column(String(64), unique=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
@@ -140,7 +147,7 @@ RUN_STATUSES = ("queued", "running", "succeeded", "failed")
 ACTIVE_RUN_STATUSES = ("queued", "running")
 RUN_TRIGGERS = ("manual", "schedule", "data")
 VERSION_STATUSES = ("candidate", "rejected", "champion", "retired")
-AUDIT_ACTIONS = ("promote", "force_promote", "auto_promote", "rollback", "reject", "prune")
+AUDIT_ACTIONS = ("promote", "force_promote", "auto_promote", "rollback", "reject", "prune", "control_settings")
 
 _ACTIVE_RUN_WHERE = text("status IN ('queued', 'running')")
 _CHAMPION_WHERE = text("status = 'champion'")
@@ -237,7 +244,8 @@ class ModelVersion(Base):
 
 
 class ModelAuditEntry(Base):
-    """One entry of a building's model audit log: who changed the champion (or rejected a version), when, why."""
+    """One entry of a building's audit log: who changed the champion (or rejected a version), or the
+    building's control settings (action ``control_settings``, the changes in ``details``), when, why."""
 
     __tablename__ = "model_audit_log"
     __table_args__ = (Index("ix_model_audit_log_building_id_id", "building_id", "id"),)
@@ -250,3 +258,5 @@ class ModelAuditEntry(Base):
     from_version: Mapped[int | None] = mapped_column(Integer, nullable=True)  # champion before
     to_version: Mapped[int | None] = mapped_column(Integer, nullable=True)  # champion after (or rejected); None for prune
     reason: Mapped[str] = mapped_column(Text, default="")
+    # What changed, for actions that are not version moves: control_settings {field: {"from", "to"}}.
+    details: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)

@@ -14,6 +14,7 @@ import pytest
 from sqlalchemy.orm import Session
 
 from service.dashboard.views import bucket_seconds
+from service.domain import buildings
 from service.storage.models import Decision, ModelVersion
 from tests.conftest import T0, readings_series
 
@@ -99,6 +100,18 @@ def test_the_script_fetches_nothing_from_elsewhere_and_keeps_the_token_in_sessio
     assert "sessionStorage" in js and "localStorage" not in js
     assert "Authorization: `Bearer ${token}`" in js
     assert ".innerHTML" not in js and "insertAdjacentHTML" not in js  # data goes in as text only
+
+
+def test_the_control_settings_dialog_has_every_setting_and_leaves_validation_to_the_service(client) -> None:  # type: ignore[no-untyped-def]
+    html = client.get("/dashboard").text
+    form = re.search(r'<form id="control-form"[^>]*>', html)
+    assert form is not None and "novalidate" in form.group(0)  # the service's 422 is what the operator sees
+    for name in buildings.CONTROL_FIELDS:
+        assert re.search(rf'<(input|select) id="control-{name}"', html), f"no dashboard input for {name}"
+    options = re.findall(r'<option value="([a-z]+)">', html[html.index('id="control-mode"'):])
+    assert tuple(options[: len(buildings.CONTROL_MODES)]) == buildings.CONTROL_MODES
+    js = client.get("/dashboard/assets/dashboard.js").text
+    assert "/control`" in js and "method: 'PUT'" in js and "d.field}: ${d.reason}" in js
 
 
 def test_plotly_is_served_gzipped_and_cacheable(client) -> None:  # type: ignore[no-untyped-def]

@@ -2,18 +2,21 @@
 
 from __future__ import annotations
 
-from datetime import UTC, datetime, timedelta
+import uuid
+from datetime import UTC, datetime, time, timedelta
 from pathlib import Path
 
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
-from sqlalchemy import insert, inspect, select
+from sqlalchemy import func, insert, inspect, select
+from sqlalchemy.orm import Session
 
-from service.domain import buildings, forecasts
+from service.domain import buildings, forecasts, registry
+from service.domain.security import hash_token
 from service.storage import migrate
 from service.storage.base import Base
 from service.storage.db import make_engine, make_sessionmaker
-from service.storage.models import ForecastLatest, ForecastPoint
+from service.storage.models import Building, ForecastLatest, ForecastPoint, ModelAuditEntry, Reading
 
 
 def test_migrations_package_is_found_by_importlib() -> None:
@@ -64,6 +67,20 @@ def test_constraint_names_follow_the_naming_convention(engine) -> None:  # type:
     assert "uq_buildings_gateway_token_hash" in uniques
 
 
+def _old_buildings(session: Session, names: list[str], created_at: datetime) -> list[str]:
+    """Insert buildings as a revision before 0006 stores them (the model's Building has newer columns); return their ids."""
+    rows = [
+        {"id": str(uuid.uuid4()), "name": n, "timezone": "UTC", "comfort_occupied_lower_c": 18.0,
+         "comfort_occupied_upper_c": 24.0, "comfort_unoccupied_lower_c": 18.0, "comfort_unoccupied_upper_c": 32.0,
+         "hvac_supply_air_temp_c": 13.0, "hvac_airflow_min_m3s": 0.0, "hvac_airflow_max_m3s": 0.16,
+         "peak_start": time(15), "peak_end": time(18),
+         "gateway_token_hash": hash_token(f"token of {n}"), "created_at": created_at}
+        for n in names
+    ]
+    session.execute(insert(Building.__table__), rows)
+    return [r["id"] for r in rows]
+
+
 def _winners(session, building_id: str, start: datetime, end: datetime) -> list[tuple]:  # type: ignore[no-untyped-def]
     return [(p.ts, p.issued_at, p.outdoor_temp_c, p.solar_w_m2)
             for p in forecasts.get_forecast(session, building_id=building_id, start=start, end=end)]
@@ -86,7 +103,7 @@ def test_0004_backfills_forecast_latest_with_the_winners_and_goes_down_again(fre
     engine = make_engine(fresh_db_url)
     try:
         with make_sessionmaker(engine)() as session:
-            ids = [buildings.create(session, name=n, timezone="UTC")[0].id for n in ("a", "b")]
+            ids = _old_buildings(session, ["a", "b"], t0)
             rows = []
             for b, building_id in enumerate(ids):
                 # issues at hours 3, 0, 2, 1 (posted out of order), each 8 h from its hour, values per issue
@@ -121,5 +138,60 @@ def test_0004_backfills_forecast_latest_with_the_winners_and_goes_down_again(fre
         with make_sessionmaker(engine)() as session:
             for building_id in ids:
                 assert _latest(session, building_id) == _winners(session, building_id, t0, end)
+    finally:
+        engine.dispose()
+
+
+CONTROL_COLUMNS = {"control_mode", "control_comfort_weight", "control_peak_price", "control_demand_weight",
+                   "control_comfort_margin_c"}
+
+
+def test_0006_gives_existing_buildings_the_default_control_settings_and_goes_down_without_losing_data(
+    fresh_db_url: str,
+) -> None:
+    """Buildings stored before 0006 get the default settings (server defaults); the old audit entries have no
+    details. The downgrade drops the columns only: the buildings, their readings (which a copy of the
+    buildings table would cascade away on SQLite) and the audit log stay; the upgrade after it defaults again."""
+    t0 = datetime(2024, 6, 1, tzinfo=UTC)
+    migrate.upgrade(fresh_db_url, "0005")
+    engine = make_engine(fresh_db_url)
+
+    def count(table: object) -> int:
+        with engine.connect() as conn:
+            return int(conn.execute(select(func.count()).select_from(table)).scalar_one())  # type: ignore[arg-type]
+
+    try:
+        with make_sessionmaker(engine)() as session:
+            ids = _old_buildings(session, ["a", "b"], t0)
+            session.execute(insert(Reading.__table__), [
+                {"building_id": i, "ts": t0 + timedelta(minutes=15 * k), "zone_temp_c": 23.0, "outdoor_temp_c": 30.0,
+                 "solar_w_m2": 500.0, "occupancy": 1.0, "hvac_power_w": -1000.0, "supply_airflow_m3s": 0.05,
+                 "created_at": t0, "updated_at": t0} for i in ids for k in range(8)])
+            session.execute(insert(ModelAuditEntry.__table__), [
+                {"building_id": ids[0], "at": t0, "actor": "admin", "action": "rollback", "from_version": 2,
+                 "to_version": 1, "reason": "before 0006"}])
+            session.commit()
+        assert not CONTROL_COLUMNS & {c["name"] for c in inspect(engine).get_columns("buildings")}
+
+        migrate.upgrade(fresh_db_url)
+        with make_sessionmaker(engine)() as session:
+            for building_id in ids:
+                assert buildings.control_of(buildings.get(session, building_id=building_id)) == buildings.ControlSettings()
+            (old,) = registry.get_audit(session, building_id=ids[0])
+            assert (old.action, old.reason, old.details) == ("rollback", "before 0006", None)
+            buildings.update_control(
+                session, building_id=ids[0], changes={"mode": "mpc", "comfort_weight": 90}, actor="admin", reason="r"
+            )
+
+        migrate.downgrade(fresh_db_url, "0005")
+        insp = inspect(engine)
+        assert not CONTROL_COLUMNS & {c["name"] for c in insp.get_columns("buildings")}
+        assert "details" not in {c["name"] for c in insp.get_columns("model_audit_log")}
+        assert (count(Building.__table__), count(Reading.__table__), count(ModelAuditEntry.__table__)) == (2, 16, 2)
+
+        migrate.upgrade(fresh_db_url)
+        with make_sessionmaker(engine)() as session:
+            changed = buildings.get(session, building_id=ids[0])
+            assert buildings.control_of(changed) == buildings.ControlSettings()  # the settings went with the columns
     finally:
         engine.dispose()

@@ -12,6 +12,8 @@ from service.api.schemas.buildings import (
     BuildingCreated,
     BuildingPublic,
     BuildingsPublic,
+    ControlSettingsPublic,
+    ControlUpdate,
     GatewayTokenRotated,
 )
 from service.api.schemas.errors import error_responses
@@ -35,6 +37,7 @@ def create_building(body: BuildingCreate, _admin: AdminDep, session: SessionDep)
         comfort=body.comfort_band(),
         hvac=body.hvac_limits(),
         peak=body.peak_window(),
+        control=body.control_settings(),
     )
     return BuildingCreated.from_model_and_token(building, token)
 
@@ -71,3 +74,27 @@ def rotate_gateway_token(building_id: str, _admin: AdminDep, session: SessionDep
     on; the new one is in this response only."""
     token = buildings.rotate_gateway_token(session, building_id=building_id)
     return GatewayTokenRotated(building_id=building_id, gateway_token=token)
+
+
+@router.get(
+    "/{building_id}/control", response_model=ControlSettingsPublic, responses=error_responses(401, 403, 404, 503)
+)
+def get_control(building: BuildingAccessDep, _admin: AdminDep) -> ControlSettingsPublic:
+    """Retrieve the building's control settings (admin)."""
+    return ControlSettingsPublic.from_domain(buildings.control_of(building))
+
+
+@router.put(
+    "/{building_id}/control",
+    response_model=ControlSettingsPublic,
+    responses=error_responses(401, 403, 404, 422, 503),
+)
+def update_control(
+    building: BuildingAccessDep, admin: AdminDep, body: ControlUpdate, session: SessionDep
+) -> ControlSettingsPublic:
+    """Change some of the building's control settings (admin), audited with the reason; the fields left
+    out keep their value. A bad value answers 422 naming the field, and nothing is changed."""
+    control = buildings.update_control(
+        session, building_id=building.id, changes=body.changes(), actor=admin.actor, reason=body.reason
+    )
+    return ControlSettingsPublic.from_domain(control)

@@ -1,7 +1,8 @@
-"""Buildings: comfort band, HVAC limits, peak window; the gateway token appears only at creation."""
+"""Buildings: comfort band, HVAC limits, peak window, control settings; the gateway token appears only at creation."""
 
 from __future__ import annotations
 
+import dataclasses
 from datetime import datetime, time
 from typing import Annotated, Any
 
@@ -83,6 +84,86 @@ class PeakWindowSettings(BaseModel):
         return value.strftime("%H:%M")
 
 
+# The control settings' types say "a finite JSON number" (or text for the mode); their ranges are the
+# domain's (buildings.CONTROL_BOUNDS), checked by it, so a bad value gets the same 422 over the API
+# and from Python callers, and the numbers live in one place.
+_CONTROL_MEANING = {
+    "comfort_weight": "cost per degC*h of planned comfort violation above the band, in energy-cost units "
+    "(relative price x kWh electric)",
+    "peak_price": "relative energy price inside the peak window (1 outside)",
+    "demand_weight": "cost per kW of the highest planned cooling inside the peak window (a demand charge)",
+    "comfort_margin_c": "degC below the comfort band's upper bound that the plan aims for (model and forecast error)",
+}
+_MODE_DOC = 'how decisions are planned: "policy" (the control-law network) or "mpc" (exact MPC on the champion model)'
+
+
+def _control_number(name: str, example: float) -> Any:
+    return Annotated[
+        float,
+        Field(
+            strict=True,  # no "50" strings or booleans; ints are fine
+            allow_inf_nan=False,
+            description=f"{_CONTROL_MEANING[name]}; {domain.CONTROL_BOUNDS[name].text()}",
+            examples=[example],
+        ),
+    ]
+
+
+ComfortWeight = _control_number("comfort_weight", domain.DEFAULT_COMFORT_WEIGHT)
+PeakPrice = _control_number("peak_price", domain.DEFAULT_PEAK_PRICE)
+DemandWeight = _control_number("demand_weight", domain.DEFAULT_DEMAND_WEIGHT)
+ComfortMargin = _control_number("comfort_margin_c", domain.DEFAULT_COMFORT_MARGIN_C)
+Mode = Annotated[str, Field(strict=True, description=_MODE_DOC, examples=list(domain.CONTROL_MODES))]
+
+
+class ControlSettingsPublic(BaseModel):
+    """How the controller trades comfort against energy and peak load (the MPC's prices)."""
+
+    mode: Mode
+    comfort_weight: ComfortWeight
+    peak_price: PeakPrice
+    demand_weight: DemandWeight
+    comfort_margin_c: ComfortMargin
+
+    @classmethod
+    def from_domain(cls, control: domain.ControlSettings) -> ControlSettingsPublic:
+        """Build the public view of the domain record."""
+        return cls(**dataclasses.asdict(control))
+
+
+class ControlSettingsCreate(ControlSettingsPublic):
+    """A new building's control settings; each field defaults to the service's default."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    mode: Mode = domain.DEFAULT_CONTROL_MODE
+    comfort_weight: ComfortWeight = domain.DEFAULT_COMFORT_WEIGHT
+    peak_price: PeakPrice = domain.DEFAULT_PEAK_PRICE
+    demand_weight: DemandWeight = domain.DEFAULT_DEMAND_WEIGHT
+    comfort_margin_c: ComfortMargin = domain.DEFAULT_COMFORT_MARGIN_C
+
+
+class ControlUpdate(BaseModel):
+    """A change of some control settings and why (goes into the audit log); a field left out keeps its value."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"comfort_weight": 80, "peak_price": 4, "reason": "tenants complained at 17:00"}]},
+    )
+
+    # A field given as null is refused by the domain like any bad value; left out, it is kept.
+    mode: Mode | None = None
+    comfort_weight: ComfortWeight | None = None
+    peak_price: PeakPrice | None = None
+    demand_weight: DemandWeight | None = None
+    comfort_margin_c: ComfortMargin | None = None
+    reason: str = Field(max_length=2000, description="why; required, goes into the audit log")
+
+    def changes(self) -> dict[str, Any]:
+        """Return the settings the request gives (not the reason), by name."""
+        return {k: v for k, v in self.model_dump(exclude_unset=True).items() if k != "reason"}
+
+
 class BuildingBase(BaseModel):
     """What identifies a building to people and places it in time."""
 
@@ -110,6 +191,7 @@ class BuildingCreate(BuildingBase):
                     "comfort": {"occupied_upper_c": 24, "unoccupied_upper_c": 32, "occupied_lower_c": 18},
                     "hvac": {"supply_air_temp_c": 13, "airflow_min_m3s": 0, "airflow_max_m3s": 0.16},
                     "peak": {"start": "15:00", "end": "18:00"},
+                    "control": {"mode": "policy", "comfort_weight": 50, "peak_price": 3},
                 }
             ]
         },
@@ -118,6 +200,7 @@ class BuildingCreate(BuildingBase):
     comfort: ComfortSettings = Field(default_factory=ComfortSettings)
     hvac: HvacSettings = Field(default_factory=HvacSettings)
     peak: PeakWindowSettings = Field(default_factory=PeakWindowSettings)
+    control: ControlSettingsCreate = Field(default_factory=ControlSettingsCreate)
 
     def comfort_band(self) -> domain.ComfortBand:
         """Return the comfort block as the domain record."""
@@ -131,6 +214,10 @@ class BuildingCreate(BuildingBase):
         """Return the peak block as the domain record."""
         return domain.PeakWindow(start=self.peak.start, end=self.peak.end)
 
+    def control_settings(self) -> domain.ControlSettings:
+        """Return the control block as the domain record (validated by the domain)."""
+        return domain.ControlSettings(**self.control.model_dump())
+
 
 class BuildingPublic(BuildingBase):
     """A building as the API shows it."""
@@ -139,6 +226,7 @@ class BuildingPublic(BuildingBase):
     comfort: ComfortSettings
     hvac: HvacSettings
     peak: PeakWindowSettings
+    control: ControlSettingsPublic
     created_at: datetime
 
     @classmethod
@@ -179,5 +267,6 @@ def _public_fields(building: Building) -> dict[str, Any]:
         "comfort": ComfortSettings(**domain.comfort_of(building).__dict__),
         "hvac": HvacSettings(**domain.hvac_of(building).__dict__),
         "peak": PeakWindowSettings(start=building.peak_start, end=building.peak_end),
+        "control": ControlSettingsPublic.from_domain(domain.control_of(building)),
         "created_at": building.created_at,
     }

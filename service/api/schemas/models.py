@@ -125,15 +125,23 @@ class RollbackRequest(BaseModel):
 
 
 class AuditEntryPublic(BaseModel):
-    """One audit entry: who did what to the champion, when, from which version to which, and why."""
+    """One audit entry: who did what to the champion (or to the control settings), when, from what to what, and why."""
 
     id: int
     at: datetime
     actor: str = Field(examples=["admin"])
-    action: str = Field(examples=["promote"], description="promote, force_promote, auto_promote, rollback, reject, prune")
+    action: str = Field(
+        examples=["promote"],
+        description="promote, force_promote, auto_promote, rollback, reject, prune, control_settings",
+    )
     from_version: int | None
     to_version: int | None
     reason: str
+    details: dict[str, Any] | None = Field(
+        default=None,
+        description='what changed, for control_settings: {field: {"from": old, "to": new}}; null otherwise',
+        examples=[{"comfort_weight": {"from": 50.0, "to": 80.0}}],
+    )
 
     @classmethod
     def from_model(cls, entry: ModelAuditEntry) -> AuditEntryPublic:
@@ -146,6 +154,7 @@ class AuditEntryPublic(BaseModel):
             from_version=entry.from_version,
             to_version=entry.to_version,
             reason=entry.reason,
+            details=entry.details,
         )
 
 

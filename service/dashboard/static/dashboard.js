@@ -2,7 +2,7 @@
  *
  * Routes (in the URL fragment, never a token):
  *   #/                               buildings overview
- *   #/buildings/<id>?start=&end=     one building: readings/decisions charts, models, audit log
+ *   #/buildings/<id>?start=&end=     one building: control settings, readings/decisions charts, models, audit log
  *   #/buildings/<id>/models/<v>?window=   one model version: predictions, Jacobian, MMD, training curves
  *
  * The admin token is typed into the sign-in form, kept in sessionStorage (this tab only) and
@@ -102,7 +102,9 @@
   // --- API -----------------------------------------------------------------------------------
 
   class ApiError extends Error {
-    constructor(status, code, message) { super(message); this.status = status; this.code = code; }
+    constructor(status, code, message, details = []) {
+      super(message); this.status = status; this.code = code; this.details = details;
+    }
   }
 
   async function api(path, { method = 'GET', body } = {}) {
@@ -118,7 +120,8 @@
     try { data = await res.json(); } catch (e) { data = null; }
     if (!res.ok) {
       const err = (data && data.error) || {};
-      throw new ApiError(res.status, err.code || 'http_error', err.message || `HTTP ${res.status}`);
+      throw new ApiError(res.status, err.code || 'http_error', err.message || `HTTP ${res.status}`,
+        Array.isArray(err.details) ? err.details : []);
     }
     return data;
   }
@@ -330,7 +333,7 @@
     const [powerCard, powerDiv] = chartCard('chart-power', 'HVAC power (− = cooling)');
     const [outCard, outDiv] = chartCard('chart-outdoor', 'Outdoor temperature and solar', { wide: true });
     const charts = el('div', { class: 'charts' }, tempCard, airCard, powerCard, outCard);
-    main.replaceChildren(header, periodCard, charts,
+    main.replaceChildren(header, controlCard(building), periodCard, charts,
       modelsCard(building, models), auditCard(building, audit));
     drawBuildingCharts(series, tz, { tempDiv, airDiv, powerDiv, outDiv });
   }
@@ -438,6 +441,98 @@
         el('tbody', {}, rows))));
   }
 
+  // --- control settings -------------------------------------------------------------------------
+
+  // [field, label, meaning] of the numeric settings (ranges: the service's, shown in the dialog)
+  const CONTROL_FIELDS = [
+    ['comfort_weight', 'Comfort weight', 'cost per °C·h of planned comfort violation above the band'],
+    ['peak_price', 'Peak price', 'relative energy price inside the peak window (1 outside)'],
+    ['demand_weight', 'Demand weight', 'cost per kW of the highest planned cooling inside the peak window'],
+    ['comfort_margin_c', 'Comfort margin °C', 'degrees below the band\'s upper bound the plan aims for'],
+  ];
+  const fmtSetting = (x) => (typeof x === 'number' ? String(Number(x.toPrecision(6))) : String(x));
+
+  function controlCard(building) {
+    const c = building.control;
+    if (!c) return card(el('h2', { text: 'Control settings' }), el('p', { class: 'notice', text: 'Control settings are not available on this service.' }));
+    return card(
+      el('div', { class: 'head' }, el('h2', { text: 'Control settings' }), el('span', { class: 'spacer' }),
+        el('button', { type: 'button', id: 'control-edit', onclick: () => doEditControl(building) }, 'Change')),
+      el('ul', { class: 'facts', id: 'control' },
+        el('li', { 'data-field': 'mode', title: 'policy: the control-law network; mpc: exact MPC on the champion model' },
+          'Mode ', el('b', { text: c.mode })),
+        CONTROL_FIELDS.map(([k, label, meaning]) => el('li', { 'data-field': k, title: meaning }, `${label} `, el('b', { text: fmtSetting(c[k]) })))),
+      el('p', { class: 'caption muted', text: 'Costs in energy-cost units (relative price × kWh electric). Every change is audited.' }));
+  }
+
+  /** The control settings dialog: send the fields that changed and a reason; show the service's 422. */
+  function doEditControl(building) {
+    const c = building.control;
+    const dialog = document.getElementById('control-dialog');
+    const form = document.getElementById('control-form');
+    const cancel = document.getElementById('control-cancel');
+    const ok = document.getElementById('control-ok');
+    const error = document.getElementById('control-error');
+    const reason = document.getElementById('control-reason');
+    const inputs = { mode: document.getElementById('control-mode') };
+    for (const [k] of CONTROL_FIELDS) inputs[k] = document.getElementById(`control-${k}`);
+    for (const [k, input] of Object.entries(inputs)) { input.value = String(c[k]); input.removeAttribute('aria-invalid'); }
+    reason.value = '';
+    reason.removeAttribute('aria-invalid');
+    error.textContent = '';
+    ok.disabled = false;
+    const cleanup = () => {
+      form.removeEventListener('submit', onSubmit);
+      cancel.removeEventListener('click', onCancel);
+      dialog.removeEventListener('cancel', onCancel);
+      if (dialog.open) dialog.close();
+    };
+    const onCancel = (ev) => { ev.preventDefault(); cleanup(); };
+    const onSubmit = async (ev) => {
+      ev.preventDefault();
+      const changes = {};
+      if (inputs.mode.value !== c.mode) changes.mode = inputs.mode.value;
+      for (const [k] of CONTROL_FIELDS) {
+        const raw = inputs[k].value.trim();
+        const value = raw === '' ? null : Number(raw); // an emptied (or unreadable) number: the service says why
+        if (value !== c[k]) changes[k] = value;
+      }
+      if (Object.keys(changes).length === 0) { error.textContent = 'Nothing changed.'; return; }
+      ok.disabled = true;
+      error.textContent = '';
+      for (const input of [...Object.values(inputs), reason]) input.removeAttribute('aria-invalid');
+      try {
+        await api(`/v1/buildings/${encodeURIComponent(building.id)}/control`,
+          { method: 'PUT', body: { ...changes, reason: reason.value.trim() } });
+      } catch (e) {
+        ok.disabled = false;
+        const bad = (e.details || []).filter((d) => d.field);
+        error.textContent = bad.length ? bad.map((d) => `${d.field}: ${d.reason}`).join('; ') : e.message;
+        for (const d of bad) {
+          const input = d.field === 'reason' ? reason : inputs[d.field];
+          if (input) input.setAttribute('aria-invalid', 'true');
+        }
+        return;
+      }
+      cleanup();
+      route();
+    };
+    form.addEventListener('submit', onSubmit);
+    cancel.addEventListener('click', onCancel);
+    dialog.addEventListener('cancel', onCancel);
+    dialog.showModal();
+    inputs.mode.focus();
+  }
+
+  /** The From / To cells of an audit entry: versions, or the changed control settings. */
+  function auditChange(a, side) {
+    if (a.details && a.action === 'control_settings') {
+      return Object.entries(a.details).map(([k, v]) => `${k} ${fmtSetting(v[side])}`).join(', ');
+    }
+    const v = side === 'from' ? a.from_version : a.to_version;
+    return v === null || v === undefined ? '–' : `v${v}`;
+  }
+
   function auditCard(building, audit) {
     const wall = localizer(building.timezone);
     const list = audit && (audit.entries || audit.audit || (Array.isArray(audit) ? audit : null));
@@ -445,8 +540,8 @@
     const rows = list.map((a) => el('tr', {},
       el('td', { class: 'nowrap', text: a.at ? wall(a.at).slice(0, 16) : '–' }),
       el('td', { text: a.action }), el('td', { text: a.actor }),
-      el('td', { class: 'num', text: a.from_version === null || a.from_version === undefined ? '–' : `v${a.from_version}` }),
-      el('td', { class: 'num', text: a.to_version === null || a.to_version === undefined ? '–' : `v${a.to_version}` }),
+      el('td', { class: 'num', text: auditChange(a, 'from') }),
+      el('td', { class: 'num', text: auditChange(a, 'to') }),
       el('td', { class: 'reason', text: a.reason || '' })));
     return card(el('h2', { text: 'Audit log' }),
       list.length === 0 ? el('p', { class: 'muted', text: 'No entries yet.' }) : tableWrap(el('table', { id: 'audit' },
