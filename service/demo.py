@@ -189,6 +189,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     # not cut its training short and change the result (a 90-day run takes ~10-30 s).
     parser.add_argument("--policy-max-seconds", type=float, default=90.0,
                         help="control-law training wall-time guard per run, s (default 90)")
+    parser.add_argument("--control-mode", choices=("policy", "mpc"), default=None,
+                        help="the building's control mode (default: the service's default for a new building)")
     parser.add_argument("--port", type=int, default=0, help="service port (default: a free one)")
     parser.add_argument("--no-report-figures", action="store_true", help="skip the PNG figures")
 
@@ -281,6 +283,9 @@ def run(args: argparse.Namespace) -> int:
     comparison["modnn_whole_period"] = bridge_kpis.compute_kpis(ctrl_rows)
     wall_s = time.monotonic() - started
     report = _kpis_json(args, state, comparison, wall_s)
+    # What the plans predicted against what the house then did, on the compared days (decisions.csv).
+    report["closed_loop"] = bridge_kpis.prediction_errors(
+        bridge_kpis.read_readings_csv(out / "modnn" / "decisions.csv"), ctrl_rows, days=after)
     if not args.no_report_figures and first_policy:
         state["figures"]["control_day"] = _control_day_figure(base_rows, ctrl_rows, comparison, out)
         state["figures"]["control_pareto"] = _pareto_figure(report, out)
@@ -310,7 +315,11 @@ def _service_loop(args: argparse.Namespace, env: dict[str, str], admin_h: dict[s
             )
         )
         bid, token = building["id"], building["gateway_token"]
-        print(f"building {bid} ({tz_name}); service at {url}", file=sys.stderr)
+        if args.control_mode is not None:
+            _check(api.put(f"/v1/buildings/{bid}/control", json={"mode": args.control_mode, "reason": "modnn demo"},
+                           headers=admin_h))
+        mode = _check(api.get(f"/v1/buildings/{bid}/control", headers=admin_h)).get("mode")
+        print(f"building {bid} ({tz_name}, control mode {mode}); service at {url}", file=sys.stderr)
         controlled = subprocess.run(
             [
                 *_bridge_cmd(args, "service", out / "modnn"),
@@ -364,6 +373,10 @@ def _collect(api: httpx.Client, bid: str, admin_h: dict[str, str], tz: dt.tzinfo
     """Read what the service did: models, runs, decisions (all over the API)."""
     models = _check(api.get(f"/v1/buildings/{bid}/models", headers=admin_h))
     models = models.get("models", models) if isinstance(models, dict) else models
+    for m in models:  # the control law's evaluation (its optimality gap) is on the version's detail
+        detail = api.get(f"/v1/buildings/{bid}/models/{m['version']}", headers=admin_h)
+        if detail.status_code == 200:
+            m["policy_metrics"] = detail.json().get("policy_metrics")
     runs = _check(api.get(f"/v1/buildings/{bid}/training-runs", headers=admin_h))
     runs = runs.get("training_runs", runs.get("runs", runs)) if isinstance(runs, dict) else runs
     decisions: list[dict[str, Any]] = []
@@ -610,6 +623,7 @@ def _model_metrics(m: dict[str, Any] | None) -> dict[str, Any] | None:
         **(m.get("metrics") or {}),
         "gate_passed": gate.get("passed"),
         "failed_checks": [c["name"] for c in gate.get("checks", []) if not c.get("passed")],
+        "optimality_gap": (m.get("policy_metrics") or {}).get("optimality_gap"),
     }
 
 
@@ -771,6 +785,7 @@ def _report_md(args: argparse.Namespace, r: dict[str, Any], state: dict[str, Any
         "",
     ]
     lines += _control_section(r, figs)
+    lines += _closed_loop_section(r)
     lines += [
         "## Training runs",
         "",
@@ -793,6 +808,32 @@ def _report_md(args: argparse.Namespace, r: dict[str, Any], state: dict[str, Any
         if key in figs:
             lines += [f"### {title}", "", f"![{title}]({figs[key]})", ""]
     return "\n".join(lines) + "\n"
+
+
+def _closed_loop_section(r: dict[str, Any]) -> list[str]:
+    """The plans' prediction errors in the closed loop and the control law's gap to the exact MPC."""
+    cl = r.get("closed_loop") or {}
+    lines = ["## Closed loop: what the plans predicted against what the house did", "",
+             "Error = measured - predicted (positive: the house was warmer than the plan said), on the "
+             "compared days; delivery: the reading's power - the plan's power of the interval (positive: "
+             "less cooling than planned).", "", "| lead | decisions | bias | mean absolute error |",
+             "| --- | --- | --- | --- |"]
+    for key, label in (("lead_1", "15 min"), ("lead_4", "1 h"), ("lead_16", "4 h")):
+        e = cl.get(key) or {}
+        lines.append(f"| {label} | {e.get('n', 0)} | {_fmt(e.get('bias_c'), 3)} degC | {_fmt(e.get('mae_c'), 3)} degC |")
+    d = cl.get("delivery") or {}
+    lines.append(f"| delivered power | {d.get('n', 0)} | {_fmt(d.get('bias_w'), 0)} W | {_fmt(d.get('mae_w'), 0)} W |")
+    gaps = [(v["version"], v["optimality_gap"]) for v in r["models"]["versions"]
+            if (v.get("optimality_gap") or {}).get("windows")]
+    if gaps:
+        lines += ["", "The control law's plans against the exact MPC on the same frozen model (test days of each "
+                  "version; objective ratio policy / optimum; LP solve time):", "",
+                  "| version | windows | ratio median | ratio p90 | solve ms median | solve ms p99 |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        for version, g in gaps:
+            lines.append(f"| {version} | {g['windows']} | {_fmt(g.get('ratio_median'))} | {_fmt(g.get('ratio_p90'))} | "
+                         f"{_fmt(g.get('solve_ms_median'), 1)} | {_fmt(g.get('solve_ms_p99'), 1)} |")
+    return [*lines, ""]
 
 
 def control_rows(r: dict[str, Any]) -> list[tuple[str, str, dict[str, Any]]]:

@@ -142,3 +142,43 @@ def read_readings_csv(path: Any) -> list[dict[str, str]]:
 
     with open(path, newline="") as fh:
         return list(csv.DictReader(fh))
+
+
+def prediction_errors(
+    decisions: Iterable[Mapping[str, Any]],
+    readings: Iterable[Mapping[str, Any]],
+    *,
+    days: Collection[date] | Callable[[date], bool] | None = None,
+    leads: Sequence[int] = (1, 4, 16),
+) -> dict[str, Any]:
+    """The closed loop's prediction and delivery errors of the service's plans (decisions.csv rows).
+
+    For each lead k: the plan's predicted zone temperature k steps ahead against the reading of that
+    time (error = measured - predicted: positive = the house was warmer than planned), mean (the bias)
+    and mean absolute. And the planned power of each interval against the power the reading says was
+    delivered (positive error = less cooling than planned).
+    """
+    keep = _day_filter(days)
+    measured = {_timestamp(r["timestamp"]): float(r["zone_temp_c"]) for r in readings}
+    delivered = {_timestamp(r["timestamp"]): float(r["hvac_power_w"]) for r in readings}
+    errors: dict[int, list[float]] = {k: [] for k in leads}
+    power: list[float] = []
+    for d in decisions:
+        end = _timestamp(d["timestamp"])
+        if not keep((end - STEP).date()):
+            continue
+        for k in leads:
+            text = d.get(f"predicted_{k}_zone_temp_c")
+            actual = measured.get(end + (k - 1) * STEP)
+            if text not in (None, "") and actual is not None:
+                errors[k].append(actual - float(text))
+        planned = d.get("planned_power_w")
+        if planned not in (None, "") and end in delivered:
+            power.append(delivered[end] - float(planned))
+    out: dict[str, Any] = {}
+    for k, e in errors.items():
+        out[f"lead_{k}"] = {"n": len(e), "bias_c": round(statistics.fmean(e), 4) if e else None,
+                            "mae_c": round(statistics.fmean(abs(x) for x in e), 4) if e else None}
+    out["delivery"] = {"n": len(power), "bias_w": round(statistics.fmean(power), 1) if power else None,
+                       "mae_w": round(statistics.fmean(abs(x) for x in power), 1) if power else None}
+    return out

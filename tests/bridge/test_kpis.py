@@ -106,3 +106,27 @@ def test_arrival_temperature_and_recovery_time() -> None:
     # Arrival 18:00; the first row at or below 24.25 is the one ending 20:15 (its start 20:00 has 24).
     assert k["recovery_hours_after_arrival_mean"] == pytest.approx(2.25)
     assert compute_kpis([])["steps"] == 0
+
+
+def test_prediction_errors_of_the_closed_loop() -> None:
+    from datetime import datetime, timedelta, timezone
+
+    from simulator_bridge.kpis import prediction_errors
+
+    tz = timezone(timedelta(hours=-7))
+    t0 = datetime(2017, 7, 1, 0, 15, tzinfo=tz)
+    step = timedelta(minutes=15)
+    readings = [{"timestamp": (t0 + i * step).isoformat(), "zone_temp_c": 24.0 + 0.1 * i, "hvac_power_w": -1000.0}
+                for i in range(40)]
+    # Every plan predicts 0.05 degC per step less warming than happened (bias +0.05 k) and plans 1100 W.
+    decisions = [{"timestamp": (t0 + i * step).isoformat(),
+                  "predicted_1_zone_temp_c": 24.0 + 0.1 * i - 0.05,
+                  "predicted_4_zone_temp_c": 24.0 + 0.1 * (i + 3) - 0.2,
+                  "predicted_16_zone_temp_c": "",
+                  "planned_power_w": -1100.0} for i in range(20)]
+    e = prediction_errors(decisions, readings)
+    assert e["lead_1"] == {"n": 20, "bias_c": 0.05, "mae_c": 0.05}
+    assert e["lead_4"]["n"] == 20 and abs(e["lead_4"]["bias_c"] - 0.2) < 1e-9
+    assert e["lead_16"] == {"n": 0, "bias_c": None, "mae_c": None}
+    assert e["delivery"] == {"n": 20, "bias_w": 100.0, "mae_w": 100.0}  # 100 W less cooling than planned
+    assert prediction_errors(decisions, readings, days=lambda d: False)["lead_1"]["n"] == 0
