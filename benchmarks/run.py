@@ -179,6 +179,11 @@ def render(results: dict[str, Any], demo: tuple[float, str, int] | None) -> str:
                 row(f"| decision latency, {clients} client{'s' if clients > 1 else ''} | {label}: p50 / p99 ms "
                     f"(x /healthz p50) | {_fmt(r['decision_p50_ms'])} / {_fmt(r['decision_p99_ms'])} "
                     f"(x{_fmt(r['ratio_p50'])}{_decision_extra(r)}) |")
+        m = (dec or {}).get("mpc_1_client")
+        if m:
+            row(f"| decision latency, 1 client, building in 'mpc' mode (exact MPC: free response + LP) | {label}: "
+                f"p50 / p99 ms | {_fmt(m['decision_p50_ms'])} / {_fmt(m['decision_p99_ms'])} "
+                f"({m['fallbacks']} fallbacks of {m['requests']}) |")
     for r in results.get("training", {}).get("rows", []):
         what = f"{r['days']} days: {'ModNN' if r['kind'] == 'modnn' else r['kind'].upper()} s ({r['epochs']} epochs)"
         value = _fmt(r["seconds"])

@@ -622,6 +622,15 @@
     drawSamplePredictions(predDiv, pred, wall);
   }
 
+  // The control law's plans against the exact MPC on this frozen model (policy_metrics.optimality_gap).
+  function optimalityGap(m) {
+    const g = (m.policy_metrics || {}).optimality_gap;
+    if (!g || !g.windows) return null;
+    return el('li', { id: 'optimality-gap', title: 'objective of the control law\'s plan / the exact MPC optimum, on the test windows (1 = optimal)' },
+      'Control law vs exact MPC ', el('b', { text: `×${fmt(g.ratio_median, 2)} median, ×${fmt(g.ratio_p90, 2)} p90` }),
+      ` (${g.windows} windows; LP ${fmt(g.solve_ms_median, 1)} ms median)`);
+  }
+
   function modelSummary(building, m) {
     const checks = (m.gate && m.gate.checks) || [];
     const wall = localizer(building.timezone);
@@ -637,7 +646,8 @@
       el('ul', { class: 'facts' },
         el('li', {}, 'Created ', el('b', { text: m.created_at ? wall(m.created_at).slice(0, 16) : '–' })),
         el('li', {}, 'Data ', el('b', { text: m.data_start ? `${wall(m.data_start).slice(0, 10)} → ${wall(m.data_end).slice(0, 10)}` : '–' })),
-        METRICS.map(([k, label, digits]) => el('li', {}, `${label} `, el('b', { text: fmt((m.metrics || {})[k], digits) })))),
+        METRICS.map(([k, label, digits]) => el('li', {}, `${label} `, el('b', { text: fmt((m.metrics || {})[k], digits) }))),
+        optimalityGap(m)),
       checks.length ? tableWrap(el('table', { id: 'gate' },
         el('thead', {}, el('tr', {}, el('th', { text: 'Check' }), el('th', { class: 'num', text: 'Value' }),
           el('th', { class: 'num', text: 'Threshold' }), el('th', { text: 'Verdict' }), el('th', { text: 'Reason' }))),
