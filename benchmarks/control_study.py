@@ -57,8 +57,6 @@ class MpcStudyController:
         self.first_model_day: date | None = None
         self.log: list[dict[str, Any]] = []
         self.solve_s: list[float] = []
-        self.bias_w = 0.0
-        self.last_pred: tuple[str, float, float] | None = None  # (reading ts, predicted T at it, free T)
         self.trainings: list[dict[str, Any]] = []
 
     # -- model ---------------------------------------------------------------------------
@@ -123,20 +121,8 @@ class MpcStudyController:
         price = np.array([a.peak_price if 15 <= (e - timedelta(minutes=15)).hour < 18 else 1.0 for e in ends])
         peak = price > 1.0
         free = self.planner.free_response(hist, outdoor_temp_c=tout, solar_w_m2=solar, occupancy=prob)
-        # Offset-free correction: the last step's one-step error, as a heat input through the model's gain.
-        if a.offset_free and self.last_pred is not None and self.last_pred[0] == self.readings[-1]["timestamp"]:
-            err = ctx.zone_temp_c - self.last_pred[1]
-            self.bias_w = a.bias_filter * self.bias_w + (1 - a.bias_filter) * err / self.gain[0, 0]
-            self.bias_w = float(np.clip(self.bias_w, -a.bias_max_w, a.bias_max_w))
-        if a.offset_free:
-            free = free + self.gain @ np.full(HORIZON, self.bias_w)
-        if a.bound_mode == "mask":
-            mask = fc.occupied_mask(self._prob, slots)
-            prob_w = mask.astype(float)
-        else:
-            prob_w = np.maximum(prob, a.prob_floor)
         problem = self.planner.problem(
-            hist, outdoor_temp_c=tout, solar_w_m2=solar, occupancy=prob_w, occupied_upper_c=24.0,
+            hist, outdoor_temp_c=tout, solar_w_m2=solar, occupancy=prob, occupied_upper_c=24.0,
             unoccupied_upper_c=32.0, lower_c=20.0, price=price, peak=peak, supply_temp_c=SUPPLY_AIR_TEMP_C,
             airflow_max_m3s=MAX_AIRFLOW_M3S, air_heat_capacity_j_m3k=self.k_air, free_temp_c=free)
         plan = mpc.solve(problem, self.weights)
@@ -144,14 +130,12 @@ class MpcStudyController:
         c0 = float(plan.cooling_w[0])
         delta = ctx.zone_temp_c - SUPPLY_AIR_TEMP_C
         airflow = min(MAX_AIRFLOW_M3S, c0 / (self.k_air * delta)) if delta > 0.5 and c0 > 1.0 else 0.0
-        # The prediction of the next reading under what is applied (the step actually delivered).
+        # The prediction of the next reading under what is applied (what the airflow delivers).
         applied = np.zeros(HORIZON)
         applied[0] = -self.k_air * airflow * delta
         t1 = float(free[0] + self.gain[0, 0] * applied[0])
-        nxt = (ctx.interval_start + timedelta(minutes=15)).isoformat()
-        self.last_pred = (nxt, t1, float(free[0]))
         self.log.append({"t": ctx.interval_start.isoformat(), "zone": ctx.zone_temp_c, "pred1": t1,
-                         "plan_c0": c0, "bias_w": self.bias_w, "pred4": float(plan.temp_c[3])})
+                         "plan_c0": c0, "pred4": float(plan.temp_c[3])})
         return Decision(airflow, 24.0 if ctx.occupied else 32.0, "service-policy", "mpc")
 
     def _history(self):
@@ -181,11 +165,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--demand-weight", type=float, default=0.0)
     p.add_argument("--peak-price", type=float, default=3.0)
     p.add_argument("--margin", type=float, default=0.3)
-    p.add_argument("--offset-free", action="store_true")
-    p.add_argument("--bias-filter", type=float, default=0.7)
-    p.add_argument("--bias-max-w", type=float, default=800.0)
-    p.add_argument("--bound-mode", choices=("prob", "mask"), default="prob")
-    p.add_argument("--prob-floor", type=float, default=0.0)
     p.add_argument("--out", type=Path, default=Path("out/study"))
     a = p.parse_args(argv)
     weather = read_epw(resolve_weather(a.weather))
