@@ -25,6 +25,7 @@ from sqlalchemy.orm import Session
 from service.domain import registry
 from service.domain.errors import ErrorDetail, InvalidInputError, NotFoundError
 from service.domain.security import hash_token, new_gateway_token, tokens_equal
+from service.storage.db import begin_write
 from service.storage.models import Building
 
 logger = logging.getLogger(__name__)
@@ -202,6 +203,10 @@ def rotate_gateway_token(session: Session, *, building_id: str) -> str:
     The old token is refused from the next request on: tokens are looked up per request, nothing
     caches them. There is no overlap period: update the gateway right after.
     """
+    # A write transaction first: on SQLite a read transaction (the request's authorisation) that then
+    # writes fails at once with "database is locked" when another writer (the decision recorder) committed
+    # in between; BEGIN IMMEDIATE waits for the lock instead (the busy timeout).
+    begin_write(session)
     building = get(session, building_id=building_id)
     token = new_gateway_token()
     building.gateway_token_hash = hash_token(token)
