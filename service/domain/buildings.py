@@ -65,7 +65,7 @@ CONTROL_MODES = ("policy", "mpc")  # the control-law network, or the exact MPC o
 # The defaults, in one place, to be changed from evidence (the closed-loop Pareto figure of
 # comfort against energy and peak load). A change here applies to buildings created afterwards;
 # a stored building keeps its values (migration 0006 filled the rows that existed before it).
-DEFAULT_CONTROL_MODE = "policy"
+DEFAULT_CONTROL_MODE = "mpc"
 DEFAULT_COMFORT_WEIGHT = 50.0  # energy-cost units per degC*h of planned violation above the band
 DEFAULT_PEAK_PRICE = 3.0  # relative energy price inside the peak window (1 outside)
 DEFAULT_DEMAND_WEIGHT = 0.0  # energy-cost units per kW of the highest planned peak-window cooling

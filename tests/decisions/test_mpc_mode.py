@@ -81,10 +81,11 @@ def test_mpc_mode_serves_the_lp_optimum_within_bounds(client, make_building, app
     controller = make_controller(policy, version=5)
     assert controller.mpc_plan is not None
     seen = _serve(app, controller)
-    b = make_building()
+    b = make_building(control={"mode": "policy"})
     _post_day(client, b)
-    assert _decide(client, b)["reason"].startswith("champion v5 control law")  # the default mode
+    assert _decide(client, b)["reason"].startswith("champion v5 control law")
     assert seen["by"] == "policy"
+    assert make_building().body["control"]["mode"] == "mpc"  # the default of a new building
 
     _set_control(client, b, admin_headers, mode="mpc", comfort_weight=200.0, demand_weight=2.0, peak_price=4.0)
     body = _decide(client, b)  # the same gateway token: its building row comes from the cache

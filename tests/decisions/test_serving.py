@@ -60,7 +60,7 @@ def test_served_plan_is_the_reference_plan(client, make_building, app) -> None:
 
     controller.plan = plan
     _serve(app, controller)
-    body = _decide(client, make_building())
+    body = _decide(client, make_building(control={"mode": "policy"}))
     assert body["source"] == "policy" and body["model_version"] == 4, body["reason"]
     i = seen["inputs"]
     u_ref, t_ref = policy.plan(i.history, outdoor_temp_c=i.outdoor_temp_c, solar_w_m2=i.solar_w_m2,
@@ -76,7 +76,7 @@ def test_the_champions_air_conversion_is_used(client, make_building, app) -> Non
     controller = make_controller(_policy(air_heat_capacity_j_m3k=990.0), version=5)
     assert controller.air_heat_capacity_j_m3k == 990.0
     _serve(app, controller)
-    body = _decide(client, make_building())
+    body = _decide(client, make_building(control={"mode": "policy"}))
     first = body["plan"][0]
     # airflow = -P / (rho*cp * (T_zone - T_supply)) with the champion's rho*cp, zone 25 C, supply 13 C
     assert first["supply_airflow_m3s"] == pytest.approx(-first["hvac_power_w"] / (990.0 * 12.0))
@@ -89,7 +89,7 @@ def test_non_finite_model_output_falls_back(client, make_building, app, poison) 
     assert planner.fast
     planner.model.head_ext.bias.fill(poison)  # the loaded fast model now predicts non-finite temperatures
     _serve(app, make_controller(policy, version=6, planner=planner))
-    body = _decide(client, make_building())
+    body = _decide(client, make_building(control={"mode": "policy"}))
     assert body["source"] == "fallback"
     assert body["reason"].startswith("invalid_output"), body["reason"]
     assert 0.0 <= body["supply_airflow_m3s"] <= 0.16

@@ -15,7 +15,7 @@ from service.domain.errors import ErrorDetail, InvalidInputError
 from service.storage.db import make_sessionmaker
 from service.storage.models import ModelAuditEntry
 
-DEFAULTS = {"mode": "policy", "comfort_weight": 50.0, "peak_price": 3.0, "demand_weight": 0.0, "comfort_margin_c": 0.3}
+DEFAULTS = {"mode": "mpc", "comfort_weight": 50.0, "peak_price": 3.0, "demand_weight": 0.0, "comfort_margin_c": 0.3}
 
 
 def _audit(client, building, admin_headers) -> list[dict[str, Any]]:  # type: ignore[no-untyped-def]
@@ -77,10 +77,10 @@ def test_creation_with_a_bad_setting_creates_nothing(  # type: ignore[no-untyped
 def test_a_valid_put_changes_the_given_fields_and_audits_them(client, admin_headers, make_building) -> None:  # type: ignore[no-untyped-def]
     b = make_building()
     response = client.put(
-        b.url("/control"), json={"comfort_weight": 80, "mode": "mpc", "reason": "  tenants warm at 17:00 "}, headers=admin_headers
+        b.url("/control"), json={"comfort_weight": 80, "mode": "policy", "reason": "  tenants warm at 17:00 "}, headers=admin_headers
     )
     assert response.status_code == 200, response.text
-    changed = {**DEFAULTS, "mode": "mpc", "comfort_weight": 80.0}
+    changed = {**DEFAULTS, "mode": "policy", "comfort_weight": 80.0}
     assert response.json() == changed
     assert client.get(b.url("/control"), headers=admin_headers).json() == changed
     assert client.get(b.url(), headers=admin_headers).json()["control"] == changed
@@ -91,7 +91,7 @@ def test_a_valid_put_changes_the_given_fields_and_audits_them(client, admin_head
         "from_version": None,
         "to_version": None,
         "reason": "tenants warm at 17:00",
-        "details": {"mode": {"from": "policy", "to": "mpc"}, "comfort_weight": {"from": 50.0, "to": 80.0}},
+        "details": {"mode": {"from": "mpc", "to": "policy"}, "comfort_weight": {"from": 50.0, "to": 80.0}},
     }
 
     # Another change: the fields left out keep the values of the first; the entry names only its own.
@@ -101,7 +101,7 @@ def test_a_valid_put_changes_the_given_fields_and_audits_them(client, admin_head
     assert [e["details"] for e in log] == [entry["details"], {"peak_price": {"from": 3.0, "to": 5.5}}]
 
     # The same values again change nothing and add no entry.
-    again = client.put(b.url("/control"), json={"peak_price": 5.5, "mode": "mpc", "reason": "again"}, headers=admin_headers)
+    again = client.put(b.url("/control"), json={"peak_price": 5.5, "mode": "policy", "reason": "again"}, headers=admin_headers)
     assert again.status_code == 200 and again.json() == {**changed, "peak_price": 5.5}
     assert len(_audit(client, b, admin_headers)) == 2
 
