@@ -15,7 +15,6 @@ from typing import Any
 import numpy as np
 
 from service.control import mpc
-from service.ml import metrics as M
 from service.ml.data import ReadingsFrame, Windows, time_split, window_starts
 from service.ml.policy import TrainedPolicy, forecast_inputs, typical_occupancy
 from service.ml.serving import ServingPlanner, _random_windows
@@ -33,6 +32,19 @@ def _windows(arrays: dict[str, np.ndarray], f: int) -> Windows:
                    decision_index=np.zeros(b, dtype=np.int64))
 
 
+def impulse_gain(tm: Any, w: Windows, predict: Any = None) -> np.ndarray:
+    """dT_k / du_j (K, K), degC per W, of one window, from one batched prediction: HVAC off and a 1 kW
+    cooling impulse at each step (exact for a model affine in u; autograd's Jacobian takes K backward
+    passes, seconds on a loaded machine, while the champion loads). ``predict``: windows -> (B, K) degC,
+    by default ``tm.predict_windows``."""
+    f = w.fut_u.shape[1]
+    batch = w.take(np.zeros(f + 1, dtype=np.int64))
+    u = np.zeros((f + 1, f))
+    u[1:] = np.diag(np.full(f, tm.scalers.u(-1000.0)))
+    temp = (predict or tm.predict_windows)(batch.with_u(u))  # (K + 1, K) degC
+    return (temp[0][:, None] - temp[1:].T) / 1000.0  # column j: the response to the impulse at j
+
+
 class MpcPlanner:
     """MPC plans of one champion: the gain dT/du (K, K) degC per W once, the LP per decision."""
 
@@ -42,7 +54,8 @@ class MpcPlanner:
         self.model = tm
         h, f = planner.history_steps, planner.horizon_steps
         w = _windows(_random_windows(np.random.default_rng(1), 2, h, f), f)
-        gains = [M.jacobian_dT_du(tm.model, w, tm.scalers, index=i) / 1000.0 for i in range(2)]  # degC per W
+        # degC per W, through the fast model that serves the decisions
+        gains = [impulse_gain(tm, w.take(slice(i, i + 1)), planner.predict_windows) for i in range(2)]
         scale = float(np.max(np.abs(gains[0])))
         if not scale > 0 or float(np.max(np.abs(gains[0] - gains[1]))) > AFFINE_RTOL * scale:
             raise NotAffineError(f"the {tm.kind} model's response to the HVAC power is not affine")
@@ -103,8 +116,8 @@ def optimality_gap(tp: TrainedPolicy, frame: ReadingsFrame, weights: mpc.MpcWeig
     if len(rows) == 0:
         return out
     w = tm.windows(frame, rows)
-    gain = M.jacobian_dT_du(tm.model, w, sc, index=0) / 1000.0
-    other = M.jacobian_dT_du(tm.model, w, sc, index=len(w) - 1) / 1000.0
+    gain = impulse_gain(tm, w.take(slice(0, 1)))
+    other = impulse_gain(tm, w.take(slice(len(w) - 1, len(w))))
     scale = float(np.max(np.abs(gain)))
     if not scale > 0 or float(np.max(np.abs(gain - other))) > AFFINE_RTOL * scale:
         return {**out, "note": f"the {tm.kind} model is not affine in u: no exact MPC"}
