@@ -58,6 +58,7 @@ class MpcStudyController:
         self.log: list[dict[str, Any]] = []
         self.solve_s: list[float] = []
         self.trainings: list[dict[str, Any]] = []
+        self.failures: list[str] = []  # steps whose LP failed (the baseline decided)
 
     # -- model ---------------------------------------------------------------------------
     def _train(self, day: date) -> None:
@@ -125,7 +126,11 @@ class MpcStudyController:
             hist, outdoor_temp_c=tout, solar_w_m2=solar, occupancy=prob, occupied_upper_c=24.0,
             unoccupied_upper_c=32.0, lower_c=20.0, price=price, peak=peak, supply_temp_c=SUPPLY_AIR_TEMP_C,
             airflow_max_m3s=MAX_AIRFLOW_M3S, air_heat_capacity_j_m3k=self.k_air, free_temp_c=free)
-        plan = mpc.solve(problem, self.weights)
+        try:
+            plan = mpc.solve(problem, self.weights)
+        except mpc.MpcError as err:  # as the service does: the on-off fallback decides this step
+            self.failures.append(f"{ctx.interval_start.isoformat()}: {err}")
+            return self.baseline.decide(ctx, reason=str(err))
         self.solve_s.append(plan.solve_s)
         c0 = float(plan.cooling_w[0])
         delta = ctx.zone_temp_c - SUPPLY_AIR_TEMP_C
@@ -187,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
            "solve_ms_p50": float(np.median(solve)) if len(solve) else None,
            "solve_ms_p99": float(np.percentile(solve, 99)) if len(solve) else None,
            "one_step_error_mean_c": float(err1.mean()), "one_step_error_mae_c": float(np.abs(err1).mean()),
-           "trainings": ctrl.trainings, "wall_s": time.monotonic() - t0}
+           "trainings": ctrl.trainings, "lp_failures": ctrl.failures, "wall_s": time.monotonic() - t0}
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "result.json").write_text(json.dumps(out, indent=2, default=str))
     bridge_kpis_rows = res.readings

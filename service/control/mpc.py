@@ -246,5 +246,12 @@ def _highs(cost: np.ndarray, a: sparse.csc_matrix, row_lo: np.ndarray, row_hi: n
     h.run()
     status = h.getModelStatus()
     if status != highspy.HighsModelStatus.kOptimal:
+        # Seen once in a summer of decisions with a demand charge (status "Not Set": the simplex stopped
+        # with an error): solve again from scratch with HiGHS's own choice of solver.
+        h.clearSolver()
+        h.setOptionValue("solver", "choose")
+        h.run()
+        status = h.getModelStatus()
+    if status != highspy.HighsModelStatus.kOptimal:
         raise MpcError(f"the MPC's linear program was not solved: {h.modelStatusToString(status)}")
     return np.asarray(h.getSolution().col_value, dtype=float), float(h.getInfo().objective_function_value)
