@@ -98,10 +98,11 @@ class MpcPlanner:
 
 
 def optimality_gap(tp: TrainedPolicy, frame: ReadingsFrame, weights: mpc.MpcWeights, *, stride: int = 8,
-                   max_windows: int = 240) -> dict[str, Any]:
+                   max_windows: int = 96) -> dict[str, Any]:
     """How far the control law's plans are from the exact MPC's on the frozen model, on the test days.
 
-    At every ``stride``-th test window (the served inputs: typical-day occupancy, the price signal)
+    At every ``stride``-th test window, at most ``max_windows`` spread over the test days (a few seconds
+    of LPs per training run; the served inputs: typical-day occupancy, the price signal)
     both plans are scored by the MPC's objective (:func:`service.control.mpc.objective`, ``weights``);
     ``ratio`` = the policy's objective / the optimum's, over windows whose optimum costs anything.
     Also the LP's solve time. Empty (``windows`` 0) for a model that is not affine.
