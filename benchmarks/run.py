@@ -128,6 +128,28 @@ def demo_wall(paths: tuple[Path, ...] = DEMO_KPIS) -> tuple[float, str, int] | N
     return None
 
 
+def demo_optimality(paths: tuple[Path, ...] = DEMO_KPIS) -> dict[str, Any] | None:
+    """The control law's optimality gap against the exact MPC over the newest demo's versions (medians of
+    each version's ratio median and p90, and of the LP's solve time median and p99), if on record."""
+    for path in paths:
+        try:
+            kpis = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+        gaps = [v["optimality_gap"] for v in kpis.get("models", {}).get("versions", [])
+                if isinstance(v, dict) and (v.get("optimality_gap") or {}).get("ratio_median") is not None]
+        if gaps:
+            import statistics
+
+            def med(key: str, gaps: list[dict[str, Any]] = gaps) -> float:
+                return float(statistics.median(float(g[key]) for g in gaps))
+
+            where = str(path.relative_to(REPO) if path.is_relative_to(REPO) else path)
+            return {"versions": len(gaps), "ratio_median": med("ratio_median"), "ratio_p90": med("ratio_p90"),
+                    "solve_ms_median": med("solve_ms_median"), "solve_ms_p99": med("solve_ms_p99"), "from": where}
+    return None
+
+
 def _fmt(x: Any, digits: int = 1) -> str:
     if x is None:
         return "n/a"
@@ -202,6 +224,13 @@ def render(results: dict[str, Any], demo: tuple[float, str, int] | None) -> str:
             f"from {demo[1]}) |")
     else:
         row("| closed-loop summer through the service (`make demo`) | wall s | not measured |")
+    gap = demo_optimality()
+    if gap is not None:
+        row(f"| control law vs exact MPC on the frozen model (`make demo`, {gap['versions']} versions, test days) | "
+            f"objective ratio median / p90 (1 = optimal) | {_fmt(gap['ratio_median'], 2)} / {_fmt(gap['ratio_p90'], 2)} "
+            f"(medians over the versions; from {gap['from']}) |")
+        row(f"| exact MPC's linear program (HiGHS, 96 steps) | solve ms median / p99 | {_fmt(gap['solve_ms_median'])} / "
+            f"{_fmt(gap['solve_ms_p99'])} (during the demo's training runs) |")
     fleet = results.get("fleet")
     if fleet:
         c, lat, tr = fleet["config"], fleet["decision_latency_ms"], fleet["training_runs"]
