@@ -10,7 +10,7 @@ from sqlalchemy import bindparam, event, literal, select, union_all
 from sqlalchemy.exc import DBAPIError
 
 from service.api.errors import is_database_unavailable
-from service.domain import decisions
+from service.domain import buildings, decisions
 from service.storage.driver import DriverStatement, epoch_seconds
 from service.storage.models import ForecastLatest, Reading
 from tests.conftest import T0, readings_series
@@ -100,9 +100,13 @@ def test_read_recent_matches_the_stored_rows(client, make_building, session) -> 
     ]
     r = client.post(b.url("/forecasts"), json={"issued_at": at.isoformat(), "points": points}, headers=b.headers)
     assert r.status_code == 200, r.text
-    readings, forecast, champion, token_valid = decisions.read_recent(session, building_id=b.id, at=at)
-    assert not token_valid  # no token to check
+    readings, forecast, champion, token_valid, control = decisions.read_recent(session, building_id=b.id, at=at)
+    assert not token_valid and control is None  # no token to check, no settings read with it
     from service.domain.security import hash_token
+
+    # With the token check comes the building's control settings (a cached building row may be stale).
+    checked = decisions.read_recent(session, building_id=b.id, at=at, token_hash=hash_token(b.token))
+    assert checked.control == buildings.control_of(buildings.get(session, building_id=b.id))
 
     assert decisions.read_recent(session, building_id=b.id, at=at, token_hash=hash_token(b.token)).token_valid
     assert not decisions.read_recent(session, building_id=b.id, at=at, token_hash=hash_token("mgw_other")).token_valid

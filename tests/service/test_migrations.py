@@ -176,7 +176,9 @@ def test_0006_gives_existing_buildings_the_default_control_settings_and_goes_dow
         migrate.upgrade(fresh_db_url)
         with make_sessionmaker(engine)() as session:
             for building_id in ids:
-                assert buildings.control_of(buildings.get(session, building_id=building_id)) == buildings.ControlSettings()
+                # the settings they were served with before: the control law (mode "policy"), default weights
+                assert buildings.control_of(buildings.get(session, building_id=building_id)) == buildings.ControlSettings(
+                    mode="policy")
             (old,) = registry.get_audit(session, building_id=ids[0])
             assert (old.action, old.reason, old.details) == ("rollback", "before 0006", None)
             buildings.update_control(
@@ -192,6 +194,7 @@ def test_0006_gives_existing_buildings_the_default_control_settings_and_goes_dow
         migrate.upgrade(fresh_db_url)
         with make_sessionmaker(engine)() as session:
             changed = buildings.get(session, building_id=ids[0])
-            assert buildings.control_of(changed) == buildings.ControlSettings()  # the settings went with the columns
+            # the settings went with the columns: back to the defaults of the rows that predate 0006
+            assert buildings.control_of(changed) == buildings.ControlSettings(mode="policy")
     finally:
         engine.dispose()
