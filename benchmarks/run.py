@@ -1,7 +1,7 @@
-"""`make bench`: run the benchmark suite on this machine, write its numbers to one JSON file and the README table.
+"""`make bench`: run the benchmark suite on this machine, write its numbers to one JSON file and the table of docs/benchmarks.md.
 
-    python -m benchmarks.run --out benchmarks/results.json [--quick] [--readme README.md | --no-readme]
-    python -m benchmarks.run --render-only        # re-render the README table from an existing results JSON
+    python -m benchmarks.run --out benchmarks/results.json [--quick] [--readme docs/benchmarks.md | --no-readme]
+    python -m benchmarks.run --render-only        # re-render the table from an existing results JSON
 
 Runs, each as its own process so one cannot disturb another's memory or threads:
 - ingestion readings/s through HTTP, SQLite and Postgres (benchmarks.ingest_bench);
@@ -13,8 +13,8 @@ Runs, each as its own process so one cannot disturb another's memory or threads:
 - the fleet: 20 houses through two API replicas and two training workers on one Postgres
   (benchmarks.fleet_bench; --quick: 4 houses).
 The load average is recorded before and after each one (the machine is shared: every number is
-read beside it). The Markdown table goes into README.md between ``<!-- bench:start -->`` and
-``<!-- bench:end -->``; nothing else of the README is touched.
+read beside it). The Markdown table goes into docs/benchmarks.md between ``<!-- bench:start -->`` and
+``<!-- bench:end -->``; nothing else of the page is touched.
 """
 
 from __future__ import annotations
@@ -285,7 +285,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="benchmarks/results.json")
     ap.add_argument("--quick", action="store_true", help="fewer runs and requests, 14 days of training, 4 houses")
-    ap.add_argument("--readme", default=str(REPO / "README.md"), help="README with the bench markers")
+    ap.add_argument("--readme", default=str(REPO / "docs" / "benchmarks.md"), help="the page with the bench markers")
     ap.add_argument("--no-readme", action="store_true", help="do not touch the README")
     ap.add_argument("--render-only", action="store_true", help="render --out into the README; measure nothing")
     args = ap.parse_args(argv)

@@ -72,7 +72,7 @@ class Settings(BaseSettings):
     rate_limit_burst: int = Field(default=1000, gt=0)
 
     # --- gate (used by the training/promotion issue) --------------------------------------
-    # MMD (Gaussian kernel) upper bound: 0.12, service.ml.gate's calibration (README "Models and
+    # MMD (Gaussian kernel) upper bound: 0.12, service.ml.gate's calibration (docs/reference.md "Models and
     # consistency metrics"); 0.1 rejected ModNN on 16 testbed days before its linear prior (0.118).
     gate_mmd_max: float = Field(default=0.12, gt=0)
     gate_mae_max_c: float = Field(default=1.0, gt=0)  # test MAE upper bound, degC
@@ -117,7 +117,7 @@ class Settings(BaseSettings):
     # the number of buildings one replica serves.
     champion_cache_size: int = Field(default=64, gt=0)
     # Decisions computed at once per process (the rest queue in arrival order): a decision is CPU work
-    # under the GIL, and many at once all finish late (README "Decision latency").
+    # under the GIL, and many at once all finish late (docs/benchmarks.md "Decision latency").
     decision_concurrency: int = Field(default=2, gt=0)
     # The decision records are written behind the answers, batched over this many ms (a process
     # killed within it loses the records of what it answered in that time: docs/reliability.md).

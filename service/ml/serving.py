@@ -102,7 +102,7 @@ USE_NUMBA = numba is not None  # NumpyGRU's default; a test may set it False bef
 # on threads that have not run a torch op yet (OpenMP keeps a per-thread setting; measured: a thread
 # that ran an op before another thread set 1 keeps 2), so the planner sets it in each thread it runs in.
 # One: a batch-1 plan is a chain of tiny ops that a second thread does not speed up, and on a loaded
-# 2-core machine an op waiting for its second OpenMP thread stalls (README "Decision latency").
+# 2-core machine an op waiting for its second OpenMP thread stalls (docs/benchmarks.md "Decision latency").
 INTRA_OP_THREADS = 1
 _thread_state = threading.local()
 
