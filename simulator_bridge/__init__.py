@@ -1,7 +1,8 @@
 """EnergyPlus virtual testbed: a simulated house driven by a local or a remote (HTTP) controller.
 
 Public surface:
-    run_simulation(SimulationConfig) -> SimulationResult   (simulator_bridge.engine)
+    run_simulation(SimulationConfig) -> SimulationResult   (simulator_bridge.engine; the two types:
+                                                             simulator_bridge.simulation)
     compute_kpis(rows, ...) -> dict                         (simulator_bridge.kpis, no EnergyPlus import)
     HouseConfig, build_epjson                               (simulator_bridge.building)
     OccupancySchedule                                       (simulator_bridge.occupancy)
@@ -9,9 +10,10 @@ The bridge talks to the service over HTTP only; it never imports `service`.
 """
 
 from .building import HouseConfig, build_epjson
-from .engine import SimulationConfig, SimulationResult, run_simulation
+from .engine import run_simulation
 from .kpis import compute_kpis
 from .occupancy import OccupancySchedule
+from .simulation import SimulationConfig, SimulationResult
 
 __all__ = [
     "HouseConfig",

@@ -6,12 +6,10 @@ import csv
 from collections.abc import Mapping, Sequence
 from datetime import date, datetime, time, timedelta
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from .controllers import PREDICTION_LEADS
-
-if TYPE_CHECKING:
-    from .engine import SimulationResult
+from .simulation import SimulationResult
 
 READING_COLUMNS = (
     "timestamp",
