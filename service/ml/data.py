@@ -42,8 +42,7 @@ STEP = timedelta(minutes=15)
 STEP_HOURS = 0.25  # dt of one model step, h (TRV is reported in degC*h)
 
 # Number of features per module; the order is fixed by the feature builders below.
-N_EXT = 4  # outdoor temp (scaled), solar (scaled), sin(hour), cos(hour)
-N_INT = 3  # occupancy, sin(hour), cos(hour)
+# The modules' feature columns (outdoor temp, solar, sin, cos; occupancy, sin, cos): service.ml.layout.
 
 
 class DataError(ValueError):
@@ -295,7 +294,7 @@ def time_features(local_hour: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def build_features(frame: ReadingsFrame, sc: Scalers) -> Features:
-    """Scale a frame's columns into module inputs (external: T_out, solar, time; internal: occupancy, time)."""
+    """Scale a frame's columns into module inputs, in the order of layout.EXT_FEATURES and INT_FEATURES."""
     s, c = time_features(frame.local_hour())
     ext = np.stack([sc.t(frame.outdoor_temp_c), frame.solar_w_m2 / sc.solar_scale_w_m2, s, c], axis=1)
     int_ = np.stack([frame.occupancy, s, c], axis=1)

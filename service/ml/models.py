@@ -43,10 +43,10 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-N_EXT = 4  # keep in step with service.ml.data.N_EXT
-N_INT = 3  # keep in step with service.ml.data.N_INT
+from service.ml.layout import ENCODER_EXTRAS, ENVELOPE_RATES, EXT_OUTDOOR, INIT_ENVELOPE_RATES, N_EXT, N_INT
+
 _POS_FLOOR = 1e-6  # added to exp(raw) so positivity is strict even if exp underflows
-_INIT_RATES = (0.01, 0.1, 0.01, 0.01)  # initial a_out, a_am, a_ma, a_mo per step (time constants of hours to a day)
+_INIT_RATES = INIT_ENVELOPE_RATES  # initial a_out, a_am, a_ma, a_mo per step (layout.ENVELOPE_RATES)
 
 
 @dataclass
@@ -59,13 +59,12 @@ class ModelConfig:
     latent_size: int = 8  # ModNN: dimension of the latent heat fluxes q_ext, q_int, q_hvac
     envelope_nodes: int = 2  # ModNN: linear envelope states: 0 none, 1 air (a (Tout - T)), 2 air + mass
     max_envelope_rate: float = 0.1  # ModNN: bound of the outdoor and mass-side coupling rates per step
-    # ModNN: bound of the air <- mass coupling rate per step (diag of A >= 0.3). The EnergyPlus house gives
-    # back ~0.47 of a one-step HVAC impulse in the next step (ARX on 14-92 days: u_t 0.48, u_{t-1} -0.23
-    # degC/kW), more than the former bound 0.4 allowed (measured).
+    # ModNN: bound of the air <- mass coupling rate per step (diag of A >= 0.3); the EnergyPlus house
+    # gives back about half of a one-step HVAC impulse in the next step, so the bound must exceed that.
     max_mass_rate: float = 0.6
     # ModNN: solar/internal/mass heat fluxes >= 0 (softplus); heat leaves only through the envelope
     # term and the HVAC. Without it the disturbance modules learn the controller's mean cooling
-    # (closed-loop data) and the HVAC gain comes out ~3x too small (MMD 0.16 vs 0.03 on the RC fake).
+    # (closed-loop data) and the HVAC gain comes out too small (docs/models.md).
     nonnegative_gains: bool = True
     init_hvac_gain: float = 0.02  # ModNN: initial b.W_h, scaled-temp per scaled-u per step (TrainConfig.linear_prior
     # replaces it by the training data's least-squares estimate)
@@ -89,12 +88,14 @@ class ModNN(nn.Module):
         super().__init__()
         self.cfg = cfg
         h, lat = cfg.hidden_size, cfg.latent_size
-        # Encoder: history of each module's disturbances plus the measured T and u (thermal inertia).
-        self.enc_ext = nn.GRU(N_EXT + 2, h, batch_first=True)
-        self.enc_int = nn.GRU(N_INT + 2, h, batch_first=True)
+        n_extra = len(ENCODER_EXTRAS)  # the measured zone temp and HVAC power
+        # Encoder: history of each module's disturbances plus the measured T and u (thermal inertia;
+        # layout.ENCODER_EXTRAS).
+        self.enc_ext = nn.GRU(N_EXT + n_extra, h, batch_first=True)
+        self.enc_int = nn.GRU(N_INT + n_extra, h, batch_first=True)
         # Current cell: folds the measurement at the decision point into the latent state (paper Fig. 2).
-        self.cur_ext = nn.GRUCell(N_EXT + 2, h)
-        self.cur_int = nn.GRUCell(N_INT + 2, h)
+        self.cur_ext = nn.GRUCell(N_EXT + n_extra, h)
+        self.cur_int = nn.GRUCell(N_INT + n_extra, h)
         # Decoder: future disturbances only (no predicted T: keeps dT/du >= 0 over the horizon).
         self.dec_ext = nn.GRU(N_EXT, h, batch_first=True)
         self.dec_int = nn.GRU(N_INT, h, batch_first=True)
@@ -105,8 +106,7 @@ class ModNN(nn.Module):
         per = math.sqrt(cfg.init_hvac_gain / lat)
         self.log_hvac_w = nn.Parameter(torch.full((lat,), math.log(per)))
         self.log_balance_b = nn.Parameter(torch.full((lat,), math.log(per)))
-        # Linear envelope rates (per step) through sigmoids; initial values: a_out 0.01, a_am 0.1,
-        # a_ma 0.01, a_mo 0.01 (time constants of hours to a day).
+        # Linear envelope rates (per step) through sigmoids, in the order of layout.ENVELOPE_RATES.
         init = [_INIT_RATES[0] / cfg.max_envelope_rate, _INIT_RATES[1] / cfg.max_mass_rate,
                 _INIT_RATES[2] / cfg.max_envelope_rate, _INIT_RATES[3] / cfg.max_envelope_rate]
         self.envelope_raw = nn.Parameter(torch.tensor([math.log(p / (1 - p)) for p in init]))
@@ -115,7 +115,7 @@ class ModNN(nn.Module):
             self.head_mass = nn.Linear(h, 1)  # heat flux into the mass (absorbed solar), from disturbances only
         if cfg.nonnegative_gains:
             # Start the softplus gains small (~0.05 degC per step in all): with softplus(0) the initial
-            # prediction drifts by ~3 degC per step and the first epochs are wasted (measured).
+            # prediction drifts by ~3 degC per step and the first epochs are wasted.
             for head in (self.head_ext, self.head_int, getattr(self, "head_mass", None)):
                 if head is not None:
                     nn.init.constant_(head.bias, -5.0)
@@ -137,7 +137,7 @@ class ModNN(nn.Module):
 
     def init_envelope_rates(self) -> dict[str, float]:
         """The initial values of the envelope rates per step (before training), by name."""
-        return dict(zip(("a_out", "a_am", "a_ma", "a_mo"), _INIT_RATES, strict=True))
+        return dict(zip(ENVELOPE_RATES, _INIT_RATES, strict=True))
 
     def hvac_w(self) -> torch.Tensor:
         return torch.exp(self.log_hvac_w) + _POS_FLOOR  # (L,) > 0
@@ -182,7 +182,7 @@ class ModNN(nn.Module):
         q = q_ext + q_int + fut_u[..., None] * self.hvac_w()  # (B, F, L)
         d_temp = (q * self.balance_b()).sum(-1)  # (B, F) scaled degC per step, the only path from u
         temp0 = hist_temp[:, -1]
-        tout = fut_ext[..., 0]
+        tout = fut_ext[..., EXT_OUTDOOR]
         mass = self.mass0(he)[:, 0] + temp0 if self.cfg.envelope_nodes == 2 else None  # (B,) from history only
         mass_drive = None
         if self.cfg.envelope_nodes == 2:

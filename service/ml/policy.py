@@ -1,4 +1,4 @@
-"""Control-law network trained against the frozen ModNN (paper section 2.4, Eq. 7-8; issue 6).
+"""Control-law network trained against the frozen ModNN (paper section 2.4, Eq. 7-8).
 
 The policy maps what the service knows at a decision point to a 96-step plan
 of HVAC power; the served decision is the plan's first step.
@@ -32,24 +32,10 @@ Served inputs (``forecast_inputs``, default): the policy sees what the served de
 (service.domain.decisions._horizon_inputs): occupancy = the typical-day probability of the training
 days, the comfort bound of the conservative mask (probability >= 0.2, 2 lead steps), the price signal.
 Since the loss uses the realised occupancy, the policy minimises the EXPECTED discomfort given what it
-is told. (Before, it was trained and evaluated on the true future occupancy and band, which the
-served decision never has.)
+is told (the served decision never knows the true future occupancy and band).
 
-Why the linear term and the peak weight (measured on the EnergyPlus summer, ModNN trained on all 92
-days, closed loop on the frozen model over the 18 test days; baseline 4.54 degC*h/day occupied
-violation, 330 kWh, mean daily peak-window maximum 1463 W): the paper's squared cost alone has zero
-marginal cost at u = 0, so the policy cooled a little everywhere, all day (0.11 degC*h/day, 694 kWh
-= +110 %, peak-window max 1227 W). w_energy_linear = 1: +57 %, 1210 W; 3: -4 % energy but 2.25
-degC*h/day; 2 with an effective peak price of 6: 1.6 degC*h/day, +15 % energy, peak-window max 209 W
-(-86 %, mean peak-window cooling -92 %): it pre-cools before 15:00 and coasts through the peak.
-Defaults w_energy_linear = 1, comfort_margin_c = 0.3: 0.39 degC*h/day, +90 %, 320 W (pre-cools at 1.2 kW).
-
-The frozen model is optimistic: in the closed-loop EnergyPlus demo (Denver June, 14-28-day champions,
-13 days after the first; baseline 129.6 degC*h occupied violation, 271 kWh, mean daily peak-window
-max 1400 W) the former policy gave 20.7 degC*h, 455 kWh (+68 %), 1703 W; w_energy_linear 2 without
-margin 143.2 degC*h, 295 kWh (+9 %), 959 W (-32 %; no pre-cooling learnt from the small-data models,
-it held the bound at night exactly and ran warm); the defaults 86.3 degC*h, 357 kWh (+32 %), 1136 W
-(-19 %).
+The loss's default weights, and the closed-loop runs that chose them: docs/control.md, "How the
+control law's defaults were chosen".
 
 Because ModNN's prediction is affine in u with an input-independent Jacobian
 (service.ml.models), training uses T = T(u=0) + J u with T(u=0) precomputed
@@ -92,6 +78,7 @@ from service.ml.data import (
     time_split,
     window_starts,
 )
+from service.ml.layout import EXT_COS, EXT_OUTDOOR, EXT_SIN, EXT_SOLAR, INT_OCCUPANCY, policy_input_size
 from service.ml.train import TrainedModel, load_checkpoint
 
 log = logging.getLogger(__name__)
@@ -121,17 +108,14 @@ class PolicyConfig:
     u_max_w: float | None = None  # max cooling power, W; None = the model's max_cooling_w
     w_energy: float = 1.0  # weight of the energy cost term (price * kW / COP)^2
     w_energy_linear: float = 1.0  # weight of the linear energy cost term price * kW / COP (see the docstring)
-    # Weight of the squared comfort violation term (degC^2): the comfort/energy knob. Closed loop through
-    # the service, EnergyPlus Denver June 16-30 (15 days after the first champion; baseline 168.7 degC*h,
-    # 331 kWh, mean daily peak-window max 1534 W; full airflow always 23.5 degC*h at 552 kWh):
-    # 2 -> 151.5 degC*h, 385 kWh (+16 %), 1244 W; 5 -> 69.0, 454 (+37 %), 1555 W; 10 -> 71.1, 440 (+33 %),
-    # 1613 W (one run each, machine loaded: 5 and 10 are within run-to-run noise). Comfort first: 10.
+    # Weight of the squared comfort violation term (degC^2): the comfort/energy knob (docs/control.md,
+    # "How the control law's defaults were chosen").
     w_comfort: float = 10.0
     epochs: int = 60  # max passes over the training windows
     batch_size: int = 256  # windows per step
     learning_rate: float = 1e-3  # Adam step size
     # Penalty on the squared sigmoid logits: keeps the output off the flat ends of the sigmoid, where the
-    # gradient vanishes (without it the plan saturated at full cooling everywhere, measured).
+    # gradient vanishes (without it the plan saturates at full cooling everywhere).
     logit_penalty: float = 1e-3
     max_train_seconds: float = 45.0  # wall budget
     stride: int = 2  # step between training windows
@@ -220,13 +204,13 @@ def forecast_inputs(w: Windows, prob: np.ndarray, cfg: PolicyConfig) -> tuple[Wi
 
 def policy_inputs(w: Windows, upper_c: np.ndarray, price: np.ndarray, cfg: PolicyConfig,
                   temp_center_c: float, temp_scale_c: float) -> np.ndarray:
-    """Stack the policy's features, (B, 2H + 5F + 2)."""
+    """Stack the policy's features, (B, 2H + 5F + 2), in the blocks of layout.POLICY_INPUT_BLOCKS."""
     parts = [
         w.hist_temp, w.hist_u,  # measured history as the encoder sees it
-        w.fut_ext[..., 0], w.fut_ext[..., 1], w.fut_int[..., 0],  # forecasts: outdoor, solar, occupancy
+        w.fut_ext[..., EXT_OUTDOOR], w.fut_ext[..., EXT_SOLAR], w.fut_int[..., INT_OCCUPANCY],  # forecasts
         (upper_c - temp_center_c) / temp_scale_c,  # comfort band
         price / cfg.peak_price,  # price signal
-        w.hist_ext[:, -1, 2:4],  # time of day at the decision point
+        w.hist_ext[:, -1, [EXT_SIN, EXT_COS]],  # time of day at the decision point
     ]
     return np.concatenate(parts, axis=1)
 
@@ -337,7 +321,7 @@ def load_policy(data: bytes) -> TrainedPolicy:
 
 def _build_net(model: TrainedModel, cfg: PolicyConfig) -> PolicyNet:
     mc = model.model_config
-    return PolicyNet(2 * mc.history_steps + 5 * mc.horizon_steps + 2, mc.horizon_steps, cfg.hidden_size)
+    return PolicyNet(policy_input_size(mc.history_steps, mc.horizon_steps), mc.horizon_steps, cfg.hidden_size)
 
 
 # --------------------------------------------------------------------------- training

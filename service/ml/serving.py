@@ -9,37 +9,21 @@ decision, faster:
   a frozen torch copy under ``torch.inference_mode``);
 - the ModNN runs as ``FastModNN``: the same equations as ``ModNN.forward`` (service.ml.models), with
   the external and internal modules' GRUs merged into ONE GRU per stage (encoder, current cell,
-  decoder) with block-diagonal weights -- two independent GRUs are exactly one GRU of twice the
-  width whose gates see only their own block, and a batch-1 GRU step in torch or numpy costs the
-  same at width 24 or 48 (dispatch overhead, about 9 us per step, measured), so 4 recurrent passes
-  over 47 + 96 steps become 2 -- and the envelope's impulse-response matrices (A^k in a Python loop
-  on every call in ``forward``) built once per model by ``ModNN.response_matrices``. (The compiled
-  kernel below is not dispatch-bound: half of its recurrent products are by the off-diagonal blocks'
-  zeros, and two width-24 runs of the decoder took 0.31 ms against 0.39 ms merged, measured);
+  decoder) with block-diagonal weights (two independent GRUs are exactly one GRU of twice the width
+  whose gates see only their own block; the column positions are service.ml.layout's), and the
+  envelope's impulse-response matrices built once per model by ``ModNN.response_matrices``;
 - the merged GRUs run as ``NumpyGRU``, float64: a numba kernel (``_gru_steps``, compiled with
-  ``nogil`` -- the API's event loop and other requests run while a plan computes -- and without
-  fastmath) when numba imports, else a numpy loop (the input projection of all steps in one product,
-  then one small product and seven ufuncs per step; it is also the kernel's oracle in the tests).
+  ``nogil``, so the API's event loop and other requests run while a plan computes, and without
+  fastmath) when numba imports, else a numpy loop (also the kernel's oracle in the tests).
   ``MODNN_NO_NUMBA=1`` (read at import) forces the numpy loop. The kernel is compiled, or loaded
-  from numba's on-disk cache, once per process when the first champion is loaded (``kernel_ready``,
-  called by NumpyGRU's constructor), so no decision pays the JIT. The cache goes where numba puts
-  it: ``NUMBA_CACHE_DIR`` if set (the Docker image sets /tmp/numba: its venv is read-only to the
-  service user), else the package's ``__pycache__`` if writable, else the user's cache directory;
-  with none writable the kernel compiles in every process (a warning in the log), and if it cannot
-  compile at all the numpy loop serves;
+  from numba's on-disk cache, once per process when the first champion is loaded (``kernel_ready``),
+  so no decision pays the JIT. The cache goes where numba puts it: ``NUMBA_CACHE_DIR`` if set (the
+  Docker image sets /tmp/numba: its venv is read-only to the service user), else the package's
+  ``__pycache__`` if writable, else the user's cache directory; with none writable the kernel
+  compiles in every process (a warning in the log), and if it cannot compile at all the numpy loop
+  serves;
 - the rest of the ModNN (heads, softplus, HVAC term, the envelope integration with the cached
   matrices) is float64 numpy as well: no torch op and no tensor conversion on the ModNN's path.
-
-Measured on this 2-core machine, shared with other sessions (load average ~2), medians of 500 calls
-of each path in turn in one process, untrained default-size champion: ``plan`` 4.3-4.4 ms before
-this kernel (numpy GRU loop, torch float32 heads and integration) and 1.9-2.0 ms after (3.7-3.8 ms
-with the numpy fallback); the 143 GRU steps (encoder 47, current cell 1, decoder 96) 2.6 ms (~18 us
-a step) with the numpy loop and 0.61 ms (~4.3 us) with the kernel; the heads and integration 0.67 ms
-in torch float32 and 0.21 ms in float64 numpy. What remained of a plan then: the GRUs 0.61, the policy
-network 0.32 (torch float32; now NumpyMLP), ``future_windows`` 0.36, the rest of the ModNN
-0.21, band, price and policy inputs ~0.1 ms. The kernel's first call in a process: 1.8-3.0 s
-compiling into an empty cache, 0.4-0.6 s loading it from the cache (numba's LLVM set-up included),
-plus 0.3 s to import numba.
 
 A decision's plan (``plan`` with the band and price given, as the decision gives them) is ONE compiled
 call when the kernels compile: ``_plan_kernel`` (``_plan_steps``) builds the policy's inputs from the raw
@@ -49,10 +33,7 @@ envelope, after the checks of ``future_windows`` in Python (the same DataErrors)
 the time features per local start of the history (the values build_features / future_windows compute,
 to the bit). It is compared with the generic path at load (``fused_check``; not used if they disagree);
 without numba, or for another policy net, ``plan`` is ``plan_generic`` (future_windows + plan_windows).
-Measured in one process, alternating, 4 x 500 calls each (untrained default-size champion): median
-0.55-0.64 ms back to back and 0.61-0.69 ms with 1 ms idle between calls, against 1.19-1.26 and
-1.23-1.44 ms for the generic path; what remains is the GRUs' ~20k libm exp calls (~0.2 ms) and their
-recurrent products.
+What each part costs: docs/benchmarks.md, "Inside the control law's plan".
 
 The monotonicity argument of service.ml.models still holds for the fast ModNN: u enters only
 through ``q = q_ext + q_int + u * W_h`` (W_h > 0), ``dT = sum(q * b)`` (b > 0) and products with the
@@ -82,7 +63,8 @@ from torch import nn
 
 from service.ml import metrics as M
 from service.ml.data import STEP, DataError, ReadingsFrame, Windows, time_features
-from service.ml.models import N_EXT, N_INT, ModNN
+from service.ml.layout import DEC_EXT_COLS, DEC_INT_COLS, ENC_EXT_COLS, ENC_INT_COLS, N_EXT, N_INT
+from service.ml.models import ModNN
 from service.ml.policy import PolicyNet, TrainedPolicy, plan_windows_with, torch_fraction
 
 log = logging.getLogger(__name__)
@@ -99,27 +81,24 @@ except ImportError:
 USE_NUMBA = numba is not None  # NumpyGRU's default; a test may set it False before building a planner
 
 # Intra-op threads of the thread that runs a plan. torch.set_num_threads acts on the calling thread and
-# on threads that have not run a torch op yet (OpenMP keeps a per-thread setting; measured: a thread
-# that ran an op before another thread set 1 keeps 2), so the planner sets it in each thread it runs in.
-# One: a batch-1 plan is a chain of tiny ops that a second thread does not speed up, and on a loaded
-# 2-core machine an op waiting for its second OpenMP thread stalls (docs/benchmarks.md "Decision latency").
+# on threads that have not run a torch op yet (OpenMP keeps a per-thread setting: a thread that ran an
+# op before another thread set 1 keeps 2), so the planner sets it in each thread it runs in. One: a
+# batch-1 plan is a chain of tiny ops that a second thread does not speed up, and on a loaded machine
+# an op waiting for its second OpenMP thread stalls.
 INTRA_OP_THREADS = 1
 _thread_state = threading.local()
 
 SELF_CHECK_TOL_C = 1e-3  # largest |fast - reference| predicted temperature accepted at load, degC
-FUSED_CHECK_TOL_W = 1e-6  # largest |fused - generic| planned power accepted at load, W (measured: ~1e-12)
+FUSED_CHECK_TOL_W = 1e-6  # largest |fused - generic| planned power accepted at load, W (they differ by ~1e-12)
 _STEP_S = int(STEP.total_seconds())
 _DAY_S = 86400
 _TIME_TABLES_MAX = 512  # cached time-feature tables per planner (96 start slots on the 15-minute grid)
 _SELF_CHECK_WINDOWS = 4
 
-# Merged encoder input: [hist_ext (4), hist_int (3), temp, u]. ModNN.forward feeds the external GRU
-# [hist_ext, temp, u] and the internal one [hist_int, temp, u]: these are their columns in it.
-_ENC_EXT_COLS = [*range(N_EXT), N_EXT + N_INT, N_EXT + N_INT + 1]
-_ENC_INT_COLS = [*range(N_EXT, N_EXT + N_INT), N_EXT + N_INT, N_EXT + N_INT + 1]
-# Merged decoder input: [fut_ext (4), fut_int (3)].
-_DEC_EXT_COLS = list(range(N_EXT))
-_DEC_INT_COLS = list(range(N_EXT, N_EXT + N_INT))
+# Merged encoder input [hist_ext, hist_int, temp, u] and decoder input [fut_ext, fut_int]: each module's
+# columns in them (service.ml.layout; _plan_steps writes the same positions).
+_ENC_EXT_COLS, _ENC_INT_COLS = list(ENC_EXT_COLS), list(ENC_INT_COLS)
+_DEC_EXT_COLS, _DEC_INT_COLS = list(DEC_EXT_COLS), list(DEC_INT_COLS)
 
 
 def _frozen(module: nn.Module, dtype: torch.dtype) -> nn.Module:
@@ -199,8 +178,7 @@ def _gru_step(gi, w_hh_t, h, gh):
     then ``_add_product``: four rows of ``w_hh_t`` per pass over the 3h gates), then
     ``sigmoid(2 a) = 1 / (1 + exp(-2 a))`` for [r, z], ``tanh(y) = sign(y) (1 - e) / (1 + e)`` with
     ``e = exp(-2 |y|)`` for n, and ``h' = n + z * (h - n)``. Compiled (``_jit``) as a function the
-    kernels call once a step: as fast as the recurrence written out in each (numba's ``inline="always"``
-    was ~1 % slower, measured).
+    kernels call once a step: as fast as the recurrence written out in each.
     """
     hh = h.shape[0]
     h2, h3 = 2 * hh, 3 * hh
@@ -315,8 +293,7 @@ class NumpyGRU:
     into the r and z weights. ``__call__`` runs the numba kernel ``_gru_steps`` (``compiled``: the module
     default ``USE_NUMBA`` unless given, and only if the kernel compiles) or ``numpy_call``, the numpy loop:
     the input projection of all steps in one product, then one (B, 2h+1) x (2h+1, 6h) product and
-    seven ufuncs per step. Measured at width 48 on this 2-core machine (load ~2): ~18 us a step with
-    the numpy loop, ~4 us with the kernel; both equal torch's GRU and GRUCell within 1e-12.
+    seven ufuncs per step. Both equal torch's GRU and GRUCell within 1e-12.
     """
 
     def __init__(self, gru: nn.GRU | nn.GRUCell, *, compiled: bool | None = None) -> None:
