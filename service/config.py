@@ -116,13 +116,17 @@ class Settings(BaseSettings):
     # MB and seconds to load (decisions fall back with model_loading meanwhile), so keep it at least
     # the number of buildings one replica serves.
     champion_cache_size: int = Field(default=64, gt=0)
+    # Every this many seconds the champions of the buildings that asked for decisions in the last two
+    # hours are looked up (one query) and a new one (a promotion or rollback, made by any process) is
+    # loaded in the background, so the next decision serves it. 0: only a decision starts a load.
+    champion_refresh_s: float = Field(default=2.0, ge=0)
     # Decisions computed at once per process (the rest queue in arrival order): a decision is CPU work
     # under the GIL, and many at once all finish late (docs/benchmarks.md "Decision latency").
     decision_concurrency: int = Field(default=2, gt=0)
     # The decision records are written behind the answers, batched over this many ms (a process
     # killed within it loses the records of what it answered in that time: docs/reliability.md).
     # 0 writes each record before its answer leaves: none lost, for the write's time in every answer
-    # (p50 +0.2 ms on SQLite, +0.5 ms on Postgres: measured interleaved against 20).
+    # (a fraction of a millisecond: docs/benchmarks.md "Measurements behind the design").
     decision_record_delay_ms: float = Field(default=20.0, ge=0)
 
     @field_validator("cors_origins", mode="before")

@@ -80,9 +80,13 @@ def create_app(settings: Settings, *, engine: Engine | None = None) -> FastAPI:
             scheduler = Scheduler(settings, app.state.sessionmaker)
             scheduler.start()
         app.state.scheduler = scheduler
+        refresher = decisions_domain.ChampionRefresher(
+            lambda: app.state.champions, app.state.sessionmaker, settings.champion_refresh_s)
+        refresher.start()
         try:
             yield
         finally:
+            refresher.stop()
             if scheduler is not None:
                 await asyncio.to_thread(scheduler.shutdown)  # a run in progress goes back to the queue
             await asyncio.to_thread(app.state.recorder.close)  # the decisions served, recorded

@@ -47,7 +47,7 @@ from service.domain import forecasts as forecasts_domain
 from service.domain.errors import ErrorDetail, InvalidInputError
 from service.domain.frames import frame_from_columns
 from service.domain.lru import LRU
-from service.domain.registry import champion_ref
+from service.domain.registry import champion_ref, champion_refs
 from service.storage.db import begin_write
 from service.storage.driver import DriverStatement, epoch_seconds
 from service.storage.models import Building, Decision, ForecastLatest, ModelVersion, Reading
@@ -59,8 +59,7 @@ OCCUPANCY_LOOKBACK = dt.timedelta(days=14)  # the learned typical day uses the l
 RECENT = dt.timedelta(days=1)  # the readings a decision may use: its history window and yesterday for persistence
 # The readings read with the rest (the default model's history); the older ones of RECENT only when
 # needed (a longer history, or horizon steps without a forecast, which take yesterday's weather): a
-# decision with a whole forecast reads half the rows (the day's 96 readings cost ~0.15 ms more on
-# SQLite, measured).
+# decision with a whole forecast reads half the rows.
 HISTORY_READ = STEP * 48
 # The columns a decision reads: the reading's time as epoch seconds, then its numeric columns.
 _NUMERIC = ("zone_temp_c", "outdoor_temp_c", "solar_w_m2", "occupancy", "hvac_power_w", "supply_airflow_m3s")
@@ -68,12 +67,12 @@ _NUMERIC = ("zone_temp_c", "outdoor_temp_c", "solar_w_m2", "occupancy", "hvac_po
 # ChampionCache's registry lookup, champion_ref, reads: at most one per building, a partial unique
 # index) as a row of its own (``kind`` 2: id and version in the first two value columns), and the
 # horizon's winning forecast points (forecast_latest) as rows of their own (``kind`` 1, the weather in
-# the reading columns of the same name, the rest 0). One statement instead of three: a Postgres round
-# trip after an idle gap costs ~0.3 ms on this machine, and each statement ~0.1 ms of SQLAlchemy
-# (measured). It runs on the driver's cursor and comes back as one float array (times as epoch
-# seconds; storage.driver): no Row objects, no timestamps parsed, no NULL (numpy converts rows with
-# None 1.5x slower). Unordered (each part comes in its key's order anyway): sorted in numpy, cheaper
-# than SQLite's two temporary sort trees for ORDER BY (0.1 ms, measured).
+# the reading columns of the same name, the rest 0). One statement instead of three: each Postgres
+# round trip and each SQLAlchemy statement costs a decision a noticeable share of its time. It runs
+# on the driver's cursor and comes back as one float array (times as epoch seconds; storage.driver):
+# no Row objects, no timestamps parsed, no NULL (numpy converts rows with None slower). Unordered
+# (each part comes in its key's order anyway): sorted in numpy, cheaper than SQLite's temporary sort
+# trees for ORDER BY.
 FORECAST_STEPS_READ = 96  # the horizon read with the readings; a longer model horizon reads the rest apart
 _ZERO = literal_column("0.0")
 _READINGS_PART = select(
@@ -163,8 +162,7 @@ class GatewayBuildings:
     hash stays right as long as the hash is still the building's; every decision that uses a cached
     row checks that in its one read (``read_recent(token_hash=...)``, a primary-key row of the same
     statement), and a token rotated or a building removed is refused on its next request, as without
-    the cache. It saves the decision its authorisation statement: a Postgres round trip (~0.3 ms
-    after an idle gap on this machine), ~0.2 ms of SQLite.
+    the cache. It saves the decision its authorisation statement (a Postgres round trip).
     """
 
     def __init__(self, max_entries: int = 4096) -> None:
@@ -190,7 +188,7 @@ class FallbackReason:
 
 class PlanStep(NamedTuple):
     """One step of the plan: the interval ending at ``timestamp`` (a tuple: 96 per decision, and a
-    frozen dataclass's construction cost 0.4 ms of them, measured)."""
+    frozen dataclass's construction is several times dearer)."""
 
     timestamp: dt.datetime
     supply_airflow_m3s: float
@@ -277,11 +275,15 @@ class ChampionCache:
     Each decision asks the database for the champion's version (one indexed row);
     the artifact is loaded only when that version is new to this process, so a
     promotion made by another replica is served from the next decision on. Loading
-    (torch import, artifact decode: seconds under load, measured up to 37 s at load
-    average 8) runs in a background thread: a decision waits for it only within its
-    budget and otherwise falls back with ``model_loading``. A version that fails to
-    load is remembered as failed for ``retry_s`` so a corrupt artifact costs one load
-    attempt, not one per request.
+    (torch import, artifact decode: up to seconds on a busy machine) runs in a background
+    thread. The decision that starts a load waits for it at most ``first_wait_s`` (a load
+    from numba's warm cache may make it); while a load is in progress every other decision
+    answers ``model_loading`` at once, so the fallback costs no more than a decision.
+    :meth:`refresh` (run every ``champion_refresh_s`` by the app) starts the loads of new
+    champions of the buildings that asked for decisions, so a promotion, made in this
+    process or another, is served within a refresh period and a load. A version that
+    fails to load is remembered as failed for ``retry_s`` so a corrupt artifact costs one
+    load attempt, not one per request.
     """
 
     def __init__(
@@ -291,6 +293,8 @@ class ChampionCache:
         loader: Callable[[int], Controller],
         max_entries: int = 64,
         retry_s: float = 60.0,
+        first_wait_s: float = 0.03,
+        watch_s: float = 7200.0,
     ) -> None:
         self._lookup = lookup  # (session, building_id) -> (model_version_id, version) | None
         self._loader = loader  # (model_version_id) -> Controller, with a session of its own
@@ -300,6 +304,9 @@ class ChampionCache:
         self._lock = threading.Lock()
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="modnn-load")
         self._retry_s = retry_s
+        self._first_wait_s = first_wait_s
+        self._watch_s = watch_s  # a building is refreshed while it asked for a decision this recently
+        self._asked: dict[str, float] = {}  # building id -> monotonic time of its latest champion lookup
         # The lookup is the registry's champion row: a caller that has read that row already (the
         # decision, with its readings) may hand it over instead of a second query (``champion(found=)``).
         self.reads_registry = lookup is champion_ref
@@ -324,19 +331,27 @@ class ChampionCache:
         if found is None:
             return None, f"{FallbackReason.NO_CHAMPION}: no model has passed the gate for this building yet"
         mv_id, version = found
+        now = time.monotonic()
         with self._lock:
+            self._asked[building_id] = now
             hit = self._entries.get(mv_id)
             if hit is not None:
                 return hit, None
             failed = self._failed.get(mv_id)
-            if failed is not None and time.monotonic() - failed[0] < self._retry_s:
+            if failed is not None and now - failed[0] < self._retry_s:
                 return None, failed[1]
             future = self._loading.get(mv_id)
             if future is None:
                 future = self._pool.submit(self._load, mv_id, version, building_id)
                 self._loading[mv_id] = future
-        if on_wait is not None and not future.done():
-            on_wait(version)
+                wait_s = min(wait_s, self._first_wait_s)
+            else:
+                wait_s = 0.0  # another decision started the load: the fallback is known now
+        if not future.done():
+            if wait_s <= 0.0:
+                return None, loading_reason(version)
+            if on_wait is not None:
+                on_wait(version)
         try:
             controller = future.result(timeout=max(wait_s, 0.0))
         except concurrent.futures.TimeoutError:
@@ -345,6 +360,39 @@ class ChampionCache:
             with self._lock:
                 return None, self._failed[mv_id][1]
         return controller, None
+
+    def watched(self) -> list[str]:
+        """The buildings that asked for a champion within ``watch_s`` (the others are forgotten)."""
+        horizon = time.monotonic() - self._watch_s
+        with self._lock:
+            for building_id in [b for b, t in self._asked.items() if t < horizon]:
+                del self._asked[building_id]
+            return list(self._asked)
+
+    def refresh(self, session: Session) -> list[int]:
+        """Start loading the champions of the watched buildings that are not loaded (a promotion or a
+        rollback since their last decision); return the model version ids whose load was started.
+
+        One query for all of them (``refs`` of the registry); loads run in the background thread."""
+        building_ids = self.watched()
+        if not building_ids:
+            return []
+        if self.reads_registry:
+            refs = champion_refs(session, building_ids)
+        else:
+            refs = {b: ref for b in building_ids if (ref := self._lookup(session, b)) is not None}
+        started: list[int] = []
+        now = time.monotonic()
+        with self._lock:
+            for building_id, (mv_id, version) in refs.items():
+                if self._entries.get(mv_id) is not None or mv_id in self._loading:
+                    continue
+                failed = self._failed.get(mv_id)
+                if failed is not None and now - failed[0] < self._retry_s:
+                    continue
+                self._loading[mv_id] = self._pool.submit(self._load, mv_id, version, building_id)
+                started.append(mv_id)
+        return started
 
     def _load(self, mv_id: int, version: int, building_id: str) -> Controller | None:
         try:
@@ -360,6 +408,46 @@ class ChampionCache:
             self._entries.put(mv_id, controller)
             self._loading.pop(mv_id, None)
         return controller
+
+
+class ChampionRefresher:
+    """A daemon thread that runs :meth:`ChampionCache.refresh` every ``period_s`` seconds (0: none) on
+    the cache ``cache()`` gives (the app's current one).
+
+    A failed refresh (the database away) is logged and retried at the next period; it never stops
+    the thread or touches the decisions, which look their champion up themselves."""
+
+    def __init__(self, cache: Callable[[], ChampionCache], sessionmaker: Callable[[], Session], period_s: float) -> None:
+        self._cache = cache
+        self._sessionmaker = sessionmaker
+        self._period_s = period_s
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        if self._period_s <= 0 or self._thread is not None:
+            return
+        self._thread = threading.Thread(target=self._run, name="modnn-champion-refresh", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+
+    def _run(self) -> None:
+        failing = False
+        while not self._stop.wait(self._period_s):
+            try:
+                with self._sessionmaker() as session:
+                    started = self._cache().refresh(session)
+                if started:
+                    logger.info("loading new champion(s) %s in the background", started)
+                failing = False
+            except Exception:
+                if not failing:  # once per outage, not every period
+                    logger.warning("champion refresh failed; retrying every %.0f s", self._period_s, exc_info=True)
+                failing = True
 
 
 class TypicalDayCache:
@@ -392,8 +480,8 @@ class DecisionRace:
     """The hand-over between the thread that decides and the event loop that holds the budget.
 
     A decision runs in ONE thread-pool call, the control law included: handing the plan to an
-    inference pool and waiting for it there cost ~3 ms of a ~8 ms decision on a 2-core VM (waking a
-    thread on an idle vCPU; measured: 8.2 ms with the hop, 5.2 ms without, same process). So the
+    inference pool and waiting for it there would cost more than the plan (waking a thread on an
+    idle vCPU; docs/benchmarks.md "Measurements behind the design"). So the
     budget is kept from outside: the route waits at most ``decision_budget_ms`` for the thread, then
     :meth:`expire`s the race. The thread :meth:`offer`s the fallback it would serve as soon as it has
     the latest reading. Expired after the offer: the loop answers with that fallback at once. Expired
@@ -743,8 +831,8 @@ def record_many(session: Session, served: Sequence[tuple[DecisionResult, dt.date
         }
     dialect = session.get_bind().dialect.name
     # On Postgres the upsert itself turns synchronous_commit off for its transaction (set_config(...,
-    # true) in its SELECT; no SET LOCAL round trip): the commit does not wait for the WAL flush (3.2 ms
-    # of a 5.6 ms decision on this machine's disk, measured). The same durability as the SQLite default
+    # true) in its SELECT; no SET LOCAL round trip): the commit does not wait for the WAL flush (on a
+    # slow disk, half a decision's time). The same durability as the SQLite default
     # (WAL with synchronous=NORMAL): a server crash or power loss may lose the last few hundred ms of
     # decision records (the building got its answer), never corrupt; every other write stays synchronous.
     session.execute(_upsert_statement(dialect), list(latest.values()))
@@ -753,8 +841,7 @@ def record_many(session: Session, served: Sequence[tuple[DecisionResult, dt.date
 
 def begin_decision(session: Session) -> None:
     """Start a decision's session: on Postgres in autocommit, so its reads need no BEGIN and COMMIT and
-    its record is one statement, its own transaction (three round trips fewer: ~0.8 ms of a decision on
-    this machine, where a round trip after an idle gap costs ~0.3 ms, measured). The reads then see
+    its record is one statement, its own transaction (three round trips fewer). The reads then see
     committed data statement by statement, which a decision does not mind: the readings, the champion
     and the horizon's forecasts come in one statement. On SQLite nothing changes (its transactions are
     in-process calls, and ``begin_write`` orders its writers)."""
@@ -810,8 +897,8 @@ def load_controller(session: Session, model_version_id: int) -> Controller:
 
     # One intra-op thread: a batch-1 plan is a chain of tiny ops that a second thread does not speed up,
     # concurrent decisions already run plans side by side, and an op waiting for its second OpenMP thread
-    # on a loaded 2-core machine stalls (the fast plan at load average ~4: p50 2.1 ms with 1 thread,
-    # 12-28 ms with 2, measured). The planner also sets it in each thread that plans (service.ml.serving:
+    # on a loaded machine stalls (docs/benchmarks.md "Inside the control law's plan"). The planner also
+    # sets it in each thread that plans (service.ml.serving:
     # torch's setting does not reach threads that already ran an op); this sets the process default.
     torch.set_num_threads(1)
     mv = session.get(ModelVersion, model_version_id)

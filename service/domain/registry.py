@@ -173,6 +173,16 @@ def champion_ref(session: Session, building_id: str) -> tuple[int, int] | None:
     return None if row is None else (int(row[0]), int(row[1]))
 
 
+def champion_refs(session: Session, building_ids: Sequence[str]) -> dict[str, tuple[int, int]]:
+    """:func:`champion_ref` of many buildings in one query (those without a champion left out)."""
+    rows = session.execute(
+        select(ModelVersion.building_id, ModelVersion.id, ModelVersion.version).where(
+            ModelVersion.building_id.in_(list(building_ids)), ModelVersion.status == "champion"
+        )
+    ).all()
+    return {str(b): (int(i), int(v)) for b, i, v in rows}
+
+
 _CHAMPION_REF = select(ModelVersion.id, ModelVersion.version).where(
     ModelVersion.building_id == bindparam("building_id"), ModelVersion.status == "champion"
 )

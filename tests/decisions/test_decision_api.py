@@ -7,6 +7,7 @@ tests/decisions/test_decision_champion.py.
 
 from __future__ import annotations
 
+import threading
 import time
 from datetime import timedelta
 
@@ -451,6 +452,8 @@ def test_the_older_readings_are_read_only_when_needed(client, make_building, app
     statements: list[str] = []
 
     def listen(_conn, _cursor, statement, *_args):
+        if threading.current_thread().name == "modnn-champion-refresh":
+            return  # the app's background champion lookup, not the decision's
         if statement.lstrip().upper().startswith("SELECT"):
             statements.append(statement)
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import math
+import threading
 from datetime import timedelta
 
 import anyio.to_thread
@@ -65,12 +66,13 @@ def test_auth_is_answered_before_the_query_is_validated(client, make_building, a
     a, b = make_building(), make_building()
     r = _decide(client, a.id, {}, at)
     assert r.status_code == 401 and r.json()["error"]["code"] == "unauthorized"
-    assert r.headers["www-authenticate"] == "Bearer"
+    assert r.headers["www-authenticate"] == 'Bearer realm="modnn"'
     r = _decide(client, a.id, {"Authorization": "Bearer mgw_not-a-real-token"}, at)
-    assert r.status_code == 403 and r.json()["error"]["message"] == "unknown token"
+    assert r.status_code == 401 and r.json()["error"]["code"] == "invalid_token"
+    assert r.headers["www-authenticate"] == 'Bearer realm="modnn", error="invalid_token"'
     for target in (a.id, "no-such-building"):  # the same 403 whether or not the building exists
         r = _decide(client, target, b.headers, at)
-        assert r.status_code == 403
+        assert r.status_code == 403 and r.headers["www-authenticate"].endswith('error="insufficient_scope"')
         assert r.json()["error"]["message"] == "this token does not grant access to this building"
     r = _decide(client, "no-such-building", admin_headers, at)
     assert r.status_code == 404 and r.json()["error"]["code"] == "not_found"
@@ -109,7 +111,7 @@ def test_the_session_is_given_back_on_every_path(client, make_building, engine, 
         (b.headers, "2024-06-02T00:07:00Z", 422),  # refused by the route (off the grid)
         (b.headers, "garbage", 422),  # refused by the route's parse of ``at``, after authorising
         (other.headers, AT.isoformat(), 403),
-        ({"Authorization": "Bearer nope"}, AT.isoformat(), 403),
+        ({"Authorization": "Bearer nope"}, AT.isoformat(), 401),
     ]
     for headers, at, status in cases:
         r = _decide(client, b.id, headers, at)
@@ -326,7 +328,7 @@ def test_the_fast_route_serves_and_answers_as_the_documented_route(client, make_
     app.router.routes.remove(served)  # now the documented route answers
     documented = answers()
     assert fast == documented
-    assert [status for status, _ in fast] == [401, 401, 401, 401, 200, 403, 422, 422, 422, 422, 200, 200, 405, 405]
+    assert [status for status, _ in fast] == [401, 401, 401, 401, 200, 401, 422, 422, 422, 422, 200, 200, 405, 405]
 
 
 def test_a_known_gateway_token_costs_no_statement_of_its_own(client, make_building, engine) -> None:
@@ -341,7 +343,8 @@ def test_a_known_gateway_token_costs_no_statement_of_its_own(client, make_buildi
     statements: list[str] = []
 
     def listen(conn, cursor, statement, *args):
-        statements.append(statement)
+        if threading.current_thread().name != "modnn-champion-refresh":  # not the background champion lookup
+            statements.append(statement)
 
     event.listen(engine, "before_cursor_execute", listen)
     try:
@@ -353,7 +356,8 @@ def test_a_known_gateway_token_costs_no_statement_of_its_own(client, make_buildi
 
 
 def test_a_rotated_token_is_refused_on_its_next_decision(client, make_building, admin_headers) -> None:
-    """Cached or not, a token rotated away (or used for another building) answers 403, before a 422."""
+    """Cached or not, a token rotated away answers 401 invalid_token (used for another building, 403),
+    before a 422."""
     a, b = make_building(), make_building()
     rows = readings_series(96, start=T0 + timedelta(minutes=15))
     for x in (a, b):
@@ -363,10 +367,10 @@ def test_a_rotated_token_is_refused_on_its_next_decision(client, make_building, 
     assert _decide(client, b.id, old, AT.isoformat()).status_code == 403  # another building's path
     new_token = client.post(a.url("/gateway-token"), headers=admin_headers).json()["gateway_token"]
     r = _decide(client, a.id, old, "garbage")
-    assert r.status_code == 403 and r.json()["error"]["message"] == "unknown token"  # not the 422
+    assert r.status_code == 401 and r.json()["error"]["code"] == "invalid_token"  # not the 422
     for _ in range(2):  # and it stays refused (the cache entry is gone, not re-added)
         r = _decide(client, a.id, old, AT.isoformat())
-        assert r.status_code == 403 and r.json()["error"]["message"] == "unknown token"
+        assert r.status_code == 401 and r.json()["error"]["code"] == "invalid_token"
     new = {"Authorization": f"Bearer {new_token}"}
     assert _decide(client, a.id, new, AT.isoformat()).status_code == 200
     assert _decide(client, a.id, new, AT.isoformat()).status_code == 200  # from the cache
