@@ -6,10 +6,14 @@ Later routers (decisions, training runs, models, audit) use these:
   not committed, at the end).
 - ``SettingsDep``, ``MetricsDep``: the app's settings and metrics.
 - ``PrincipalDep``: who is calling (admin or a building's gateway); 401 without a
-  bearer token, 403 with an unknown one.
-- ``AdminDep``: the admin; 403 for a gateway token.
+  bearer token, 401 ``invalid_token`` with an unknown one (never issued, or rotated away).
+- ``AdminDep``: the admin; 403 (``insufficient_scope``) for a gateway token.
 - ``BuildingAccessDep``: the ``{building_id}`` path building, if the caller is the
   admin or that building's gateway (403 otherwise; 404 for the admin if it does not exist).
+
+The answers follow RFC 6750 section 3.1: 401 when the request carries no valid token (the client
+must get one), 403 when a valid token lacks the right to the resource (service.api.errors sets the
+``WWW-Authenticate`` challenge of each).
 - ``RecordedDecisionsDep``: every decision this process served before the request is in the
   database (the recorder flushed); declared first, before any session reads.
 - :func:`authorize_building`: that check as a function; the decision route calls it inside its one
@@ -28,7 +32,12 @@ from sqlalchemy.orm import Session
 
 from service.config import Settings
 from service.domain import buildings
-from service.domain.errors import AuthenticationRequiredError, BatchTooLargeError, PermissionDeniedError
+from service.domain.errors import (
+    AuthenticationRequiredError,
+    BatchTooLargeError,
+    InvalidTokenError,
+    PermissionDeniedError,
+)
 from service.domain.metrics import Metrics
 from service.domain.security import is_admin_token
 from service.storage.models import Building
@@ -96,10 +105,13 @@ def get_principal(
     session: SessionDep,
     settings: SettingsDep,
 ) -> Principal:
-    """Resolve the bearer token to a principal (401 if missing, 403 if unknown)."""
+    """Resolve the bearer token to a principal (401 if missing or unknown)."""
     token = credentials.credentials if credentials is not None else ""
     principal, _ = resolve_token(session, token=token, admin_tokens=settings.admin_tokens)
     return principal
+
+
+UNKNOWN_TOKEN = "unknown or revoked token"
 
 
 def resolve_token(
@@ -107,8 +119,9 @@ def resolve_token(
 ) -> tuple[Principal, Building | None]:
     """The one statement of who a bearer token is: (the admin, None) or (a gateway, its building).
 
-    401 if missing, 403 if unknown (constant-time comparison with the admin tokens, the current one and
-    during a rotation the previous one; a gateway token is looked up by its hash, one indexed query).
+    401 if missing, 401 ``invalid_token`` if unknown (constant-time comparison with the admin tokens, the
+    current one and during a rotation the previous one; a gateway token is looked up by its hash, one
+    indexed query).
     """
     if not token:
         raise AuthenticationRequiredError("missing bearer token: send 'Authorization: Bearer <token>'")
@@ -116,7 +129,7 @@ def resolve_token(
         return Principal(role="admin"), None
     building = buildings.get_by_gateway_token(session, token=token, plain=plain)
     if building is None:
-        raise PermissionDeniedError("unknown token")
+        raise InvalidTokenError(UNKNOWN_TOKEN)
     return Principal(role="gateway", building_id=building.id), building
 
 
@@ -156,7 +169,7 @@ def authorize_building(
 ) -> Building:
     """Return the path building if ``token`` may use it (every building route and the decision's).
 
-    401 and 403 as :func:`resolve_token` (an unknown token is 403), 403 for another building's
+    401 as :func:`resolve_token` (missing or unknown token), 403 for another building's
     gateway (the same answer whether or not the path building exists: a gateway learns nothing
     about others), 404 for the admin if it does not exist. A gateway token costs one query: the
     building found by the token's hash IS the path building. ``plain``: a gateway's building comes

@@ -30,6 +30,7 @@ from service.domain.errors import (
     DomainError,
     ErrorDetail,
     InvalidInputError,
+    InvalidTokenError,
     NotFoundError,
     PermissionDeniedError,
 )
@@ -192,11 +193,30 @@ def _reason(kind: str, msg: str) -> str:
     return msg
 
 
+# The RFC 6750 (section 3) challenge of each authentication/authorisation error: no token, no error code;
+# a token that is not valid (unknown, rotated away), 401 invalid_token; a valid token without the right
+# to the resource (another building's, a gateway's on an admin operation), 403 insufficient_scope.
+BEARER_REALM = "modnn"
+CHALLENGE_BY_ERROR: dict[type[DomainError], str] = {
+    InvalidTokenError: f'Bearer realm="{BEARER_REALM}", error="invalid_token"',
+    AuthenticationRequiredError: f'Bearer realm="{BEARER_REALM}"',
+    PermissionDeniedError: f'Bearer realm="{BEARER_REALM}", error="insufficient_scope"',
+}
+
+
+def challenge_of(error: DomainError) -> str | None:
+    """Return the ``WWW-Authenticate`` value of a domain error (most specific class first), or None."""
+    for cls in type(error).__mro__:
+        if cls in CHALLENGE_BY_ERROR:
+            return CHALLENGE_BY_ERROR[cls]  # type: ignore[index]
+    return None
+
+
 async def _domain_error(_request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, DomainError)
-    status = status_of(exc)
-    headers = {"WWW-Authenticate": "Bearer"} if status == 401 else None
-    return error_response(status, exc.code, exc.message, [d.as_dict() for d in exc.details], headers)
+    challenge = challenge_of(exc)
+    headers = {"WWW-Authenticate": challenge} if challenge else None
+    return error_response(status_of(exc), exc.code, exc.message, [d.as_dict() for d in exc.details], headers)
 
 
 async def _request_validation_error(_request: Request, exc: Exception) -> JSONResponse:

@@ -63,7 +63,13 @@ class AuthenticationRequiredError(DomainError):
     code = "unauthorized"
 
 
+class InvalidTokenError(AuthenticationRequiredError):
+    """A bearer token was given but is no token of the service: unknown, or rotated away (revoked)."""
+
+    code = "invalid_token"
+
+
 class PermissionDeniedError(DomainError):
-    """The bearer token is unknown, or does not grant access to this resource."""
+    """The bearer token is valid but does not grant access to this resource (another building, an admin operation)."""
 
     code = "forbidden"

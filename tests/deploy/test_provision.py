@@ -51,7 +51,7 @@ class FakeApi:
             return httpx.Response(200, json={"status": "ready"})
         if path == "/v1/buildings":
             if auth != f"Bearer {ADMIN}":
-                return httpx.Response(403, json={"error": {"code": "forbidden", "message": "not the admin"}})
+                return httpx.Response(401, json={"error": {"code": "invalid_token", "message": "unknown or revoked token"}})
             if request.method == "GET":
                 return httpx.Response(200, json={"buildings": list(self.buildings.values())})
             body = json.loads(request.content)
@@ -61,7 +61,7 @@ class FakeApi:
         bid = path.rsplit("/", 1)[-1]
         if bid in self.buildings and auth == f"Bearer mgw_{bid}":
             return httpx.Response(200, json=self.buildings[bid])
-        return httpx.Response(401, json={"error": {"code": "unauthorized", "message": "unknown token"}})
+        return httpx.Response(401, json={"error": {"code": "invalid_token", "message": "unknown or revoked token"}})
 
     def provision(self, path: Path, **overrides: Any):
         values: dict[str, Any] = {
@@ -122,7 +122,7 @@ def test_a_file_the_service_no_longer_accepts_fails_loudly(tmp_path: Path) -> No
 
 def test_wrong_admin_token_is_reported(tmp_path: Path) -> None:
     api = FakeApi()
-    with pytest.raises(ProvisionError, match="POST /v1/buildings failed: HTTP 403: not the admin"):
+    with pytest.raises(ProvisionError, match="POST /v1/buildings failed: HTTP 401: unknown or revoked token"):
         api.provision(tmp_path / "c.json", admin_token="wrong")
     assert not (tmp_path / "c.json").exists()
 

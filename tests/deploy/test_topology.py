@@ -540,7 +540,7 @@ def test_readme_gateway_token_rotation(topology: Topology) -> None:
     url = f"{topology.url()}/v1/buildings/{creds['building_id']}"
     assert httpx.get(url, headers={"Authorization": f"Bearer {new_token}"}).status_code == 200
     old = httpx.get(url, headers={"Authorization": f"Bearer {creds['gateway_token']}"})
-    assert old.status_code == 403 and old.json()["error"]["code"] == "forbidden"
+    assert old.status_code == 401 and old.json()["error"]["code"] == "invalid_token"
 
 
 def test_zz_long_running_services_stop_cleanly_on_sigterm(topology: Topology) -> None:

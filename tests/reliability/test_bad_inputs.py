@@ -104,7 +104,7 @@ def test_tokens_and_buildings(client: TestClient, make_building: Any, stored_day
     rows = {"readings": [reading(T0, zone_temp_c=35.0)]}  # would change a stored row
     cases = [
         ("no token", stored_day.url("/readings"), {}, 401, "unauthorized"),
-        ("wrong token", stored_day.url("/readings"), {"Authorization": "Bearer mgw_wrong"}, 403, "forbidden"),
+        ("wrong token", stored_day.url("/readings"), {"Authorization": "Bearer mgw_wrong"}, 401, "invalid_token"),
         ("another building's token", stored_day.url("/readings"), other.headers, 403, "forbidden"),
         ("a gateway on an unknown building", "/v1/buildings/nope/readings", stored_day.headers, 403, "forbidden"),
         ("the admin on an unknown building", "/v1/buildings/nope/readings", {"Authorization": f"Bearer {ADMIN_TOKEN}"}, 404, "not_found"),

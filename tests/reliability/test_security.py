@@ -69,7 +69,7 @@ def test_tokens_are_compared_in_constant_time(client: TestClient, make_building:
     digest = hashlib.sha256(b.token.encode()).hexdigest().encode()
     assert (digest, digest) in calls
     calls.clear()
-    assert client.get(b.url(), headers={"Authorization": "Bearer mgw_wrong"}).status_code == 403
+    assert client.get(b.url(), headers={"Authorization": "Bearer mgw_wrong"}).status_code == 401
     assert calls  # a wrong token goes through the same comparisons
 
 
@@ -115,7 +115,7 @@ def test_no_token_in_the_logs_of_a_real_server(db_url: str, tmp_path: Path) -> N
                 ("POST", f"/v1/buildings/{bid}/readings", gw, {"readings": readings_series(8)}),
                 ("POST", f"/v1/buildings/{bid}/readings", gw, {"readings": [{"timestamp": "bad"}]}),  # 422
                 ("GET", f"/v1/buildings/{bid}/decision?at={T0.isoformat().replace('+', '%2B')}", gw, None),
-                ("GET", f"/v1/buildings/{bid}/readings", {"Authorization": f"Bearer {wrong}"}, None),  # 403
+                ("GET", f"/v1/buildings/{bid}/readings", {"Authorization": f"Bearer {wrong}"}, None),  # 401
                 ("GET", f"/v1/buildings/{other['id']}/readings", gw, None),  # 403: another building's token
                 ("GET", f"/v1/buildings/{bid}", {"Authorization": f"Basic {token}"}, None),  # 401
                 ("GET", f"/v1/buildings/{bid}/models/1", gw, None),  # 403: admin only

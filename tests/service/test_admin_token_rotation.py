@@ -53,10 +53,10 @@ def test_during_a_rotation_both_tokens_are_admin(settings_factory, engine, previ
                  "/v1/dashboard/buildings"]
         for path in paths:
             assert client.get(path, headers=new).status_code == 200, path
-            assert client.get(path, headers=old).status_code == (200 if previous else 403), path
+            assert client.get(path, headers=old).status_code == (200 if previous else 401), path
         for headers, allowed in ((new, True), (old, previous is not None), (gateway, True)):
             r = client.get(f"/v1/buildings/{b['id']}/decision", params={"at": at}, headers=headers)
-            assert r.status_code == (200 if allowed else 403), r.text
+            assert r.status_code == (200 if allowed else 401), r.text
             if allowed:
                 assert r.json()["source"] == "fallback"  # no champion: the fallback, for either admin token
         # The previous token is an admin token, not a gateway's: it does not shadow the gateway cache.

@@ -1,4 +1,5 @@
-"""Auth matrix: who may do what. 401 without a token, 403 with a wrong one."""
+"""Auth matrix: who may do what. 401 without a token or with an unknown one, 403 with a valid token
+that lacks the right (RFC 6750 section 3.1)."""
 
 from __future__ import annotations
 
@@ -72,11 +73,11 @@ def test_no_bearer_token_is_401(client, make_building, headers) -> None:  # type
     ]:
         response = client.request(method, url, json=body, headers=headers)
         assert response.status_code == 401, (method, url)
-        assert response.headers["WWW-Authenticate"] == "Bearer"
+        assert response.headers["WWW-Authenticate"] == 'Bearer realm="modnn"'  # no error code (RFC 6750 3.1)
         assert response.json()["error"]["code"] == "unauthorized"
 
 
-def test_unknown_token_is_403(client, make_building) -> None:  # type: ignore[no-untyped-def]
+def test_unknown_token_is_401_invalid_token(client, make_building) -> None:  # type: ignore[no-untyped-def]
     a = make_building("a")
     wrong = {"Authorization": "Bearer mgw_not-a-real-token"}
     for method, url, body in [
@@ -84,8 +85,11 @@ def test_unknown_token_is_403(client, make_building) -> None:  # type: ignore[no
         *requests_on(a.id),
     ]:
         response = client.request(method, url, json=body, headers=wrong)
-        assert response.status_code == 403, (method, url)
-        assert response.json()["error"]["code"] == "forbidden"
+        assert response.status_code == 401, (method, url)
+        assert response.headers["WWW-Authenticate"] == 'Bearer realm="modnn", error="invalid_token"'
+        assert response.json() == {
+            "error": {"code": "invalid_token", "message": "unknown or revoked token", "details": []}
+        }
 
 
 def test_auth_is_checked_before_the_body(client, make_building) -> None:  # type: ignore[no-untyped-def]

@@ -18,13 +18,14 @@ def test_rotation_replaces_the_token_and_keeps_the_data(client, make_building, a
     new = {"Authorization": f"Bearer {body['gateway_token']}"}
     assert body["gateway_token"] != b.headers["Authorization"].removeprefix("Bearer ")
     old = client.get(b.url(""), headers=b.headers)
-    assert old.status_code == 403 and old.json()["error"]["code"] == "forbidden"
+    assert old.status_code == 401 and old.json()["error"]["code"] == "invalid_token"
+    assert old.headers["WWW-Authenticate"] == 'Bearer realm="modnn", error="invalid_token"'
     got = client.get(b.url("/readings"), params={"start": T0.isoformat(), "end": (T0 + timedelta(hours=2)).isoformat()},
                      headers=new)
     assert got.status_code == 200 and len(got.json()["readings"]) == 4  # nothing lost with the old token
     # rotating again retires the second token too
     third = client.post(b.url("/gateway-token"), headers=admin_headers).json()["gateway_token"]
-    assert client.get(b.url(""), headers=new).status_code == 403
+    assert client.get(b.url(""), headers=new).status_code == 401
     assert client.get(b.url(""), headers={"Authorization": f"Bearer {third}"}).status_code == 200
 
 

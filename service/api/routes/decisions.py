@@ -196,7 +196,7 @@ def serve_decision(
         try:
             at_utc = decisions.check_decision_time(parse_at(at))
         except (RequestValidationError, InvalidInputError):
-            if cached:  # 401 / 403 / 404 come before a 422: a token no longer valid answers 403
+            if cached:  # 401 / 403 / 404 come before a 422: a token no longer valid answers 401
                 _authorize(session, gateways, token=token, admin_tokens=admin_tokens, building_id=building_id)
             raise
 
@@ -218,7 +218,7 @@ def serve_decision(
         except decisions.TokenRevokedError:
             gateways.drop(token_hash)  # type: ignore[arg-type]
             building, token_hash = _authorize(session, gateways, token=token, admin_tokens=admin_tokens,
-                                              building_id=building_id)  # 403 now, unless valid again
+                                              building_id=building_id)  # 401 now, unless valid again
             result = decide(building, token_hash)
         result = race.finish(result)
     recorder.submit(result)  # written behind the answer (service.domain.recorder)

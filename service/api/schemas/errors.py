@@ -30,8 +30,10 @@ class ErrorResponse(BaseModel):
 def error_responses(*statuses: int) -> dict[int | str, dict[str, object]]:
     """Return the ``responses=`` entries documenting these error statuses in OpenAPI."""
     descriptions = {
-        401: "No bearer token (code unauthorized)",
-        403: "Wrong token for this resource (code forbidden)",
+        401: "No bearer token (code unauthorized), or one that is not valid: unknown, or rotated away "
+        '(code invalid_token; WWW-Authenticate: Bearer error="invalid_token")',
+        403: "A valid token without the right to this resource: another building's gateway token, or a gateway "
+        'token on an admin operation (code forbidden; WWW-Authenticate: Bearer error="insufficient_scope")',
         404: "Not found (code not_found)",
         409: "Conflicts with the current state (code conflict)",
         413: "Body or batch too large (code payload_too_large)",
@@ -40,4 +42,14 @@ def error_responses(*statuses: int) -> dict[int | str, dict[str, object]]:
         503: "Database unavailable or the write not confirmed; the message says whether a retry is safe "
         "(code database_unavailable)",
     }
-    return {status: {"model": ErrorResponse, "description": descriptions[status]} for status in statuses}
+    challenge = {
+        "WWW-Authenticate": {
+            "description": 'The RFC 6750 challenge: Bearer realm="modnn", with error="invalid_token" (401, a '
+            'token was given) or error="insufficient_scope" (403)',
+            "schema": {"type": "string"},
+        }
+    }
+    return {
+        status: {"model": ErrorResponse, "description": descriptions[status], **({"headers": challenge} if status in (401, 403) else {})}
+        for status in statuses
+    }

@@ -158,6 +158,17 @@
     loginBox.hidden = true;
     route();
   });
+  /**
+   * A token the service no longer takes (401: unknown, or rotated away; 403 with `all`: not the admin's):
+   * forget it, close any dialog and ask for the token again. Answer whether it did.
+   */
+  function signInAgainIf(e, { all = false } = {}) {
+    if (!(e && (e.status === 401 || (all && e.status === 403)))) return false;
+    sessionStorage.removeItem(TOKEN_KEY);
+    for (const d of document.querySelectorAll('dialog[open]')) d.close();
+    showLogin('The token was refused; please sign in again.');
+    return true;
+  }
   logoutBtn.addEventListener('click', () => {
     sessionStorage.removeItem(TOKEN_KEY);
     showLogin('Signed out.');
@@ -202,6 +213,7 @@
           cleanup(true);
         } catch (e) {
           ok.disabled = false;
+          if (signInAgainIf(e)) { cleanup(false); return; }
           error.textContent = e.message;
         }
       };
@@ -506,6 +518,7 @@
           { method: 'PUT', body: { ...changes, reason: reason.value.trim() } });
       } catch (e) {
         ok.disabled = false;
+        if (signInAgainIf(e)) { cleanup(); return; }
         const bad = (e.details || []).filter((d) => d.field);
         error.textContent = bad.length ? bad.map((d) => `${d.field}: ${d.reason}`).join('; ') : e.message;
         for (const d of bad) {
@@ -793,11 +806,7 @@
       if (seq === renderSeq) document.body.dataset.page = page; // tests wait for this
     } catch (e) {
       if (seq !== renderSeq) return;
-      if (e.status === 401 || e.status === 403) {
-        sessionStorage.removeItem(TOKEN_KEY);
-        showLogin('The token was refused; please sign in again.');
-        return;
-      }
+      if (signInAgainIf(e, { all: true })) return;
       document.body.dataset.page = 'error';
       main.replaceChildren(card(el('h2', { text: 'Something went wrong' }),
         el('p', { class: 'error', id: 'page-error', text: `${e.message}${e.code ? ` (${e.code})` : ''}` }),
