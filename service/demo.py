@@ -180,9 +180,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "paper's comparison (default lstm; 'none' to skip)",
     )
     parser.add_argument("--max-epochs", type=int, default=None, help="cap training epochs (default: the service's)")
-    # Twelve runs over a summer: the per-run budgets keep the whole job near 15 minutes on 2 cores.
-    # 20 s: on 56 days of the summer ModNN reached MAE 0.195 / MMD 0.013 in 20 s (18 epochs) and
-    # 0.213 / 0.014 in 15 s, and 30 s was spent in every run from 21 days on (measured, load ~2).
+    # Twelve runs over a summer: the per-run budgets keep the whole job near 15 minutes on 2 cores;
+    # 20 s is where ModNN's MAE and MMD stop improving on the summer's later windows (docs/models.md).
     parser.add_argument("--max-train-seconds", type=float, default=20.0,
                         help="training wall-time budget per model, s (default 20)")
     # The control law's epochs (60) bound it; the wall budget is only a guard, so a loaded machine does

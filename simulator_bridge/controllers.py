@@ -45,7 +45,7 @@ DECISION_SOURCES = (
 )
 
 STEP_HOURS = 0.25  # one control interval
-# PI tuning measured on the testbed house (CONTROL.md): airflow per K of error and per K*h of integral.
+# PI gains tuned on the testbed house (CONTROL.md): airflow per K of error and per K*h of integral.
 PI_KP_M3S_PER_K = 0.16
 PI_KI_M3S_PER_KH = 0.16
 
@@ -71,7 +71,8 @@ class Decision:
     reason: str = ""
     latency_ms: float | None = None  # service round trips of this step, if any
     # The plan's predicted zone temperature PREDICTION_LEADS steps ahead (degC; None where the plan has
-    # none) and its planned power of this interval (W): the closed loop's prediction error, measured.
+    # none) and its planned power of this interval (W): what the closed loop's prediction error is
+    # computed from.
     predicted_zone_temp_c: tuple[float | None, ...] = ()
     planned_power_w: float | None = None
 

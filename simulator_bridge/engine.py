@@ -1,6 +1,6 @@
 """One EnergyPlus run of the virtual house through the pyenergyplus runtime API.
 
-Timing (TESTBED.md, measured):
+Timing (TESTBED.md):
 - control point: `callback_begin_zone_timestep_after_init_heat_balance`; the
   weather there is the step's, the zone temperature the end of the previous
   step; occupancy and airflow set there apply to the step. The interval start

@@ -105,7 +105,7 @@ class WeatherFile:
         """Return the global horizontal irradiance of the 15-min interval ending at `end`."""
         # The EPW value is the mean over the hour ending at the row's hour; EnergyPlus places it at
         # the hour's midpoint and interpolates linearly to the end of each step, hence the half-hour
-        # shift (measured against EnergyPlus's DHI + DNI sin(altitude): mean error 3 W/m2 in July).
+        # shift (checked against EnergyPlus's DHI + DNI sin(altitude): a few W/m2 apart on average).
         return max(0.0, self._hourly_at(self.ghi_w_m2, end + timedelta(minutes=30)))
 
     def forecast_points(self, issued_at: datetime, horizon_steps: int = 96) -> list[dict]:

@@ -13,8 +13,8 @@ import numpy as np
 RHO_AIR_KG_M3 = 1.2  # air density used for conversions in the service (DESIGN.md)
 CP_AIR_J_KGK = 1005.0  # specific heat of air, J/(kg K)
 # rho * cp of supply air per volume flow, J/(m3 K): the default conversion until a building's own
-# readings give theirs (estimate_air_heat_capacity). At altitude the air is thinner: the EnergyPlus
-# house in Denver (1600 m) measures ~990, so 1206 made every planned power ~18 % short (measured).
+# readings give theirs (estimate_air_heat_capacity). At altitude the air is thinner: ~990 for the
+# EnergyPlus house in Denver (1600 m), where 1206 would deliver every planned power ~18 % short.
 DEFAULT_AIR_HEAT_CAPACITY_J_M3K = RHO_AIR_KG_M3 * CP_AIR_J_KGK
 MIN_FIT_ROWS = 20  # readings with substantial airflow needed to estimate the conversion
 DEADBAND_C = 0.5  # paper Table 1: on-off with a 0.5 degC deadband

@@ -192,6 +192,7 @@ def create(
         control_comfort_margin_c=control.comfort_margin_c,
         gateway_token_hash=hash_token(token),
     )
+    begin_write(session)  # the caller's session may hold a read transaction (a deferred one cannot wait to write)
     session.add(building)
     session.commit()
     return building, token
@@ -240,8 +241,8 @@ def get_by_gateway_token(session: Session, *, token: str, plain: bool = False) -
     No cache here: a token whose building row changed or went away is refused on the next request,
     not after a TTL (the decision keeps the rows it found, but checks each use in its one read:
     decisions.GatewayBuildings). ``plain``: the building's row (every column, read-only, attribute access
-    like a Building) through Core instead of an ORM object: 39 against 165 us (SQLite, measured),
-    for the decision's hot path, which only reads it.
+    like a Building) through Core instead of an ORM object, four times cheaper, for the decision's hot
+    path, which only reads it.
     """
     token_hash = hash_token(token)
     params = {"token_hash": token_hash}

@@ -197,8 +197,8 @@ def latest_upsert_statement(dialect: str) -> Any:
     arm locks the row and evaluates the WHERE on its latest committed version, so two issues stored at
     once end with the later one's points whichever commits first; the rows are taken in ``ts`` order,
     so two such transactions lock the rows they share in the same order (one waits, no deadlock).
-    One statement instead of one upsert per point: 0.7 vs 1.9 ms on SQLite, 1.8 vs 3.7 ms on
-    Postgres for a 96-point hourly issue (measured, median of 150).
+    One statement instead of one upsert per point: about half the time for a 96-point issue on either
+    backend.
     """
     stmt = _LATEST_UPSERT.get(dialect)
     if stmt is not None:
@@ -278,10 +278,9 @@ def winning_weather(session: Session, *, building_id: str, start: datetime, end:
 
     One primary-key range of ``forecast_latest`` (the maintained winners, module docstring): 96 rows for
     a day-ahead horizon, however many issues overlap it; the winners query over ``forecast_points``
-    (:func:`winners_statement`, what this ran before) reads every stored point of the range, ~1200 with
-    hourly day-ahead issues. With a fortnight of them stored: 0.55 vs 1.67 ms on SQLite, 0.9-1.1 vs
-    2.3-2.8 ms on Postgres (median of 200 calls, ``python -m benchmarks.forecast_read_bench``). Run on
-    the session's connection (Core rows; the ORM's row loading was ~0.15 ms of it on SQLite): it does
+    (:func:`winners_statement`, the reference query) reads every stored point of the range, ~1200 with
+    hourly day-ahead issues (``python -m benchmarks.forecast_read_bench`` compares the two). Run on
+    the session's connection (Core rows, not the ORM's row loading): it does
     not autoflush, and nothing the decision path holds pending could change these rows.
     """
     params = {"building_id": building_id, "start": start, "end": end}
@@ -295,18 +294,17 @@ def winners_statement(dialect: str, what: str, *, as_of: bool) -> Any:
     """The query of the winning point per timestamp, with bound parameters ``building_id``, ``start``,
     ``end`` (and ``as_of``), built once per (dialect, ``what``, as_of): ``what`` "points" selects whole
     ForecastPoint rows (the forecasts endpoint, :func:`get_forecast`), "weather" the plain
-    ``(ts, outdoor_temp_c, solar_w_m2)``. The decision path no longer runs it: :func:`winning_weather`
+    ``(ts, outdoor_temp_c, solar_w_m2)``. The decision path does not run it: :func:`winning_weather`
     reads the maintained ``forecast_latest``; the "weather" form stays as the reference the tests check
     that table against (and the benchmark's "before"). It reads every stored point in the range, not
     only the winners: with hourly day-ahead issues ~1200 points for a 96-step range.
 
     Postgres: one pass over the key range, DISTINCT ON ts in (ts, issued_at DESC) order. The self-join's
     plan there depends on the table's statistics: right after a forecast history was posted (no
-    ANALYZE yet, rows estimated at 1) it ran as a nested loop re-aggregating the range per outer row,
-    380 ms for a day of hourly issues (1200 points in range, measured); DISTINCT ON takes ~1.7 ms
-    whatever the statistics say. SQLite: the self-join with the time range on BOTH sides; without it
-    on the outer side SQLite scanned every point of the building to join the 96 winners (48 ms per
-    decision on a summer of hourly issues, 212k points; 0.9-1.5 ms with it).
+    ANALYZE yet, rows estimated at 1) it runs as a nested loop re-aggregating the range per outer row,
+    hundreds of times slower; DISTINCT ON does not depend on the statistics. SQLite: the self-join
+    with the time range on BOTH sides; without it on the outer side SQLite scans every point of the
+    building to join the 96 winners.
     """
     key = (dialect, what, as_of)
     stmt = _WINNERS.get(key)

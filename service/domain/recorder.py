@@ -1,9 +1,8 @@
 """The record of served decisions, written behind the answers, in batches, on a thread of its own.
 
 A decision's answer does not wait for its record (``GET /decision``), and neither does the next
-decision: a record written per request in the thread pool right after each answer cost the next
-back-to-back request ~0.5 ms (the write's CPU and GIL time, measured: lean-client p50 4.80 vs 4.28
-ms without it, both orders). :class:`DecisionRecorder` queues each served decision with the time
+decision: a record written per request in the thread pool right after each answer costs the next
+back-to-back request the write's CPU and GIL time. :class:`DecisionRecorder` queues each served decision with the time
 it was served and writes what has queued within ``max_delay_s`` in one transaction (one upsert per
 decision; a later answer for the same interval replaces an earlier one).
 
@@ -16,7 +15,7 @@ another replica sees it ``max_delay_s`` later at most. A full queue (a
 database that stopped taking writes under load) makes :meth:`submit` write in the caller's thread
 instead of growing without bound. ``max_delay_s`` 0 (``MODNN_DECISION_RECORD_DELAY_MS=0``) writes every
 record in the caller's thread, before the answer leaves: nothing is lost to a kill, for the write's
-time in every answer (p50 +0.2 ms on SQLite, +0.5 ms on Postgres, measured).
+time in every answer.
 """
 
 from __future__ import annotations

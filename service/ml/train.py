@@ -60,7 +60,7 @@ from service.ml.models import MODEL_KINDS, ModelConfig, build_model
 log = logging.getLogger(__name__)
 
 # ModNN's few positive parameters tolerate a larger step; the LSTM's cumulative sum over 96 steps
-# diverged at 1e-2 and trained well at 3e-3 (measured on the RC fake and the EnergyPlus summer).
+# diverges at 1e-2 and trains well at 3e-3 (on the RC fake and the EnergyPlus summer).
 DEFAULT_LEARNING_RATE = {"modnn": 1e-2, "lstm": 3e-3}
 CHECKPOINT_FORMAT = "modnn-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -80,7 +80,7 @@ class TrainConfig:
     patience: int = 10  # epochs without validation improvement before stopping
     short_horizon_steps: int = 4  # first steps of the horizon that get the extra loss weight below
     # Extra MSE weight on the first steps: they identify the one-step response to u best (closed-loop
-    # data); 4 lowered ModNN's MMD from 0.087 to 0.050 at about the same MAE on the RC fake (measured).
+    # data); 4 brings ModNN's MMD close to the data's own at about the same MAE (docs/models.md).
     short_horizon_weight: float = 4.0
     lr_decay_patience: int = 3  # epochs without improvement before the step size is halved
     min_delta: float = 1e-4  # relative improvement of validation loss that counts
@@ -95,8 +95,8 @@ class TrainConfig:
     # ModNN: start the HVAC gain and the air <- mass rate from the training rows' ARX fit (module docstring)
     linear_prior: bool = True
     seed: int = 0  # torch and numpy seed (weights, shuffling, MMD test sequence)
-    # torch intra-op threads during the run (restored after). 1 by default: on a shared 2-core machine
-    # two OpenMP threads made a GRU batch 10-40x slower under contention (measured), one thread never did.
+    # torch intra-op threads during the run (restored after). 1 by default: on a busy machine two
+    # OpenMP threads make a GRU batch many times slower under contention, one thread never does.
     num_threads: int | None = 1
 
     @classmethod
@@ -151,8 +151,8 @@ class TrainedModel:
         return self.scalers.t_inv(M.predict_scaled(self.eval_model64(), w))
 
     def eval_model64(self) -> nn.Module:
-        """Return the float64 evaluation copy of the model, made once (a deepcopy per prediction cost
-        36 ms of an 85 ms decision, measured); the trained model is not modified after training."""
+        """Return the float64 evaluation copy of the model, made once (a deepcopy per prediction would
+        cost more than the prediction); the trained model is not modified after training."""
         cached = self.__dict__.get("_model64")
         if cached is None:
             cached = self.__dict__["_model64"] = M.as_float64(self.model)

@@ -75,7 +75,7 @@ class UTCDateTime(TypeDecorator[datetime]):
             if isinstance(value, str):
                 try:
                     # What this type stores: naive UTC text. Parsing it with the offset appended is one
-                    # call (0.4 us) against parse-then-replace (2.4 us; ~190 values per decision).
+                    # call, several times cheaper than parse-then-replace (~190 values per decision).
                     return datetime.fromisoformat(value + "+00:00")
                 except ValueError:
                     value = datetime.fromisoformat(value)  # text written with an offset, by other tools

@@ -1,16 +1,15 @@
 """Bulk writes at driver level, for ingestion paths where SQLAlchemy's per-row work dominates.
 
-Measured (1000-row readings batch, SQLite): ``session.execute(insert(table), dicts)``
-spent ~26 of 31 ms building and processing per-row parameters, the driver 2.5 ms.
-These helpers convert values with the column type's own bind processor (so stored
+For a 1000-row readings batch ``session.execute(insert(table), dicts)`` spends most of its
+time building and processing per-row parameters, not in the driver. These helpers convert values with the column type's own bind processor (so stored
 values are identical to what the ORM writes and compares against) and hand the
 driver one statement:
 
 - Postgres: one ``INSERT ... SELECT FROM unnest(<arrays>)`` / ``UPDATE ... FROM unnest(...)``,
   one round trip whatever the row count. The arrays go as array literals built with
   ``str.join`` (floats by ``repr``, which round-trips exactly; datetimes by
-  ``isoformat``): psycopg's list adaptation quotes element by element in Python and
-  cost ~25 ms per 1000-row batch.
+  ``isoformat``): psycopg's list adaptation quotes element by element in Python, as slow as
+  the per-row parameters.
 - SQLite: ``executemany`` of one prepared statement (in-process, no round trips).
 
 Columns whose value is the same for every row (the building, the batch's ``now``)

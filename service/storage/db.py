@@ -46,8 +46,8 @@ def _configure_postgres(engine: Engine) -> None:
     # pooled connection: a connection the server has closed is replaced at checkout. The server says
     # so on the socket (a FATAL message, then EOF), so the checkout looks there first, without a round
     # trip (a ~1 us poll), and pings only a connection with something unread (SQLAlchemy's
-    # pool_pre_ping pings every checkout: a round trip, ~0.3 ms after an idle gap on this machine, on
-    # every decision's session; MySQL's Go driver checks connections the same way).
+    # pool_pre_ping pings every checkout: a round trip on every decision's session; MySQL's Go
+    # driver checks connections the same way).
     @event.listens_for(engine, "checkout")
     def _replace_if_closed_by_server(dbapi_connection: Any, _record: Any, _proxy: Any) -> None:
         if not _has_unread_input(dbapi_connection):

@@ -1,8 +1,8 @@
 """Hot-path reads on the DBAPI cursor: a Core statement compiled once per dialect, plain tuples back.
 
-SQLAlchemy's execution of a cached statement costs ~0.2 ms of Python per call on this project's
-machines, and its Row objects cost more when the rows go straight into a numpy array (``np.array``
-over 192 Rows: 7.8 ms; over the driver's tuples: 0.05 ms; measured on the decision's read). The
+SQLAlchemy's execution of a cached statement costs a fraction of a millisecond of Python per call,
+and its Row objects cost far more than the driver's tuples when the rows go straight into a numpy
+array (docs/benchmarks.md "Measurements behind the design"). The
 decision, asked every 15 minutes by every building and answered in a few milliseconds, reads
 through :class:`DriverStatement` instead: the SQL is still the Core statement's, compiled by
 SQLAlchemy for the connection's dialect (bind casts, paramstyle, the types' bind processors), and

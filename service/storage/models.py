@@ -101,8 +101,7 @@ class ForecastLatest(Base):
     ``forecast_points``, maintained in the same transaction as every write there
     (``service.domain.forecasts``), so the decision path reads its horizon as one primary-key range
     (96 rows) instead of every issue's. On SQLite the table is WITHOUT ROWID: the rows live in the
-    primary key's b-tree, so that range is one search, no second lookup per row (~45 of ~170 us for
-    96 rows, measured in memory)."""
+    primary key's b-tree, so that range is one search, no second lookup per row."""
 
     __tablename__ = "forecast_latest"
     __table_args__ = {"sqlite_with_rowid": False}

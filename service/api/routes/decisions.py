@@ -51,9 +51,8 @@ MAX_PAGE_ROWS = 10_000
 async def fast_get_decision(request: Request) -> Response:
     """What serves ``GET /decision``: :func:`get_decision` without FastAPI's request handling.
 
-    The route is asked by every building every 15 minutes and answered in a few ms; FastAPI's
-    parameter and dependency handling cost ~0.5 ms of it (p50 6.81 -> 6.33 and 6.11 -> 5.60 ms,
-    the two orders interleaved, measured). This plain Starlette route (``fast_decision_route``),
+    The route is asked by every building every 15 minutes and answered in a few ms, of which FastAPI's
+    parameter and dependency handling would be a tenth. This plain Starlette route (``fast_decision_route``),
     registered in front of the documented one, reads the same parameters the same way (the bearer
     token as HTTPBearer parses it, ``at`` required, a missing one the same 422), takes GET only, and
     answers through the same :func:`answer_decision`; tests/decisions/test_decision_route.py checks
@@ -179,8 +178,8 @@ def serve_decision(
     """
     # At most MODNN_DECISION_CONCURRENCY decisions at once (the rest wait here, in arrival order): a
     # decision is CPU work under the GIL (its numba kernel and SQLite release it), and sixteen at once
-    # in sixteen threads all finish late, some past the budget (16 clients on SQLite: p99 515 ms, 22 of
-    # 1200 fell back; two at a time: p99 246-304 ms, none; measured). One queued past its budget gets
+    # in sixteen threads all finish late, some past the budget (docs/benchmarks.md "Measurements behind
+    # the design"). One queued past its budget gets
     # its fallback as soon as it has read the latest reading (DecisionRace).
     with deciding, sessionmaker() as session:
         decisions.begin_decision(session)
