@@ -9,9 +9,14 @@
     modnn-bridge provision --service-url http://127.0.0.1:8000 --admin-token-env MODNN_ADMIN_TOKEN \\
         --name "house A" --timezone Etc/GMT+7 --credentials data/credentials.json
     modnn-bridge run --controller service --service-url http://127.0.0.1:8000 \\
-        --credentials data/credentials.json --out out/svc
+        --credentials data/credentials.json --out out/svc [--flush-timeout 60]
+    modnn-bridge replay --spool out/svc/unsent_readings.jsonl --service-url http://127.0.0.1:8000 \\
+        --building-id 1 --token GATEWAY_TOKEN        (or --credentials data/credentials.json)
 
-Exit codes: 0 done, 1 the run failed (a controller raised, EnergyPlus failed), 2 bad arguments.
+Exit codes: 0 done (every reading delivered), 1 the run failed (a controller raised, EnergyPlus
+failed; replay: the spool cannot be read), 2 bad arguments, 3 readings left unsent: retried for
+--flush-timeout s and written to the spool (run: <out>/unsent_readings.jsonl), which the next run
+of the building into the same --out, or `replay`, delivers.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import shlex
 import sys
 import time
 from collections.abc import Sequence
@@ -127,6 +133,20 @@ def build_parser() -> argparse.ArgumentParser:
         "--batch-size", type=int, default=1000, help="readings per POST, at most 1000 (default 1000)"
     )
     run.add_argument(
+        "--flush-timeout",
+        type=float,
+        default=60.0,
+        metavar="SECONDS",
+        help="at the end, retry unsent readings with exponential backoff this long, then spool them "
+        "and exit 3 (default 60)",
+    )
+    run.add_argument(
+        "--spool",
+        type=Path,
+        metavar="FILE",
+        help="unsent readings file, sent first by the next run (default <out>/unsent_readings.jsonl)",
+    )
+    run.add_argument(
         "--wait-for-training",
         action="store_true",
         help="pause the simulation while a training run reported by the readings response is queued/running",
@@ -177,6 +197,33 @@ def build_parser() -> argparse.ArgumentParser:
         "--wait", type=float, default=120.0, help="wait this many s for the service to be ready (default 120)"
     )
     prov.add_argument("--timeout", type=float, default=10.0, help="per-request timeout in s (default 10)")
+
+    rpl = sub.add_parser(
+        "replay",
+        help="deliver the readings a run left in its spool; keep what still cannot be sent (exit 3)",
+    )
+    rpl.add_argument("--spool", type=Path, required=True, metavar="FILE", help="the spool (unsent_readings.jsonl)")
+    rpl.add_argument("--service-url", help="service base URL")
+    rpl.add_argument("--building-id", help="building id in the service (its lines are sent; others kept)")
+    rpl.add_argument("--token", help="gateway bearer token")
+    rpl.add_argument(
+        "--credentials",
+        type=Path,
+        metavar="FILE",
+        help="building id and gateway token from this file (written by 'provision'); "
+        "replaces --building-id/--token, and gives the --service-url default",
+    )
+    rpl.add_argument("--timeout", type=float, default=10.0, help="per-request timeout in s (default 10)")
+    rpl.add_argument(
+        "--flush-timeout",
+        type=float,
+        default=60.0,
+        metavar="SECONDS",
+        help="retry with exponential backoff this long while the service is away (default 60)",
+    )
+    rpl.add_argument(
+        "--batch-size", type=int, default=1000, help="readings per POST, at most 1000 (default 1000)"
+    )
     return parser
 
 
@@ -221,6 +268,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     if args.command == "provision":
         return _provision(parser, args)
+    if args.command == "replay":
+        return _replay(parser, args)
     if args.list_weather:
         print("\n".join(bundled_weather_names()))
         return 0
@@ -249,6 +298,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             token=args.token,
             timeout_s=args.timeout,
             batch_size=args.batch_size,
+            flush_timeout_s=args.flush_timeout,
+            spool_path=args.spool,
             wait_for_training=args.wait_for_training,
             training_wait_max_s=args.training_wait_max,
             plot_day=args.plot_day,
@@ -288,14 +339,34 @@ def main(argv: Sequence[str] | None = None) -> int:
         summary["service"] = k["service"]
     print(json.dumps(summary, indent=2))
     print(f"wrote {', '.join(sorted(result.files.values()))}", file=sys.stderr)
+    unsent = (result.service_stats or {}).get("readings_unsent", 0)
+    if unsent:
+        spool = result.service_stats.get("spool") if result.service_stats.get("readings_spooled") else None
+        if spool is None:
+            print(f"modnn-bridge: {unsent} readings were not sent to the service and could not be spooled",
+                  file=sys.stderr)
+        else:
+            print(f"modnn-bridge: {unsent} readings were not sent to the service; spooled to {spool}; "
+                  f"deliver them with: {_replay_command(args, spool)}", file=sys.stderr)
+        return EXIT_UNSENT
     return 0
+
+
+EXIT_UNSENT = 3  # readings left unsent (spooled): `modnn-bridge replay` or the next run delivers them
+
+
+def _replay_command(args: argparse.Namespace, spool: str) -> str:
+    """The `modnn-bridge replay` command line for this run's spool (the token as a placeholder)."""
+    who = (["--credentials", str(args.credentials)] if args.credentials is not None
+           else ["--building-id", str(args.building_id), "--token", "TOKEN"])
+    return shlex.join(["modnn-bridge", "replay", "--spool", spool, "--service-url", str(args.service_url), *who])
 
 
 def _apply_credentials(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     """Fill --building-id/--token (and a missing --service-url) from the credentials file."""
     from .provision import ProvisionError, load_credentials
 
-    if args.controller != "service":
+    if getattr(args, "controller", "service") != "service":
         parser.error("--credentials goes with --controller service")
     if args.building_id or args.token:
         parser.error("--credentials replaces --building-id and --token: give one or the other")
@@ -358,6 +429,45 @@ def _provision(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int
             }
         )
     )
+    return 0
+
+
+def _replay(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    """`modnn-bridge replay`: deliver a spool's readings of one building; keep the rest."""
+    from .service_client import Backoff, ServiceClient, replay
+    from .spool import Spool
+
+    if args.credentials is not None:
+        _apply_credentials(parser, args)
+    missing = [f"--{n.replace('_', '-')}" for n in ("service_url", "building_id", "token") if not getattr(args, n)]
+    if missing:
+        parser.error(f"replay needs {', '.join(missing)} (or --credentials FILE)")
+    if args.timeout <= 0 or not 0 <= args.flush_timeout < float("inf") or not 1 <= args.batch_size <= 1000:
+        parser.error("--timeout must be > 0, --flush-timeout >= 0 and --batch-size within 1..1000")
+
+    def say(text: str) -> None:
+        print(f"modnn-bridge replay: {text}", file=sys.stderr, flush=True)
+
+    spool = Spool(args.spool)
+    client = ServiceClient(args.service_url, args.building_id, args.token, timeout_s=args.timeout)
+    try:
+        result = replay(spool, client, backoff=Backoff(total_s=args.flush_timeout), batch_size=args.batch_size)
+    except OSError as exc:
+        say(f"cannot use the spool {args.spool}: {exc}")
+        return 1
+    print(json.dumps({
+        "spool": str(args.spool), "building_id": args.building_id, "taken": result.taken,
+        "delivered": result.delivered, "rejected": result.rejected, "unsent": result.unsent,
+        "other_buildings": result.other_buildings, "attempts": result.attempts,
+    }))
+    if result.other_buildings:
+        say(f"{result.other_buildings} lines of other buildings left in {args.spool}")
+    if result.unsent:
+        say(f"{result.unsent} readings still not sent; kept in {args.spool}; run again: "
+            f"{_replay_command(args, str(args.spool))}")
+        return EXIT_UNSENT
+    say(f"delivered {result.delivered} of {result.taken} readings"
+        + (f" ({result.rejected} rejected by the service, dropped)" if result.rejected else ""))
     return 0
 
 

@@ -14,12 +14,22 @@ If any call of the step times out (default 2 s), cannot connect, answers with
 an HTTP error or with a body the bridge cannot use, the step is decided by the
 local on-off baseline ("local-baseline") and the remaining calls of the step
 are skipped, so an outage costs at most one timeout per step. Unsent readings
-stay buffered and go out when the service answers again: after a failed step
-the bridge first probes with the newest reading alone (cheap during a long
-outage, and the one the next decision needs), then sends the backlog oldest
-first. 400/422 answers to readings mean the service rejects that data for good:
-those readings are dropped and counted (`readings_rejected`). The simulation
-never stops for the service.
+stay buffered and go out with the posts of later steps: after a failed step the
+bridge first probes with the newest reading alone (cheap during a long outage,
+and the one the next decision needs), then sends the backlog oldest first. Every
+control point is one retry, at the building's pace; the simulation never waits
+for the service.
+400/422 answers to readings mean the service rejects that data for good: those
+readings are dropped and counted (`readings_rejected`). A re-posted reading is
+answered 200 ("unchanged"; the service upserts by building and timestamp), so a
+batch that went through but whose answer was lost is simply sent again.
+
+At the end of the run (`close`) the bridge retries what is still unsent with
+exponential backoff (0.25 s, doubling, at most 10 s apart) for up to
+`flush_timeout_s` (default 60 s; an HTTP 401/403 ends it at once: waiting does
+not fix a token). What is left after that goes to the spool
+(`simulator_bridge.spool`, `<out>/unsent_readings.jsonl`), which the next run of
+the same building sends first and `modnn-bridge replay` delivers on its own.
 """
 
 from __future__ import annotations
@@ -29,8 +39,8 @@ import logging
 import math
 import time
 from collections import Counter, deque
-from collections.abc import Callable
-from dataclasses import replace
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, replace
 from datetime import datetime, timedelta
 from typing import Any
 from urllib.parse import quote
@@ -47,6 +57,7 @@ from .controllers import (
     StepContext,
     clip_airflow,
 )
+from .spool import Spool
 from .weather import WeatherFile
 
 logger = logging.getLogger(__name__)
@@ -54,6 +65,7 @@ logger = logging.getLogger(__name__)
 MAX_BATCH = 1000  # readings per request (the service answers 413 past its limit)
 _RETRYABLE_STATUS = {401, 403, 404, 408, 409, 423, 425, 429}  # plus every 5xx: keep the readings
 _TRAINING_ACTIVE = {"queued", "running"}
+_AUTH_STATUS = {401, 403}  # the final flush stops retrying at once: waiting does not fix a token
 
 
 class ServiceError(Exception):
@@ -84,6 +96,7 @@ class ServiceClient:
         timeout_s: float = 2.0,
         transport: httpx.BaseTransport | None = None,
     ) -> None:
+        self.building_id = str(building_id)
         self._base = f"{base_url.rstrip('/')}/v1/buildings/{quote(str(building_id), safe='')}"
         self._transport = transport or httpx.HTTPTransport()  # keep-alive pool, no retries
         self._auth = f"Bearer {token}"
@@ -160,6 +173,23 @@ def _number(body: dict[str, Any], key: str) -> float:
     return float(value)
 
 
+@dataclass(frozen=True)
+class Backoff:
+    """Waits between the final flush's attempts: initial_s, doubling, at most max_delay_s, total_s in all."""
+
+    total_s: float = 60.0  # give up once this long has passed since the first attempt (0: one attempt)
+    initial_s: float = 0.25  # wait after the first failed attempt
+    factor: float = 2.0  # each wait is this many times the previous one
+    max_delay_s: float = 10.0  # the longest wait between two attempts
+
+    def delays(self) -> Iterator[float]:
+        """Yield the successive waits before the budget is considered (unbounded; the caller cuts it)."""
+        delay = self.initial_s
+        while True:
+            yield delay
+            delay = min(self.max_delay_s, delay * self.factor)
+
+
 class ServiceController:
     """Readings out, forecasts out, decisions in; the local baseline whenever the service fails."""
 
@@ -167,7 +197,7 @@ class ServiceController:
         self,
         client: ServiceClient,
         *,
-        weather: WeatherFile,
+        weather: WeatherFile | None,
         baseline: BaselineController,
         batch_size: int = MAX_BATCH,
         forecast_every: timedelta = timedelta(hours=1),
@@ -175,8 +205,11 @@ class ServiceController:
         wait_for_training: bool = False,
         training_poll_s: float = 0.5,
         training_wait_max_s: float = 3600.0,
-        final_flush_attempts: int = 3,
+        flush_backoff: Backoff | None = None,
+        spool: Spool | None = None,
         progress: Callable[[str], None] | None = None,
+        sleep: Callable[[float], None] = time.sleep,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.client = client
         self.weather = weather
@@ -187,12 +220,19 @@ class ServiceController:
         self.wait_for_training = wait_for_training
         self.training_poll_s = training_poll_s
         self.training_wait_max_s = training_wait_max_s
-        self.final_flush_attempts = final_flush_attempts
+        self.flush_backoff = flush_backoff or Backoff()
+        self.spool = spool
         self.progress = progress or (lambda msg: logger.info("%s", msg))
+        self._sleep = sleep
+        self._clock = clock
         self.buffer: deque[dict[str, Any]] = deque()
         self.errors: Counter[str] = Counter()  # failed steps by kind of the first failure
         self.readings_sent = 0
         self.readings_rejected = 0
+        self.readings_from_spool = 0  # taken from the spool at the start (sent first)
+        self.readings_spooled = 0  # left unsent at the end and written to the spool
+        self.flush_attempts = 0  # attempts of the final flush
+        self._spool_lines: list[str] = []  # the spool lines taken into the buffer
         self.forecasts_sent = 0
         self.training_waits = 0
         self._next_forecast_at: datetime | None = None
@@ -218,25 +258,84 @@ class ServiceController:
             decision = self.baseline.decide(ctx, reason=f"service unavailable: {exc.kind}")
         return replace(decision, latency_ms=(time.perf_counter() - t0) * 1e3)
 
+    def load_spool(self) -> int:
+        """Put this building's spooled readings in front of the buffer (they go out first); return how many."""
+        if self.spool is None:
+            return 0
+        entries = [e for e in self.spool.read() if e.building_id == self.client.building_id]
+        if not entries:
+            return 0
+        self.buffer.extendleft(e.reading for e in reversed(entries))
+        self._spool_lines = [e.line for e in entries]
+        self.readings_from_spool = len(entries)
+        self.progress(f"{len(entries)} unsent readings from {self.spool.path} go out first")
+        return len(entries)
+
     def close(self) -> None:
-        """Send what is left (a few attempts), then close the client."""
-        for attempt in range(self.final_flush_attempts):
+        """Send what is left, retrying with backoff; spool what is still unsent; close the client."""
+        try:
+            self.flush_with_backoff()
+        finally:
             try:
-                self._flush()
-                break
+                self._write_spool()
+            finally:
+                self.client.close()
+
+    def flush_with_backoff(self) -> None:
+        """Send the buffer, retrying on failures with `flush_backoff` until it is empty or the budget is spent."""
+        if not self.buffer:
+            return
+        deadline = self._clock() + self.flush_backoff.total_s
+        for delay in self.flush_backoff.delays():
+            self.flush_attempts += 1
+            try:
+                self._flush(probe_newest=False)
+                return
             except ServiceError as exc:
-                logger.warning("final flush attempt %d: %s", attempt + 1, exc)
                 self._healthy = False
-                time.sleep(0.2)
-        if self.buffer:
-            logger.error("%d readings could not be sent to the service", len(self.buffer))
-        self.client.close()
+                remaining = deadline - self._clock()
+                if exc.status in _AUTH_STATUS or remaining <= 0:
+                    logger.warning(
+                        "final flush attempt %d: %s; giving up with %d readings unsent",
+                        self.flush_attempts, exc, len(self.buffer),
+                    )
+                    return
+                wait = min(delay, remaining)
+                logger.warning(
+                    "final flush attempt %d: %s; %d readings unsent, retrying in %.2f s (%.0f s left)",
+                    self.flush_attempts, exc, len(self.buffer), wait, remaining,
+                )
+                self._sleep(wait)
+
+    def _write_spool(self) -> None:
+        """Replace the spool lines taken at the start by what is still unsent, oldest first."""
+        unsent = len(self.buffer)
+        if self.spool is None:
+            if unsent:
+                logger.error("%d readings could not be sent to the service (no spool file: lost)", unsent)
+            return
+        if not unsent and not self._spool_lines:
+            return
+        try:
+            self.spool.update(remove=self._spool_lines, append=(self.client.building_id, list(self.buffer)))
+        except OSError as exc:
+            logger.error("%d readings could not be sent to the service, nor spooled to %s: %s",
+                         unsent, self.spool.path, exc)
+            return
+        self._spool_lines = []
+        self.readings_spooled = unsent
+        if unsent:
+            logger.error("%d readings could not be sent to the service; spooled to %s", unsent, self.spool.path)
 
     def stats(self) -> dict[str, Any]:
         """Return the service-side counters for kpis.json."""
         return {
             "readings_sent": self.readings_sent,
             "readings_unsent": len(self.buffer),
+            "readings_spooled": self.readings_spooled,
+            "readings_from_spool": self.readings_from_spool,
+            "spool": None if self.spool is None else str(self.spool.path),
+            "final_flush_attempts": self.flush_attempts,
             "readings_rejected": self.readings_rejected,
             "forecasts_sent": self.forecasts_sent,
             "training_waits": self.training_waits,
@@ -244,11 +343,12 @@ class ServiceController:
         }
 
     # -- steps ----------------------------------------------------------------------------
-    def _flush(self) -> None:
+    def _flush(self, probe_newest: bool = True) -> None:
         if self.buffer and not self._healthy:
-            # After a failed step, probe with the newest reading alone (the one the next decision
-            # needs most) instead of re-serialising up to 1000 readings every step of an outage.
-            self._post_batch(1, newest=True)
+            # After a failure, probe with one reading instead of re-serialising up to 1000 readings
+            # every step of an outage. During the run the newest (the one the step's decision needs);
+            # at the end, when no decision follows, the oldest, so the end delivers strictly in order.
+            self._post_batch(1, newest=probe_newest)
         while self.buffer:
             self._post_batch(min(self.batch_size, len(self.buffer)))
 
@@ -280,6 +380,7 @@ class ServiceController:
             self._maybe_wait_for_training(body)
 
     def _post_forecast(self, issued_at: datetime) -> None:
+        assert self.weather is not None, "forecasts need the weather file"
         self.client.post_forecast(issued_at, self.weather.forecast_points(issued_at, self.forecast_steps))
         self.forecasts_sent += 1
         every = self.forecast_every.total_seconds()
@@ -336,19 +437,67 @@ class ServiceController:
         )
 
 
+@dataclass(frozen=True)
+class ReplayResult:
+    """What `replay` did with a spool."""
+
+    taken: int  # the building's readings found in the spool
+    delivered: int  # accepted by the service (stored, or already stored: "unchanged")
+    rejected: int  # refused for good (400/422), dropped
+    unsent: int  # still in the spool
+    other_buildings: int  # lines of other buildings, left as they were
+    attempts: int
+
+
+def replay(
+    spool: Spool,
+    client: ServiceClient,
+    *,
+    backoff: Backoff | None = None,
+    batch_size: int = MAX_BATCH,
+    sleep: Callable[[float], None] = time.sleep,
+    clock: Callable[[], float] = time.monotonic,
+) -> ReplayResult:
+    """Send the spooled readings of the client's building, oldest first, retrying with backoff; keep the rest.
+
+    The same path as the end of a run: the readings go through a `ServiceController`'s buffer and
+    its final flush, then the spool keeps exactly what is still unsent (and every other building's lines).
+    """
+    controller = ServiceController(
+        client, weather=None, baseline=BaselineController(), batch_size=batch_size,
+        flush_backoff=backoff, spool=spool, progress=lambda msg: logger.info("%s", msg), sleep=sleep, clock=clock,
+    )
+    others = sum(1 for e in spool.read() if e.building_id != client.building_id)
+    taken = controller.load_spool()
+    controller.close()
+    return ReplayResult(
+        taken=taken,
+        delivered=controller.readings_sent,
+        rejected=controller.readings_rejected,
+        unsent=len(controller.buffer),
+        other_buildings=others,
+        attempts=controller.flush_attempts,
+    )
+
+
 def _make_service_controller(cfg: Any) -> ServiceController:
     from .weather import read_epw, resolve_weather
 
     client = ServiceClient(cfg.service_url, cfg.building_id, cfg.token, timeout_s=cfg.timeout_s)
-    return ServiceController(
+    spool_path = cfg.resolved_spool_path()
+    controller = ServiceController(
         client,
         weather=read_epw(resolve_weather(cfg.weather)),
         baseline=BaselineController(cfg.deadband_c),
         batch_size=cfg.batch_size,
         wait_for_training=cfg.wait_for_training,
         training_wait_max_s=cfg.training_wait_max_s,
+        flush_backoff=Backoff(total_s=cfg.flush_timeout_s),
+        spool=None if spool_path is None else Spool(spool_path),
         progress=cfg.progress_message,
     )
+    controller.load_spool()
+    return controller
 
 
 CONTROLLERS["service"] = _make_service_controller

@@ -40,6 +40,8 @@ class SimulationConfig:
     token: str | None = None
     timeout_s: float = 2.0  # per HTTP request; past it the step falls back to the local baseline
     batch_size: int = 1000  # readings per POST
+    flush_timeout_s: float = 60.0  # at the end: retry unsent readings with backoff this long, then spool them
+    spool_path: Path | None = None  # unsent readings file; None = out_dir/unsent_readings.jsonl (no out_dir: none)
     wait_for_training: bool = False  # pause while a training run the service reports is queued/running
     training_wait_max_s: float = 3600.0  # give up waiting for one training run after this long
     plot_day: date | None = None  # day of the Figure-11-style plot; None = the middle day of the run
@@ -72,6 +74,8 @@ class SimulationConfig:
             raise ValueError("batch size must be within 1..1000")
         if self.timeout_s <= 0:
             raise ValueError("timeout must be positive")
+        if not 0.0 <= self.flush_timeout_s < float("inf"):
+            raise ValueError("flush timeout must be >= 0 s")
         if not 0.0 <= self.airflow_m3s <= MAX_AIRFLOW_M3S:
             raise ValueError(f"airflow must be within [0, {MAX_AIRFLOW_M3S}] m3/s")
         if self.deadband_c < 0:
@@ -82,6 +86,14 @@ class SimulationConfig:
             raise ValueError("setpoint must be within [10, 35] C")
         if self.plot_day is not None and not self.start <= self.plot_day <= self.end:
             raise ValueError(f"plot day {self.plot_day} is outside {self.start}..{self.end}")
+
+    def resolved_spool_path(self) -> Path | None:
+        """Return the file for unsent readings: `spool_path`, else `out_dir/unsent_readings.jsonl`, else None."""
+        from .spool import SPOOL_NAME
+
+        if self.spool_path is not None:
+            return Path(self.spool_path)
+        return None if self.out_dir is None else Path(self.out_dir) / SPOOL_NAME
 
 
 @dataclass

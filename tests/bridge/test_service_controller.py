@@ -193,6 +193,7 @@ def test_wrong_token_means_local_baseline_every_step_and_nothing_lost() -> None:
     assert result.controller_counts == {"local-baseline": 96}
     assert result.service_stats["failed_steps_by_kind"] == {"http_401": 96}
     assert result.service_stats["readings_unsent"] == 96
+    assert result.service_stats["final_flush_attempts"] == 1  # a refused token is not retried for a minute
     assert not fake.stored
 
 
@@ -205,10 +206,14 @@ def test_service_not_listening_never_stops_the_simulation() -> None:
             token="x",
             start=date(2017, 7, 1),
             end=date(2017, 7, 1),
+            flush_timeout_s=0.5,
         )
     )
     assert result.controller_counts == {"local-baseline": 96}
     assert result.service_stats["failed_steps_by_kind"] == {"connect": 96}
+    # The end retried for the 0.5 s budget (0, 0.25 and 0.5 s); no out_dir, so no spool to keep them.
+    stats = result.service_stats
+    assert (stats["final_flush_attempts"], stats["readings_unsent"], stats["spool"]) == (3, 96, None)
 
 
 def test_a_long_outage_is_replayed_in_batches_of_at_most_1000() -> None:
