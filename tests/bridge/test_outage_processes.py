@@ -2,10 +2,9 @@
 
 Without a proxy in between a dead service answers "connection refused" at once, so the
 faster-than-real-time bridge decides the rest of the run locally in well under a second and
-reaches its final flush while the service is still starting again: the case where the bridge
-used to give up after three attempts within a second. Now the final flush retries with backoff
-(`--flush-timeout`), and what it still cannot send goes to `<out>/unsent_readings.jsonl` for
-`modnn-bridge replay` (exit 3).
+reaches its final flush while the service is still starting again. The final flush retries
+with backoff (`--flush-timeout`), and what it still cannot send goes to
+`<out>/unsent_readings.jsonl` for `modnn-bridge replay` (exit 3).
 """
 
 from __future__ import annotations
