@@ -7,7 +7,9 @@ HTTP errors (404 no route, 405, 413 ...) keep their status with a code from
 refuses writes (read-only transaction, SQLSTATE 25006), become 503 ``database_unavailable``
 with ``Retry-After`` and a message per endpoint saying whether a retry is safe (the
 transaction was usually rolled back, but when the connection dies after the server
-committed, the write landed and only its acknowledgement was lost: docs/reliability.md);
+committed, the write landed and only its acknowledgement was lost: docs/reliability.md); a lock
+not had within the timeout (SQLite's busy timeout, a Postgres lock timeout or deadlock) is 503
+``database_busy`` with a short ``Retry-After``;
 anything else is a logged 500 ``internal_error``.
 """
 
@@ -74,6 +76,23 @@ DATABASE_UNAVAILABLE = (
 READ_ONLY_SQLSTATES = frozenset({"25006"})
 
 
+# A lock that could not be had in time: SQLite's busy timeout ran out ("database is locked"), or a
+# Postgres lock timeout, deadlock or serialization failure. The database answers; a writer was in the
+# way, so the request is worth retrying soon (503 database_busy, a short Retry-After).
+_SQLITE_BUSY_MESSAGES = ("database is locked", "database is busy", "database table is locked")
+BUSY_SQLSTATES = frozenset({"55P03", "40P01", "40001"})
+BUSY_RETRY_AFTER_S = 1
+
+
+def is_database_busy(exc: BaseException) -> bool:
+    """Tell whether an error means a lock could not be had within the timeout (-> 503 database_busy)."""
+    if not isinstance(exc, sa_exc.DBAPIError):
+        return False
+    if getattr(exc.orig, "sqlstate", None) in BUSY_SQLSTATES:
+        return True
+    return isinstance(exc, sa_exc.OperationalError) and any(m in str(exc.orig).lower() for m in _SQLITE_BUSY_MESSAGES)
+
+
 def is_database_unavailable(exc: BaseException) -> bool:
     """Tell whether an error means the database cannot serve the request now (-> 503, retry later)."""
     if isinstance(exc, DATABASE_UNAVAILABLE):
@@ -110,6 +129,15 @@ UNAVAILABLE_WRITE_MESSAGES: dict[tuple[str, str], str] = {
     "(a retry answers 409 while it is queued or running, else queues another run)",
 }
 UNAVAILABLE_WRITE_DEFAULT = _UNCONFIRMED + "the request may or may not have taken effect: check before retrying"
+
+
+def busy_message(method: str, route_template: str | None) -> str:
+    """Return the 503 ``database_busy`` message: another write held the database's lock for longer than
+    the lock timeout; what a retry does is as for ``database_unavailable``."""
+    head = "the database is busy (another write held its lock past the timeout); "
+    if method in ("GET", "HEAD", "OPTIONS"):
+        return head + "retry shortly"
+    return head + unavailable_message(method, route_template)
 
 
 def unavailable_message(method: str, route_template: str | None) -> str:
@@ -249,8 +277,13 @@ async def _http_error(_request: Request, exc: Exception) -> JSONResponse:
 
 
 async def _database_unavailable(request: Request, exc: Exception) -> JSONResponse:
-    logger.warning("database unavailable during %s %s: %s", request.method, request.url.path, exc)
     template = getattr(request.scope.get("route"), "path", None)
+    if is_database_busy(exc):
+        logger.warning("database busy during %s %s: %s", request.method, request.url.path, exc)
+        return error_response(
+            503, "database_busy", busy_message(request.method, template), headers={"Retry-After": str(BUSY_RETRY_AFTER_S)}
+        )
+    logger.warning("database unavailable during %s %s: %s", request.method, request.url.path, exc)
     return error_response(
         503, "database_unavailable", unavailable_message(request.method, template), headers={"Retry-After": "5"}
     )

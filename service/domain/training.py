@@ -304,6 +304,7 @@ def claim_next(session: Session, *, owner: str, lease_s: float) -> TrainingRun |
 
 def renew_lease(session: Session, *, run_id: str, owner: str, lease_s: float) -> bool:
     """Extend ``owner``'s lease on a running run; False if the run is no longer its own."""
+    begin_write(session)
     now = utcnow()
     result = session.execute(
         update(TrainingRun)
@@ -317,6 +318,7 @@ def renew_lease(session: Session, *, run_id: str, owner: str, lease_s: float) ->
 
 def write_progress(session: Session, *, run_id: str, owner: str, progress: dict[str, Any]) -> bool:
     """Store the run's progress; False if the run is no longer ``owner``'s (lease lost)."""
+    begin_write(session)
     result = session.execute(
         update(TrainingRun)
         .where(TrainingRun.id == run_id, TrainingRun.lease_owner == owner, TrainingRun.status == "running")
@@ -329,6 +331,7 @@ def write_progress(session: Session, *, run_id: str, owner: str, progress: dict[
 
 def fail(session: Session, *, run_id: str, owner: str | None, error: str) -> bool:
     """Mark a running run failed with ``error`` (only if ``owner`` still holds it, when given)."""
+    begin_write(session)
     conditions = [TrainingRun.id == run_id, TrainingRun.status.in_(ACTIVE_RUN_STATUSES)]
     if owner is not None:
         conditions.append(TrainingRun.lease_owner == owner)
@@ -357,6 +360,7 @@ def fail(session: Session, *, run_id: str, owner: str | None, error: str) -> boo
 
 def release(session: Session, *, run_id: str, owner: str, note: str) -> bool:
     """Give a running run back to the queue (a clean shutdown); the attempt is not counted."""
+    begin_write(session)
     result = session.execute(
         update(TrainingRun)
         .where(TrainingRun.id == run_id, TrainingRun.lease_owner == owner, TrainingRun.status == "running")

@@ -323,3 +323,41 @@ def test_sqlite_file_gone_answers_503(settings_factory: Callable[..., Settings],
         assert ready.status_code == 503 and ready.json()["error"]["code"] == "database_unavailable"
         assert_503(client.post("/v1/buildings/x/readings", json={"readings": readings_series(1)}, headers=ADMIN))
         assert_503(client.get("/v1/buildings/x/decision", params={"at": T0.isoformat()}, headers={"Authorization": "Bearer mgw_x"}))
+
+
+def test_a_write_lock_held_past_the_busy_timeout_answers_503_database_busy(tmp_path, monkeypatch) -> None:
+    """SQLite: another process holds the write lock longer than the busy timeout. Ingestion answers
+    503 database_busy (not database_unavailable) with a short Retry-After and a message that says a
+    retry is safe; nothing is stored, and once the lock is released the same request is accepted."""
+    import sqlite3
+
+    from service.storage import db
+
+    monkeypatch.setattr(db, "SQLITE_BUSY_TIMEOUT_MS", 300)
+    path = tmp_path / "busy.db"
+    url = f"sqlite:///{path}"
+    migrate.upgrade(url)
+    app = create_app(Settings(_env_file=None, database_url=url, admin_token=ADMIN_TOKEN, env="development",  # type: ignore[call-arg]
+                              scheduler_in_process=False, rate_limit_per_s=0))
+    rows = readings_series(4)
+    with TestClient(app) as client:
+        made = client.post("/v1/buildings", json={"name": "busy", "timezone": "UTC"}, headers=ADMIN).json()
+        gateway = {"Authorization": f"Bearer {made['gateway_token']}"}
+        holder = sqlite3.connect(path, isolation_level=None)
+        holder.execute("BEGIN IMMEDIATE")  # another writer, holding the lock
+        try:
+            t0 = time.monotonic()
+            r = client.post(f"/v1/buildings/{made['id']}/readings", json={"readings": rows}, headers=gateway)
+            waited = time.monotonic() - t0
+        finally:
+            holder.execute("ROLLBACK")
+            holder.close()
+        assert r.status_code == 503, r.text
+        error = r.json()["error"]
+        assert error["code"] == "database_busy" and "retrying the same request is safe" in error["message"], error
+        assert r.headers["Retry-After"] == "1"
+        assert waited >= 0.25  # it waited for the lock (the busy timeout) before answering
+        assert stored(url, made["id"]) == []
+        r = client.post(f"/v1/buildings/{made['id']}/readings", json={"readings": rows}, headers=gateway)
+        assert r.status_code == 200, r.text
+    assert len(stored(url, made["id"])) == 4

@@ -39,8 +39,8 @@ def error_responses(*statuses: int) -> dict[int | str, dict[str, object]]:
         413: "Body or batch too large (code payload_too_large)",
         422: "Invalid request; details name row, field and reason (code validation_error)",
         429: "Ingestion rate limit of this token exceeded; nothing was written; see Retry-After (code too_many_requests)",
-        503: "Database unavailable or the write not confirmed; the message says whether a retry is safe "
-        "(code database_unavailable)",
+        503: "Database unavailable or the write not confirmed (code database_unavailable), or a write lock not "
+        "had within the lock timeout (code database_busy, Retry-After 1); the message says whether a retry is safe",
     }
     challenge = {
         "WWW-Authenticate": {
