@@ -72,8 +72,8 @@ class Settings(BaseSettings):
     rate_limit_burst: int = Field(default=1000, gt=0)
 
     # --- gate (used by the training/promotion issue) --------------------------------------
-    # MMD (Gaussian kernel) upper bound: 0.12, service.ml.gate's calibration (docs/reference.md "Models and
-    # consistency metrics"); 0.1 rejected ModNN on 16 testbed days before its linear prior (0.118).
+    # MMD (Gaussian kernel) upper bound: 0.12, service.ml.gate's calibration (docs/models.md, "The models
+    # and their metrics"); 0.1 rejected ModNN on 16 testbed days before its linear prior (0.118).
     gate_mmd_max: float = Field(default=0.12, gt=0)
     gate_mae_max_c: float = Field(default=1.0, gt=0)  # test MAE upper bound, degC
     gate_champion_margin_c: float = Field(default=0.1, ge=0)  # may be worse than the champion by this, degC

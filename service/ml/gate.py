@@ -6,7 +6,7 @@ Checks (DESIGN.md "Registry and gates"), each a CheckRecord:
   by default; the TRV is computed in float64 and is exactly 0 for ModNN, so no
   epsilon is needed).
 - ``mmd`` <= ``mmd_max`` (default 0.12, calibrated on the RC fake and the
-  EnergyPlus summer: see docs/reference.md "Models and consistency metrics"). With the
+  EnergyPlus summer: see docs/models.md, "The models and their metrics"). With the
   linear prior of service.ml.train, ModNN on the first 14 and 21 days scores
   0.05-0.08 (seeds 0, 1); the estimator's own noise at that test size is
   <= 0.07 (tests/ml/test_prior.py), so the threshold was kept.

@@ -28,6 +28,8 @@ DEPLOY = ROOT / "deploy"
 COMPOSE_FILE = DEPLOY / "docker-compose.yml"
 ENV_EXAMPLE = DEPLOY / ".env.example"
 README = DEPLOY / "README.md"
+# The operator's page: the backup, restore, token-rotation and scaling procedures for this deployment.
+OPERATIONS = ROOT / "docs" / "operations.md"
 
 _VAR = re.compile(
     r"\$\$|\$\{(?P<name>[A-Za-z_][A-Za-z0-9_]*)(?:(?P<op>:?[-?])(?P<arg>[^}]*))?\}|\$(?P<bare>[A-Za-z_]\w*)"

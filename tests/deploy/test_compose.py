@@ -20,7 +20,7 @@ from service.config import Settings
 from simulator_bridge.weather import bundled_weather_names
 
 from . import compose
-from .compose import COMPOSE_FILE, DEPLOY, ENV_EXAMPLE, README
+from .compose import COMPOSE_FILE, DEPLOY, ENV_EXAMPLE, OPERATIONS, README
 
 SECRET_NAME = re.compile(r"TOKEN|PASSWORD|SECRET|PASSWD|API_KEY|PRIVATE", re.IGNORECASE)
 REQUIRED = ("db", "migrate", "api", "scheduler")
@@ -269,8 +269,8 @@ def test_env_example_is_placeholders_refused_in_production(dotenv: dict[str, str
 
 
 def readme_shell_lines() -> list[str]:
-    """Every shell line of deploy/README.md's fenced code blocks (comments dropped)."""
-    text = README.read_text(encoding="utf-8")
+    """Every shell line of the fenced code blocks of deploy/README.md and docs/operations.md (comments dropped)."""
+    text = README.read_text(encoding="utf-8") + "\n" + OPERATIONS.read_text(encoding="utf-8")
     lines = []
     for block in re.findall(r"```(?:bash|sh)?\n(.*?)\s*```", text, flags=re.S):
         for line in block.splitlines():
@@ -310,7 +310,7 @@ def test_readme_quotes_the_compose_commands(services: dict[str, dict[str, Any]])
 @pytest.mark.parametrize("program", ["modnn", "modnn-bridge"])
 def test_readme_commands_parse(program: str, services: dict[str, dict[str, Any]]) -> None:
     commands = _readme_commands(program, set(services))
-    assert commands, f"deploy/README.md shows no {program} command"
+    assert commands, f"deploy/README.md and docs/operations.md show no {program} command"
     for argv in commands:
         # Stop at shell operators (pipes, redirections, &&).
         for stop in ("|", ">", "&&", ";"):

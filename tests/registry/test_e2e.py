@@ -10,7 +10,7 @@ the machine is.
 
 Measured on these 14 days (30 epochs): ModNN MAE 0.415 degC, TRV+ = TRV- = 0, MMD 0.057: champion
 with its control law. LSTM MAE 0.421, TRV+ = TRV- = 0, MMD 0.146: rejected on MMD. The LSTM's TRV
-is 0 on these short subsets (docs/reference.md "Models and consistency metrics": it shows on the full summer),
+is 0 on these short subsets (docs/models.md: it shows on the full summer),
 so the test asserts what the gate named rather than TRV.
 """
 
