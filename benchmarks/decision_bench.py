@@ -9,7 +9,13 @@ run, whose champion (tiny training settings and an open gate: this measures
 serving, not model quality) is waited for. Hourly weather forecasts of a
 day ahead are posted for every hour of the two weeks, as the bridge does
 (336 issues, 32k points: the forecast history a building really has when it
-asks, and what a forecast lookup must not scan). Then ``GET /decision`` for the
+asks, and what a forecast lookup must not scan); before they are, the decision
+with the weather by persistence from the readings is timed with one client
+(``persistence_1_client``). Before that, decisions are asked every 50 ms from the
+moment the champion exists until the control law answers (``first_load``: the
+seconds to the policy, the fallbacks' latency meanwhile), and at the end a new
+process on the same database does the same (``second_load``: numba's on-disk
+cache of the kernel warm). Then ``GET /decision`` for the
 interval after the last reading is asked ``--requests`` times per client over
 keep-alive connections, and ``GET /healthz`` of the same server the same way:
 the ratio says what the decision costs beyond the HTTP stack. Latency is
@@ -104,7 +110,6 @@ def _setup(http: httpx.Client, rows: list[dict]) -> tuple[str, dict[str, str], s
         run = r.json().get("training_run") or run
     if run is None:
         raise SystemExit("the data trigger queued no training run")
-    print(f"  posted {_post_forecasts(http, bid, gw, rows)} forecast points", flush=True)
     deadline = time.monotonic() + 900
     while time.monotonic() < deadline:
         status = http.get(f"/v1/training-runs/{run['id']}", headers=ADMIN).json()["status"]
@@ -115,12 +120,26 @@ def _setup(http: httpx.Client, rows: list[dict]) -> tuple[str, dict[str, str], s
     if not any(m["status"] == "champion" for m in models):
         raise SystemExit(f"no champion after the training run ({status})")
     at = rows[-1]["timestamp"]
-    # Warm up: the first decision loads the champion in the background.
-    for _ in range(100):
-        if http.get(f"/v1/buildings/{bid}/decision", params={"at": at}, headers=gw).json()["source"] == "policy":
-            break
-        time.sleep(0.2)
     return bid, gw, at
+
+
+def _until_policy(base: str, bid: str, gw: dict[str, str], at: str, *, every_s: float = 0.05) -> dict:
+    """Ask for decisions every ``every_s`` until the control law answers: how long the first load of the
+    champion took from the first request, and what the decisions meanwhile (the fallback) cost."""
+    latencies: list[float] = []
+    started = time.monotonic()
+    with httpx.Client(base_url=base, timeout=60) as http:
+        while time.monotonic() - started < 120:
+            t = time.perf_counter()
+            body = http.get(f"/v1/buildings/{bid}/decision", params={"at": at}, headers=gw).json()
+            latencies.append((time.perf_counter() - t) * 1000)
+            if body["source"] == "policy":
+                break
+            time.sleep(every_s)
+    out = {"policy_after_s": round(time.monotonic() - started, 2), "decisions": len(latencies),
+           "fallback_max_ms": round(max(latencies[:-1], default=0.0), 1),
+           "fallback_p50_ms": round(statistics.median(latencies[:-1]), 1) if len(latencies) > 1 else None}
+    return out
 
 
 def _latencies(
@@ -210,13 +229,30 @@ def _mpc_latency(http: httpx.Client, base: str, bid: str, gw: dict[str, str], at
     return out
 
 
+def _persistence_latency(base: str, bid: str, gw: dict[str, str], at: str, requests: int) -> dict:
+    """The decision before any forecast is stored: the weather by persistence from the readings."""
+    out: dict = {}
+    for client in ("lean", "httpx"):
+        served: list[str] = []
+        dec = _latencies(base, f"/v1/buildings/{bid}/decision", {"at": at}, gw, 1, requests, served, client=client)
+        prefix = "" if client == "lean" else "httpx_"
+        out[f"{prefix}decision_p50_ms"] = round(statistics.median(dec), 2)
+        out[f"{prefix}decision_p99_ms"] = round(_pct(dec, 0.99), 2)
+        out[f"{prefix}fallbacks"] = sum(s != "policy" for s in served)
+    print(f"   1 client, no forecast stored (persistence): {out}", flush=True)
+    return out
+
+
 def bench(database_url: str, rows: list[dict], *, requests: int) -> dict:
     server = Server(database_url, extra_env=SERVER_ENV)
     try:
         with httpx.Client(base_url=server.base, timeout=60) as http:
             bid, gw, at = _setup(http, rows)
+            result = {"first_load": _until_policy(server.base, bid, gw, at)}
+            print(f"  first load of the champion: {result['first_load']}", flush=True)
+            result["persistence_1_client"] = _persistence_latency(server.base, bid, gw, at, requests)
+            print(f"  posted {_post_forecasts(http, bid, gw, rows)} forecast points", flush=True)
             sources = set()
-            result = {}
             for clients in (1, 16):
                 n = requests if clients == 1 else max(requests // 4, 20)
                 load = os.getloadavg()[0]
@@ -251,9 +287,16 @@ def bench(database_url: str, rows: list[dict], *, requests: int) -> dict:
                 print(f"  {clients:>2} clients: {result[f'{clients}_clients']}", flush=True)
             result["sources"] = sorted(sources)
             result["mpc_1_client"] = _mpc_latency(http, server.base, bid, gw, at, requests)
-            return result
     finally:
         server.stop()
+    # The same champion loaded by a new process (numba's on-disk cache of the kernel is warm now).
+    again = Server(database_url, extra_env={**SERVER_ENV, "MODNN_SCHEDULER_IN_PROCESS": "false"})
+    try:
+        result["second_load"] = _until_policy(again.base, bid, gw, at)
+        print(f"  the same champion in a new process: {result['second_load']}", flush=True)
+    finally:
+        again.stop()
+    return result
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -286,6 +329,12 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r['ratio_p50']} | {r['server_decision_mean_ms']} / {r['server_healthz_mean_ms']} | "
                   f"{r['httpx_decision_p50_ms']} / {r['httpx_decision_p99_ms']}, {r['httpx_healthz_p50_ms']} | "
                   f"{r['fallbacks']}/{r['requests']} | {r['load_avg_1m']} |")
+    print("\n| backend | 1 client, decision p50 / p99 ms | forecast stored | weather by persistence | httpx: stored / persistence p50 ms |")
+    print("| --- | --- | --- | --- | --- |")
+    for backend, res in summary.items():
+        f, p = res["1_clients"], res["persistence_1_client"]
+        print(f"| {backend} | | {f['decision_p50_ms']} / {f['decision_p99_ms']} | {p['decision_p50_ms']} / {p['decision_p99_ms']} | "
+              f"{f['httpx_decision_p50_ms']} / {p['httpx_decision_p50_ms']} |")
     if args.json:
         Path(args.json).write_text(json.dumps(summary, indent=2))
     return 0

@@ -120,6 +120,9 @@ class Settings(BaseSettings):
     # hours are looked up (one query) and a new one (a promotion or rollback, made by any process) is
     # loaded in the background, so the next decision serves it. 0: only a decision starts a load.
     champion_refresh_s: float = Field(default=2.0, ge=0)
+    # Import torch and load the decision kernel in the background at start-up, so the first champion
+    # load of a process builds only its own planner (a fraction of a second instead of seconds).
+    serving_warm_up: bool = True
     # Decisions computed at once per process (the rest queue in arrival order): a decision is CPU work
     # under the GIL, and many at once all finish late (docs/benchmarks.md "Decision latency").
     decision_concurrency: int = Field(default=2, gt=0)

@@ -20,6 +20,7 @@ from service.api.middleware import (
     RequestMetricsMiddleware,
     TokenBucketLimiter,
 )
+from service.api.openapi import install_openapi
 from service.api.routes import buildings, dashboard, decisions, forecasts, health, models, readings, training
 from service.config import Settings
 from service.domain import decisions as decisions_domain
@@ -83,6 +84,8 @@ def create_app(settings: Settings, *, engine: Engine | None = None) -> FastAPI:
         refresher = decisions_domain.ChampionRefresher(
             lambda: app.state.champions, app.state.sessionmaker, settings.champion_refresh_s)
         refresher.start()
+        if settings.serving_warm_up:
+            threading.Thread(target=decisions_domain.warm_up_serving, name="modnn-warm-up", daemon=True).start()
         try:
             yield
         finally:
@@ -142,4 +145,5 @@ def create_app(settings: Settings, *, engine: Engine | None = None) -> FastAPI:
     app.include_router(training.router)
     app.include_router(models.router)
     app.include_router(dashboard.router)
+    install_openapi(app, settings)  # the settings' limits and the links between operations
     return app

@@ -410,6 +410,21 @@ class ChampionCache:
         return controller
 
 
+def warm_up_serving() -> None:
+    """Import what a champion load needs (torch, the control law, the MPC) and load the decision kernel
+    from numba's cache, once per process: the process-wide part of the first load, paid at start-up
+    instead of by the first champion (a load then builds only the champion's own planner)."""
+    try:
+        import torch
+
+        torch.set_num_threads(1)  # as load_controller (docs/benchmarks.md "Inside the control law's plan")
+        from service.ml import mpc_planner, policy, serving  # noqa: F401
+
+        serving.kernel_ready()
+    except Exception:  # the load itself will say what is wrong, per champion
+        logger.warning("serving warm-up failed", exc_info=True)
+
+
 class ChampionRefresher:
     """A daemon thread that runs :meth:`ChampionCache.refresh` every ``period_s`` seconds (0: none) on
     the cache ``cache()`` gives (the app's current one).
