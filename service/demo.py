@@ -181,7 +181,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--max-epochs", type=int, default=None, help="cap training epochs (default: the service's)")
     # Twelve runs over a summer: the per-run budgets keep the whole job near 15 minutes on 2 cores;
-    # 20 s is where ModNN's MAE and MMD stop improving on the summer's later windows (docs/models.md).
+    # 20 s is where ModNN's MAE and MMD stop improving on the summer's later windows (docs/benchmarks.md,
+    # "Measurements behind the design").
     parser.add_argument("--max-train-seconds", type=float, default=20.0,
                         help="training wall-time budget per model, s (default 20)")
     # The control law's epochs (60) bound it; the wall budget is only a guard, so a loaded machine does

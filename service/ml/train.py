@@ -80,7 +80,8 @@ class TrainConfig:
     patience: int = 10  # epochs without validation improvement before stopping
     short_horizon_steps: int = 4  # first steps of the horizon that get the extra loss weight below
     # Extra MSE weight on the first steps: they identify the one-step response to u best (closed-loop
-    # data); 4 brings ModNN's MMD close to the data's own at about the same MAE (docs/models.md).
+    # data); 4 brings ModNN's MMD close to the data's own at about the same MAE (docs/benchmarks.md,
+    # "Measurements behind the design").
     short_horizon_weight: float = 4.0
     lr_decay_patience: int = 3  # epochs without improvement before the step size is halved
     min_delta: float = 1e-4  # relative improvement of validation loss that counts

@@ -1,5 +1,5 @@
-"""Every relative link of the Markdown pages points at a file that exists, and every page of docs/
-opens by saying who it is for."""
+"""The Markdown pages: every relative link points at a file that exists, every page of docs/ opens by
+saying who it is for, and docs/operations.md's Settings table has every setting."""
 
 from __future__ import annotations
 
@@ -31,3 +31,11 @@ def test_relative_links_resolve(page: Path) -> None:
 def test_each_page_says_who_it_is_for(page: Path) -> None:
     first = page.read_text(encoding="utf-8").split("\n\n", 2)[1]
     assert first.startswith("For "), f"docs/{page.name} should open with who it is for: {first[:80]!r}"
+
+
+def test_every_setting_is_in_the_operations_table() -> None:
+    from service.config import Settings
+
+    text = (REPO / "docs" / "operations.md").read_text(encoding="utf-8").split("\n## Settings", 1)[1]
+    missing = [f"MODNN_{name.upper()}" for name in Settings.model_fields if f"`MODNN_{name.upper()}`" not in text]
+    assert not missing, f"docs/operations.md's Settings table lacks {missing}"
