@@ -78,5 +78,6 @@ def run(args: argparse.Namespace) -> int:
     m = tm.metrics
     print(f"{tm.kind}: MAE {m['mae_c']:.3f} degC  RMSE {m['rmse_c']:.3f}  MAPE {m['mape_pct']:.2f}%  "
           f"TRV+ {m['trv_plus_ch']:.4g}  TRV- {m['trv_minus_ch']:.4g} degC*h  MMD {m['mmd']:.4f}  "
+          f"dT/du min {m['jacobian_min']:.4g} degC/kW  TRV probe {m['trv_probe_ch']:.4g} degC*h  "
           f"gate {'PASSED' if gate.passed else 'FAILED'}  ({seconds:.1f}s) -> {out / 'report.json'}")
     return 0

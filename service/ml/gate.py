@@ -11,6 +11,11 @@ Checks (DESIGN.md "Registry and gates"), each a CheckRecord:
   0.05-0.08 (seeds 0, 1); the estimator's own noise at that test size is
   <= 0.07 (tests/ml/test_prior.py), so the threshold was kept.
 - ``mae_c`` <= ``mae_max_c`` (default 1.0 degC; the paper's ModNN has 0.75).
+- ``jacobian_min`` >= ``jacobian_min_c_per_kw`` (default 0.0 degC/kW): the most negative causal
+  dT/du entry an adversarial search finds inside the actuator's and the training data's range
+  (service.ml.probes); for ModNN it is >= 0 in any floating point, so no tolerance.
+- ``trv_probe_ch`` <= ``trv_max_ch``: TRV under probe HVAC sequences the data need not contain
+  (service.ml.probes), exactly 0 for ModNN like TRV.
 - ``champion_mae``: with a champion's MAE on the same test window, the
   candidate's MAE may be worse by at most ``champion_margin_c`` (default
   0.05 degC). Without a champion the check is recorded as passed with that
@@ -37,6 +42,7 @@ class GateThresholds:
     mmd_max: float = 0.12  # Gaussian-kernel MMD of (du, dT) pairs, model vs measured
     mae_max_c: float = 1.0  # 96-step-ahead test MAE, degC
     champion_margin_c: float = 0.05  # allowed MAE worsening vs the champion on the same test window, degC
+    jacobian_min_c_per_kw: float = 0.0  # the most negative dT/du entry found must be >= this, degC per kW
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -68,6 +74,14 @@ def _max_check(metrics: Mapping[str, float], key: str, limit: float, what: str) 
     return CheckRecord(key, v, limit, ok, f"{what} {v:.6g} {'<=' if ok else '>'} {limit:.6g}")
 
 
+def _min_check(metrics: Mapping[str, float], key: str, limit: float, what: str) -> CheckRecord:
+    v = _value(metrics, key)
+    if v is None:
+        return CheckRecord(key, None, limit, False, f"{what} is missing or not finite")
+    ok = v >= limit
+    return CheckRecord(key, v, limit, ok, f"{what} {v:.6g} {'>=' if ok else '<'} {limit:.6g}")
+
+
 def evaluate_gate(metrics: Mapping[str, float], thresholds: GateThresholds | None = None,
                   champion_mae: float | None = None) -> GateReport:
     """Return the gate report of ``metrics`` (keys as TrainedModel.metrics) against ``thresholds``."""
@@ -77,6 +91,9 @@ def evaluate_gate(metrics: Mapping[str, float], thresholds: GateThresholds | Non
         _max_check(metrics, "trv_minus_ch", th.trv_max_ch, "TRV- (degC*h)"),
         _max_check(metrics, "mmd", th.mmd_max, "MMD"),
         _max_check(metrics, "mae_c", th.mae_max_c, "test MAE (degC)"),
+        _min_check(metrics, "jacobian_min", th.jacobian_min_c_per_kw,
+                   "most negative dT/du entry found by the adversarial search (degC/kW)"),
+        _max_check(metrics, "trv_probe_ch", th.trv_max_ch, "TRV under probe HVAC sequences (degC*h)"),
     ]
     if champion_mae is None:
         checks.append(CheckRecord("champion_mae", None, None, True,

@@ -41,6 +41,7 @@ import torch
 from torch import nn
 
 from service.ml import metrics as M
+from service.ml import probes as P
 from service.ml.data import (
     STEP,
     DataError,
@@ -93,6 +94,11 @@ class TrainConfig:
     val_fraction: float = 0.15  # last share of the remaining days used for early stopping
     max_cooling_w: float | None = None  # |u| of maximum cooling for TRV; None = largest training cooling
     mmd_max_points: int = M.MMD_MAX_POINTS  # subsample size of P and Q
+    # Checks beyond the recorded data (service.ml.probes): windows and steps of the dT/du search,
+    # windows of the TRV probe. Sized to cost at most ~10 % of a default training (docs/benchmarks.md).
+    jacobian_windows: int = P.JACOBIAN_WINDOWS
+    jacobian_steps: int = P.JACOBIAN_STEPS
+    probe_windows: int = P.PROBE_WINDOWS
     # ModNN: start the HVAC gain and the air <- mass rate from the training rows' ARX fit (module docstring)
     linear_prior: bool = True
     seed: int = 0  # torch and numpy seed (weights, shuffling, MMD test sequence)
@@ -361,7 +367,8 @@ def fit(model: nn.Module, train_w: Windows, val_w: Windows, cfg: TrainConfig, te
 
 
 def evaluate(model: nn.Module, frame: ReadingsFrame, prep: Prepared, cfg: TrainConfig) -> dict[str, float]:
-    """Accuracy, TRV+/- and MMD of ``model`` on every test window (float64)."""
+    """Accuracy, TRV+/- and MMD of ``model`` on every test window (float64), then the checks beyond the
+    recorded data (service.ml.probes: jacobian_min, trv_probe_ch; ``probe_seconds`` is their time)."""
     mc, sc = cfg.model, prep.scalers
     w = make_windows(prep.features, prep.test_t0, mc.history_steps, mc.horizon_steps)
     m64 = M.as_float64(model)
@@ -376,6 +383,12 @@ def evaluate(model: nn.Module, frame: ReadingsFrame, prep: Prepared, cfg: TrainC
     p = M.model_pairs(m64, w, sc, M.random_hvac_sequences(w, rng))
     out["mmd"], _, _ = M.standardised_mmd(p, q, rng, cfg.mmd_max_points)
     out["n_test_windows"] = float(len(w))
+    t0 = time.monotonic()
+    bounds = P.ProbeBounds.fit(prep.features, slice(0, prep.split.val_start), sc)
+    out.update(P.jacobian_search(model, w, bounds, sc, cfg.seed, windows=cfg.jacobian_windows,
+                                 steps=cfg.jacobian_steps))
+    out.update(P.trv_probe(m64, w, bounds, sc, cfg.seed, windows=cfg.probe_windows))
+    out["probe_seconds"] = time.monotonic() - t0
     return out
 
 

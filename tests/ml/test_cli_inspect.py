@@ -23,7 +23,8 @@ def test_cli_train_writes_report_and_checkpoint(tmp_path, capsys):
     assert rep["kind"] == "modnn"
     assert {"mae_c", "rmse_c", "mape_pct", "trv_plus_ch", "trv_minus_ch", "mmd"} <= rep["metrics"].keys()
     assert rep["metrics"]["trv_plus_ch"] == 0.0 and rep["metrics"]["trv_minus_ch"] == 0.0
-    assert isinstance(rep["gate"]["passed"], bool) and len(rep["gate"]["checks"]) == 5
+    assert isinstance(rep["gate"]["passed"], bool) and len(rep["gate"]["checks"]) == 7
+    assert rep["metrics"]["jacobian_min"] > 0 and rep["metrics"]["trv_probe_ch"] == 0.0
     assert rep["train_seconds"] > 0
     tm = load_checkpoint((tmp_path / "o" / "model.pt").read_bytes())
     assert tm.metrics["mae_c"] == rep["metrics"]["mae_c"]

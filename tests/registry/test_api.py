@@ -165,7 +165,8 @@ def test_registry_flow_promote_force_rollback_and_the_audit_log(
     assert refused.status_code == 409
     err = refused.json()["error"]
     assert err["code"] == "conflict" and "failed the gate" in err["message"]
-    assert [d["field"] for d in err["details"]] == ["trv_plus_ch", "trv_minus_ch", "policy_artifact"]
+    assert [d["field"] for d in err["details"]] == ["trv_plus_ch", "trv_minus_ch", "jacobian_min", "trv_probe_ch",
+                                                    "policy_artifact"]
     no_reason = api.post(f"{base}/models/2/promote", json={"force": True, "reason": "  "}, headers=ADMIN)
     assert no_reason.status_code == 422 and no_reason.json()["error"]["details"][0]["field"] == "reason"
     for headers in (b["headers"],):
@@ -182,7 +183,7 @@ def test_registry_flow_promote_force_rollback_and_the_audit_log(
     assert statuses == {1: "retired", 2: "champion"}
     log = api.get(f"{base}/audit", headers=ADMIN).json()["entries"]
     assert [(e["action"], e["from_version"], e["to_version"], e["actor"], e["reason"]) for e in log] == [
-        ("reject", None, 2, "scheduler", "failed the gate: trv_plus_ch, trv_minus_ch"),
+        ("reject", None, 2, "scheduler", "failed the gate: trv_plus_ch, trv_minus_ch, jacobian_min, trv_probe_ch"),
         ("auto_promote", None, 1, "scheduler", log[1]["reason"]),
         ("force_promote", 1, 2, "admin", "operator test"),
         ("promote", 2, 1, "admin", "back to physics"),

@@ -106,8 +106,10 @@ def test_two_weeks_of_testbed_readings_train_a_modnn_champion_and_reject_the_lst
     assert modnn["metrics"]["trv_plus_ch"] == 0.0 and modnn["metrics"]["trv_minus_ch"] == 0.0
     checks = {c["name"]: c for c in modnn["gate"]["checks"]}
     assert modnn["gate"]["passed"] is True and all(c["passed"] for c in checks.values())
-    assert set(checks) == {"trv_plus_ch", "trv_minus_ch", "mmd", "mae_c", "champion_mae"}
+    assert set(checks) == {"trv_plus_ch", "trv_minus_ch", "mmd", "mae_c", "jacobian_min", "trv_probe_ch", "champion_mae"}
     assert checks["trv_plus_ch"]["value"] == 0.0 and checks["trv_plus_ch"]["threshold"] == 0.0
+    assert checks["jacobian_min"]["value"] > 0 and checks["jacobian_min"]["threshold"] == 0.0
+    assert checks["trv_probe_ch"]["value"] == 0.0 and checks["trv_probe_ch"]["threshold"] == 0.0
     assert checks["mmd"]["threshold"] == 0.12 and checks["mae_c"]["threshold"] == 1.0
 
     assert lstm["status"] == "rejected" and lstm["has_policy"] is False
@@ -115,7 +117,7 @@ def test_two_weeks_of_testbed_readings_train_a_modnn_champion_and_reject_the_lst
     assert failed, lstm["gate"]
     assert lstm["status_reason"] == f"failed the gate: {', '.join(failed)}"
     for c in lstm["gate"]["checks"]:
-        if c["name"] in ("trv_plus_ch", "trv_minus_ch"):
+        if c["name"] in ("trv_plus_ch", "trv_minus_ch", "trv_probe_ch"):
             assert c["passed"] == (c["value"] == 0.0)  # TRV fails exactly when it is not zero
 
     audit = served.get(f"{base}/audit", headers=ADMIN).json()["entries"]

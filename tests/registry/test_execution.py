@@ -1,8 +1,9 @@
 """A run executed in-process (the child's code path, without the child): versions, gate, champion, audit.
 
 Tiny training on the RC fake; the gate's MMD/MAE limits are loosened so that the tiny ModNN passes
-(its TRV is exactly 0 by construction) and the LSTM is rejected on TRV, which is what these tests
-are about. The real limits are exercised by the end-to-end test on EnergyPlus data.
+(its TRV is exactly 0 by construction) and the LSTM is rejected on the physics checks (TRV, the
+dT/du search, TRV under probe sequences), which is what these tests are about. The real limits are
+exercised by the end-to-end test on EnergyPlus data.
 """
 
 from __future__ import annotations
@@ -66,10 +67,11 @@ def test_first_run_promotes_modnn_with_its_control_law_and_rejects_the_lstm(
     assert (modnn.kind, modnn.status, lstm.kind, lstm.status) == ("modnn", "champion", "lstm", "rejected")
     assert modnn.metrics["trv_plus_ch"] == 0.0 and modnn.metrics["trv_minus_ch"] == 0.0
     assert modnn.gate["passed"] is True and modnn.gate["champion_version"] is None
-    assert {c["name"] for c in modnn.gate["checks"]} == {"trv_plus_ch", "trv_minus_ch", "mmd", "mae_c", "champion_mae"}
+    assert {c["name"] for c in modnn.gate["checks"]} == {"trv_plus_ch", "trv_minus_ch", "mmd", "mae_c", "jacobian_min",
+                                                         "trv_probe_ch", "champion_mae"}
     failed = [c["name"] for c in lstm.gate["checks"] if not c["passed"]]
-    assert failed == ["trv_plus_ch", "trv_minus_ch"]
-    assert lstm.status_reason == "failed the gate: trv_plus_ch, trv_minus_ch"
+    assert failed == ["trv_plus_ch", "trv_minus_ch", "jacobian_min", "trv_probe_ch"]
+    assert lstm.status_reason == "failed the gate: trv_plus_ch, trv_minus_ch, jacobian_min, trv_probe_ch"
     assert lstm.policy_artifact is None and modnn.promoted_at is not None
 
     # The data window and digest describe exactly the readings used.

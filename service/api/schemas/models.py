@@ -21,7 +21,8 @@ class GateCheckPublic(BaseModel):
 
 
 class GateReportPublic(BaseModel):
-    """The gate verdict and its checks (TRV+, TRV-, MMD, MAE, champion MAE)."""
+    """The gate verdict and its checks (TRV+, TRV-, MMD, MAE, the dT/du search, TRV under probe
+    sequences, champion MAE)."""
 
     model_config = ConfigDict(extra="allow")
 
@@ -44,7 +45,8 @@ class ModelVersionSummary(BaseModel):
     data_start: datetime
     data_end: datetime
     metrics: dict[str, float | None] = Field(
-        description="mae_c, rmse_c, mape_pct (test split), trv_plus_ch, trv_minus_ch (degC*h), mmd, ..."
+        description="mae_c, rmse_c, mape_pct (test split), trv_plus_ch, trv_minus_ch (degC*h), mmd, "
+        "jacobian_min (degC/kW), trv_probe_ch (degC*h), probe_seconds, ..."
     )
     gate: GateReportPublic
     has_policy: bool = Field(description="a control law was trained on this model")
