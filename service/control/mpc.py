@@ -27,6 +27,7 @@ the first step is the measured zone temperature; later ones are affine in ``c`` 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import highspy
@@ -121,8 +122,9 @@ def recurrence(gain: np.ndarray, max_order: int = 3, rtol: float = 1e-7) -> tupl
     if scale == 0.0 or not np.isfinite(g).all():
         return None
     rows, cols = np.tril_indices(k)
-    if np.max(np.abs(g[rows, cols] - h[rows - cols])) > rtol * scale or np.abs(np.triu(g, 1)).max() > 0:
-        return None  # not a time-invariant response
+    # Entries above the diagonal are rounding noise of the impulse differences (~1e-18) in a causal model.
+    if np.max(np.abs(g[rows, cols] - h[rows - cols])) > rtol * scale or np.abs(np.triu(g, 1)).max() > rtol * scale:
+        return None  # not a time-invariant (causal) response
     for n in range(1, min(max_order, k - 1) + 1):
         lagged = np.stack([h[n - i - 1 : k - i - 1] for i in range(n)], axis=1)  # (K - n, n): h_{m-1..m-n}
         a, *_ = np.linalg.lstsq(lagged, h[n:], rcond=None)
@@ -149,8 +151,26 @@ def solve(problem: MpcProblem, weights: MpcWeights) -> MpcPlan:
 
     The variables are the cooling ``c`` and its temperature effect ``y = G c``, tied by the gain's
     recurrence (:func:`recurrence`) when it has one, else by ``y = G c`` written out densely.
+    A new HiGHS model each call; :class:`LpSolver` keeps one between decisions.
     """
-    t0 = time.perf_counter()
+    return LpSolver(reuse=False).solve(problem, weights)
+
+
+@dataclass
+class _Lp:
+    """One LP's data: the constraint matrix's structure key, and what changes from decision to decision."""
+
+    key: tuple
+    n: int
+    cost: np.ndarray
+    row_lo: np.ndarray
+    row_hi: np.ndarray
+    col_lo: np.ndarray
+    col_hi: np.ndarray
+    matrix: Callable[[], sparse.csc_matrix]  # built only when the structure is new
+
+
+def _build(problem: MpcProblem, weights: MpcWeights) -> _Lp:
     k = problem.steps
     g = np.asarray(problem.gain_c_per_w, dtype=float)
     if g.shape != (k, k):
@@ -159,7 +179,8 @@ def solve(problem: MpcProblem, weights: MpcWeights) -> MpcPlan:
     dt = STEP_HOURS
     w_occ = np.clip(np.asarray(problem.occupancy_prob, dtype=float), 0.0, 1.0)
     has_lower = problem.lower_c is not None
-    has_peak = bool(np.any(problem.peak)) and weights.demand_weight > 0
+    peak = np.asarray(problem.peak, dtype=bool)
+    has_peak = bool(np.any(peak)) and weights.demand_weight > 0
     # x = [c, y, s, r, l (if lower), P (if demand)]; blocks of K
     C, Y, S, R, L = (i * k for i in range(5))
     n = (5 if has_lower else 4) * k + (1 if has_peak else 0)
@@ -172,86 +193,127 @@ def solve(problem: MpcProblem, weights: MpcWeights) -> MpcPlan:
         cost[L : L + k] = weights.comfort_weight * dt * w_occ
     if has_peak:
         cost[p_col] = weights.demand_weight / 1000.0
-
-    idx = np.arange(k)
-    # Equalities y = G c: by the recurrence y_k - sum a_i y_{k-i} - sum b_i c_{k-i} = 0, or densely.
     rec = problem.gain_recurrence if problem.gain_recurrence is not None else recurrence(g)
-    er, ec, ev = [idx], [Y + idx], [np.ones(k)]
-    if rec is not None:
-        a, b = rec
-        for i, ai in enumerate(a, start=1):
-            er.append(idx[i:]), ec.append(Y + idx[i:] - i), ev.append(np.full(k - i, -ai))
-        for i, bi in enumerate(b):
-            er.append(idx[i:]), ec.append(C + idx[i:] - i), ev.append(np.full(k - i, -bi))
-    else:
-        rows, cols = np.nonzero(g)
-        er.append(rows), ec.append(C + cols), ev.append(-g[rows, cols])
-    a_eq = sparse.csr_matrix((np.concatenate(ev), (np.concatenate(er), np.concatenate(ec))), shape=(k, n))
-    b_eq = np.zeros(k)
-
-    ur, uc, uv, rhs = [], [], [], []
-    row0 = 0
-
-    def add(cols_vals: list[tuple[np.ndarray, np.ndarray, float | np.ndarray]], bound: np.ndarray, rows=None):
-        nonlocal row0
-        r = idx if rows is None else rows
-        for offs, sub, val in cols_vals:
-            ur.append(row0 + np.arange(len(r))[: len(sub)]), uc.append(offs + sub), uv.append(np.broadcast_to(val, len(sub)))
-        rhs.append(bound)
-        row0 += len(r)
-
-    # T - s <= occupied_upper - margin, with T = T_free - y:  -y - s <= upper - margin - T_free
-    add([(Y, idx, -1.0), (S, idx, -1.0)], np.asarray(problem.occupied_upper_c, float) - weights.comfort_margin_c - t_free)
-    add([(Y, idx, -1.0), (R, idx, -1.0)], np.asarray(problem.unoccupied_upper_c, float) - t_free)
-    if has_lower:  # lower - l <= T  ->  y - l <= T_free - lower
-        add([(Y, idx, 1.0), (L, idx, -1.0)], t_free - np.asarray(problem.lower_c, float))
-    # Delivery: c_k <= kV (T_{k-1} - T_supply), T_{-1} measured:  c_k + kV y_{k-1} <= kV (T_free_{k-1} - T_supply)
     kv = float(problem.delivery_w_per_k)
+
+    # Row bounds: k equalities (y = G c), then T - s <= occupied - margin, T - r <= unoccupied,
+    # lower - l <= T (if lower), delivery, c_k <= P (if demand: a row per step, bounded in the peak window
+    # only, so that the matrix does not move with the window); all "<=" rows.
     before = np.concatenate([[problem.zone_temp_c], t_free[:-1]])
-    ur.append(row0 + idx), uc.append(C + idx), uv.append(np.ones(k))
-    ur.append(row0 + idx[1:]), uc.append(Y + idx[:-1]), uv.append(np.full(k - 1, kv))
-    rhs.append(np.maximum(kv * (before - problem.supply_temp_c), 0.0))
-    row0 += k
-    if has_peak:  # c_k <= P in the peak window
-        pk = np.flatnonzero(problem.peak)
-        ur.append(row0 + np.arange(len(pk))), uc.append(C + pk), uv.append(np.ones(len(pk)))
-        ur.append(row0 + np.arange(len(pk))), uc.append(np.full(len(pk), p_col)), uv.append(-np.ones(len(pk)))
-        rhs.append(np.zeros(len(pk)))
-        row0 += len(pk)
-    a_ub = sparse.csr_matrix((np.concatenate(uv), (np.concatenate(ur), np.concatenate(uc))), shape=(row0, n))
-    b_ub = np.concatenate(rhs)
-    bounds = np.zeros((n, 2))
-    bounds[:, 1] = np.inf
-    bounds[C : C + k, 1] = max(float(problem.max_cooling_w), 0.0)
-    bounds[Y : Y + k, 0] = -np.inf  # y = G c >= 0 follows from c >= 0 and G >= 0; left free for the solver
-    x, value = _highs(cost, sparse.vstack([a_eq, a_ub], format="csc"),
-                      np.concatenate([b_eq, np.full(len(b_ub), -np.inf)]), np.concatenate([b_eq, b_ub]), bounds)
-    c = np.clip(x[C : C + k], 0.0, problem.max_cooling_w)
-    return MpcPlan(cooling_w=c, temp_c=t_free - g @ c, objective=value, solve_s=time.perf_counter() - t0)
+    ub = [np.asarray(problem.occupied_upper_c, float) - weights.comfort_margin_c - t_free,
+          np.asarray(problem.unoccupied_upper_c, float) - t_free]
+    if has_lower:
+        ub.append(t_free - np.asarray(problem.lower_c, float))
+    ub.append(np.maximum(kv * (before - problem.supply_temp_c), 0.0))
+    if has_peak:
+        ub.append(np.where(peak, 0.0, np.inf))
+    b_ub = np.concatenate(ub)
+    row_lo = np.concatenate([np.zeros(k), np.full(len(b_ub), -np.inf)])
+    row_hi = np.concatenate([np.zeros(k), b_ub])
+    col_lo, col_hi = np.zeros(n), np.full(n, np.inf)
+    col_hi[C : C + k] = max(float(problem.max_cooling_w), 0.0)
+    col_lo[Y : Y + k] = -np.inf  # y = G c >= 0 follows from c >= 0 and G >= 0; left free for the solver
+    structure = (rec[0].tobytes(), rec[1].tobytes()) if rec is not None else (g.tobytes(),)
+    key = (k, n, has_lower, kv, *structure)
+
+    def matrix() -> sparse.csc_matrix:
+        idx = np.arange(k)
+        # Equalities y = G c: by the recurrence y_k - sum a_i y_{k-i} - sum b_i c_{k-i} = 0, or densely.
+        er, ec, ev = [idx], [Y + idx], [np.ones(k)]
+        if rec is not None:
+            a, b = rec
+            for i, ai in enumerate(a, start=1):
+                er.append(idx[i:]), ec.append(Y + idx[i:] - i), ev.append(np.full(k - i, -ai))
+            for i, bi in enumerate(b):
+                er.append(idx[i:]), ec.append(C + idx[i:] - i), ev.append(np.full(k - i, -bi))
+        else:
+            rows, cols = np.nonzero(g)
+            er.append(rows), ec.append(C + cols), ev.append(-g[rows, cols])
+        row0 = k
+
+        def block(*entries: tuple[np.ndarray, np.ndarray, float | np.ndarray], size: int = k) -> None:
+            nonlocal row0
+            for r, c, v in entries:
+                er.append(row0 + r), ec.append(c), ev.append(np.broadcast_to(v, len(r)))
+            row0 += size
+
+        block((idx, Y + idx, -1.0), (idx, S + idx, -1.0))  # -y - s <= upper - margin - T_free
+        block((idx, Y + idx, -1.0), (idx, R + idx, -1.0))
+        if has_lower:  # y - l <= T_free - lower
+            block((idx, Y + idx, 1.0), (idx, L + idx, -1.0))
+        # Delivery: c_k <= kV (T_{k-1} - T_supply), T_{-1} measured:  c_k + kV y_{k-1} <= kV (T_free_{k-1} - T_supply)
+        block((idx, C + idx, 1.0), (idx[1:], Y + idx[:-1], kv))
+        if has_peak:  # c_k - P <= 0 in the peak window (no bound elsewhere)
+            block((idx, C + idx, 1.0), (idx, np.full(k, p_col), -1.0))
+        return sparse.csc_matrix((np.concatenate(ev), (np.concatenate(er), np.concatenate(ec))), shape=(row0, n))
+
+    return _Lp(key, n, cost, row_lo, row_hi, col_lo, col_hi, matrix)
 
 
-def _highs(cost: np.ndarray, a: sparse.csc_matrix, row_lo: np.ndarray, row_hi: np.ndarray,
-           bounds: np.ndarray) -> tuple[np.ndarray, float]:
-    """Solve min cost.x, row_lo <= A x <= row_hi, bounds[:, 0] <= x <= bounds[:, 1] with HiGHS's simplex."""
+class LpSolver:
+    """Solves decisions' LPs, keeping the HiGHS model between them when ``reuse``.
+
+    The constraint matrix depends on the model and the building only (the gain, the airflow limit,
+    the peak window): consecutive decisions change the costs and the bounds, and the simplex starts
+    from the previous optimal basis. Not thread-safe: one per thread.
+    """
+
+    def __init__(self, reuse: bool = True) -> None:
+        self.reuse = reuse
+        self._h: highspy.Highs | None = None
+        self._key: tuple | None = None
+        self.warm_solves = 0  # solves that started from the previous basis
+
+    def solve(self, problem: MpcProblem, weights: MpcWeights) -> MpcPlan:
+        """Solve ``problem`` (see :func:`solve`); MpcError if it is not optimal."""
+        t0 = time.perf_counter()
+        lp = _build(problem, weights)
+        x, value = self._run(lp)
+        k = problem.steps
+        c = np.clip(x[:k], 0.0, problem.max_cooling_w)
+        temp = np.asarray(problem.free_temp_c, dtype=float) - np.asarray(problem.gain_c_per_w, dtype=float) @ c
+        return MpcPlan(cooling_w=c, temp_c=temp, objective=value, solve_s=time.perf_counter() - t0)
+
+    def _run(self, lp: _Lp) -> tuple[np.ndarray, float]:
+        h = self._h
+        if self.reuse and h is not None and lp.key == self._key:
+            cols = np.arange(lp.n, dtype=np.int32)
+            h.changeColsCost(lp.n, cols, lp.cost)
+            h.changeColsBounds(lp.n, cols, lp.col_lo, lp.col_hi)
+            h.changeRowsBounds(len(lp.row_lo), np.arange(len(lp.row_lo), dtype=np.int32), lp.row_lo, lp.row_hi)
+            h.run()
+            if h.getModelStatus() == highspy.HighsModelStatus.kOptimal:
+                self.warm_solves += 1
+                return np.asarray(h.getSolution().col_value, dtype=float), float(h.getInfo().objective_function_value)
+        self._h, self._key = None, None
+        h = _new_highs(lp)
+        h.run()
+        if h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
+            # Seen once in a summer of decisions with a demand charge (status "Not Set": the simplex stopped
+            # with an error): solve again from scratch with HiGHS's own choice of solver.
+            h.clearSolver()
+            h.setOptionValue("solver", "choose")
+            h.run()
+            status = h.getModelStatus()
+            if status != highspy.HighsModelStatus.kOptimal:
+                raise MpcError(f"the MPC's linear program was not solved: {h.modelStatusToString(status)}")
+            h.setOptionValue("solver", "simplex")
+        if self.reuse:
+            self._h, self._key = h, lp.key
+        return np.asarray(h.getSolution().col_value, dtype=float), float(h.getInfo().objective_function_value)
+
+
+def _new_highs(lp: _Lp) -> highspy.Highs:
+    """A HiGHS instance holding ``lp`` (min cost.x, row bounds, column bounds), simplex, quiet."""
+    a = lp.matrix()
     h = highspy.Highs()
     h.setOptionValue("output_flag", False)
     h.setOptionValue("solver", "simplex")
-    lp = highspy.HighsLp()
-    lp.num_col_, lp.num_row_ = len(cost), a.shape[0]
-    lp.col_cost_, lp.col_lower_, lp.col_upper_ = cost, bounds[:, 0], bounds[:, 1]
-    lp.row_lower_, lp.row_upper_ = row_lo, row_hi
-    lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
-    lp.a_matrix_.start_, lp.a_matrix_.index_, lp.a_matrix_.value_ = a.indptr, a.indices, a.data
-    h.passModel(lp)
-    h.run()
-    status = h.getModelStatus()
-    if status != highspy.HighsModelStatus.kOptimal:
-        # Seen once in a summer of decisions with a demand charge (status "Not Set": the simplex stopped
-        # with an error): solve again from scratch with HiGHS's own choice of solver.
-        h.clearSolver()
-        h.setOptionValue("solver", "choose")
-        h.run()
-        status = h.getModelStatus()
-    if status != highspy.HighsModelStatus.kOptimal:
-        raise MpcError(f"the MPC's linear program was not solved: {h.modelStatusToString(status)}")
-    return np.asarray(h.getSolution().col_value, dtype=float), float(h.getInfo().objective_function_value)
+    model = highspy.HighsLp()
+    model.num_col_, model.num_row_ = lp.n, a.shape[0]
+    model.col_cost_, model.col_lower_, model.col_upper_ = lp.cost, lp.col_lo, lp.col_hi
+    model.row_lower_, model.row_upper_ = lp.row_lo, lp.row_hi
+    model.a_matrix_.format_ = highspy.MatrixFormat.kColwise
+    model.a_matrix_.start_, model.a_matrix_.index_, model.a_matrix_.value_ = a.indptr, a.indices, a.data
+    h.passModel(model)
+    return h

@@ -9,6 +9,7 @@ load checks the premise on a second random window and refuses a model that is no
 
 from __future__ import annotations
 
+import threading
 from dataclasses import asdict
 from typing import Any
 
@@ -64,6 +65,7 @@ class MpcPlanner:
         self.gain_c_per_w = np.maximum(gains[0], 0.0)
         self.recurrence = mpc.recurrence(self.gain_c_per_w)
         self.horizon_steps = f
+        self._solvers = threading.local()  # one LpSolver per decision thread (HiGHS is not thread-safe)
 
     def free_response(self, history: ReadingsFrame, *, outdoor_temp_c, solar_w_m2, occupancy) -> np.ndarray:
         """(K,) predicted zone temperature (degC) with the HVAC off after the last row of ``history``."""
@@ -94,7 +96,10 @@ class MpcPlanner:
 
     def plan(self, history: ReadingsFrame, *, weights: mpc.MpcWeights, **problem_kw) -> mpc.MpcPlan:
         """Solve the decision's LP (:meth:`problem`'s arguments) with the operator's ``weights``."""
-        return mpc.solve(self.problem(history, **problem_kw), weights)
+        solver = getattr(self._solvers, "lp", None)
+        if solver is None:
+            solver = self._solvers.lp = mpc.LpSolver()
+        return solver.solve(self.problem(history, **problem_kw), weights)
 
 
 def optimality_gap(tp: TrainedPolicy, frame: ReadingsFrame, weights: mpc.MpcWeights, *, stride: int = 8,
@@ -131,6 +136,7 @@ def optimality_gap(tp: TrainedPolicy, frame: ReadingsFrame, weights: mpc.MpcWeig
     kv = tp.air_heat_capacity_j_m3k * cfg.airflow_max_m3s
     k = mc.horizon_steps
     ratios, extra, solve_ms = [], [], []
+    solver = mpc.LpSolver()
     for i in range(len(w)):
         problem = mpc.MpcProblem(
             free_temp_c=free[i], gain_c_per_w=gain, zone_temp_c=float(sc.t_inv(w.hist_temp[i, -1])),
@@ -139,7 +145,7 @@ def optimality_gap(tp: TrainedPolicy, frame: ReadingsFrame, weights: mpc.MpcWeig
             max_cooling_w=kv * max(cfg.unoccupied_upper_c - cfg.supply_temp_c, 0.0), delivery_w_per_k=kv,
             supply_temp_c=cfg.supply_temp_c, lower_c=None if cfg.lower_c is None else np.full(k, cfg.lower_c),
             gain_recurrence=rec)
-        best = mpc.solve(problem, weights)
+        best = solver.solve(problem, weights)
         solve_ms.append(1000.0 * best.solve_s)
         # The policy's plan as it would be served: what the airflow limit delivers along its own trajectory.
         c_pol = -u_policy[i]

@@ -132,3 +132,40 @@ def test_recurrence_of_a_two_state_response_and_none_otherwise():
     assert mpc.recurrence(dense_gain) is None
     dense_plan = mpc.solve(_problem(free, dense_gain, **kw), w)
     assert sparse_plan.objective == pytest.approx(dense_plan.objective, rel=1e-3)
+
+
+def _two_state_gain(k: int = 96) -> np.ndarray:
+    a_mat = np.array([[0.6, 0.3], [0.05, 0.9]])
+    x, h = np.array([1e-3, 0.0]), []
+    for _ in range(k):
+        h.append(x[0])
+        x = a_mat @ x
+    return _toeplitz(np.array(h))
+
+
+def test_recurrence_ignores_rounding_noise_above_the_diagonal():
+    # A gain from impulse differences has ~1e-18 above the diagonal, not exact zeros.
+    gain = _two_state_gain()
+    noisy = gain + np.triu(np.full(gain.shape, 3e-18), 1)
+    assert mpc.recurrence(noisy) is not None
+    acausal = gain + np.triu(np.full(gain.shape, 1e-5), 1)
+    assert mpc.recurrence(acausal) is None
+
+
+def test_a_reused_solver_gives_the_fresh_optimum_decision_after_decision():
+    # Consecutive decisions: the zone, the free response, occupancy and the peak window move; the matrix stays.
+    gain, k = _two_state_gain(), 96
+    rng = np.random.default_rng(3)
+    solver = mpc.LpSolver()
+    for w in (mpc.MpcWeights(), mpc.MpcWeights(demand_weight=3.0)):
+        for step in range(12):
+            hours = (np.arange(k) + 4 * step) % 96
+            price = np.where((hours >= 60) & (hours < 72), 3.0, 1.0)
+            free = 24 + 3 * np.sin(hours / 96 * 2 * np.pi) + rng.normal(0, 0.2, k)
+            p = _problem(free, gain, occupancy_prob=rng.uniform(0, 1, k), price=price, peak=price > 1,
+                         delivery_w_per_k=160.0, max_cooling_w=3000.0, lower_c=np.full(k, 20.0),
+                         zone_temp_c=float(free[0] + rng.normal(0, 0.3)), gain_recurrence=mpc.recurrence(gain))
+            fresh, reused = mpc.solve(p, w), solver.solve(p, w)
+            assert reused.objective == pytest.approx(fresh.objective, rel=1e-7, abs=1e-9)
+            assert mpc.objective(p, w, reused.cooling_w) == pytest.approx(fresh.objective, rel=1e-6, abs=1e-6)
+    assert solver.warm_solves >= 20  # all but the first solve of each weight's structure
