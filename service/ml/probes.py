@@ -25,7 +25,8 @@ dT_{t+k}/du_{t+j} (j <= k) found by a projected sign-gradient search.
 - Step: the objective is the sum over windows of the smallest in-band entry of
   those columns, by forward differences (``fd_step`` in scaled u, float32); each
   variable moves by ``step`` times its range against the gradient's sign and is
-  clipped into its bounds; ``step`` falls from 0.1 to 0.01 of the range.
+  clipped into its bounds; ``step`` falls from STEP_FIRST (0.3) to STEP_LAST
+  (0.03) of the range.
 - Value: the Jacobian in float64 (autograd) at the worst inputs (smallest
   entry seen) of the FINAL_WINDOWS windows with the smallest float32 values;
   its smallest causal entry.
@@ -67,6 +68,9 @@ JACOBIAN_WINDOWS = 8  # windows the search starts from
 JACOBIAN_STEPS = 16  # sign-gradient steps
 JACOBIAN_COLUMNS = 4  # Jacobian columns per window in the differentiated objective
 JACOBIAN_RESELECT = 8  # steps between two choices of the columns
+# Sign-gradient step as a share of each variable's range, falling geometrically over the steps (larger
+# first steps found negative entries that 0.1 -> 0.01 missed in 16 steps: docs/reference.md).
+STEP_FIRST, STEP_LAST = 0.3, 0.03
 LAG_BANDS = ((0, 1), (2, 7), (8, 31), (32, 10**6))  # lags k - j each window's search targets, in turn
 FINAL_WINDOWS = 2  # windows whose worst inputs get the float64 Jacobian
 FD_STEP = 1e-3  # forward-difference step in scaled u (0.1 % of the scale constant)
@@ -180,7 +184,7 @@ def jacobian_search(model: nn.Module, w: Windows, bounds: ProbeBounds, sc: Scale
             grads = torch.autograd.grad(vals.sum(), v, allow_unused=True) if vals.requires_grad else [None] * 3
         keep(vals.detach(), v)
         if it < steps - 1:
-            frac = 0.1 * 0.1 ** (it / max(1, steps - 2))
+            frac = STEP_FIRST * (STEP_LAST / STEP_FIRST) ** (it / max(1, steps - 2))
             var = [torch.minimum(torch.maximum(t.detach() - frac * s * (g.sign() if g is not None else 0.0), lo_), hi_)
                    for t, g, s, lo_, hi_ in zip(v, grads, span, lo, hi, strict=True)]
     if steps == 0:

@@ -1,0 +1,126 @@
+"""The gate's checks beyond the recorded data (jacobian_min, trv_probe_ch): their verdicts and their time beside training.
+
+Usage::
+
+    python -m benchmarks.probe_bench [--weather usa_co_denver usa_il_chicago usa_nj_newark] [--days 92]
+                                     [--kinds lstm modnn] [--repeats 5] [--readings CSV ...] [--json out.json]
+
+For each climate it simulates the EnergyPlus summer (June 1 - Aug 31, the bridge's baseline on-off,
+occupancy seed 0), or reads ``--readings`` CSVs instead, keeps the first ``--days`` days, trains each
+kind with the default TrainConfig (one torch thread) and then runs the two checks ``--repeats`` times
+on the trained model (asserting the same values each time: they are seeded). Prints a markdown table:
+the epoch loop's seconds, the checks' median seconds and their share of it, the values, and two
+verdicts without a champion: the physics checks alone (TRV+, TRV-, jacobian_min, trv_probe_ch) and
+the whole gate (with MMD and MAE).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from service.ml import metrics as M
+from service.ml import probes as P
+from service.ml.data import ReadingsFrame, load_readings_csv, make_windows
+from service.ml.gate import evaluate_gate
+from service.ml.train import TrainConfig, TrainedModel, prepare, train_and_evaluate
+
+PHYSICS = ("trv_plus_ch", "trv_minus_ch", "jacobian_min", "trv_probe_ch")
+
+
+def simulate_summer(weather: str, out: Path) -> Path:
+    """Run the bridge's baseline summer of ``weather`` into ``out``; return the readings CSV."""
+    cmd = [sys.executable, "-c", "from simulator_bridge.cli import main; raise SystemExit(main())", "run",
+           "--controller", "baseline", "--out", str(out), "--start", "2017-06-01", "--end", "2017-08-31",
+           "--seed", "0", "--weather", weather, "--quiet"]
+    subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=900)
+    return out / "readings.csv"
+
+
+def first_days(frame: ReadingsFrame, days: int) -> ReadingsFrame:
+    d = frame.local_day()
+    return frame.slice(0, int(np.searchsorted(d, d[0] + days, side="left")))
+
+
+def time_checks(tm: TrainedModel, frame: ReadingsFrame, repeats: int) -> tuple[float, dict[str, float]]:
+    """Median seconds of the two checks on ``tm`` (as service.ml.train.evaluate runs them), and their values."""
+    cfg = tm.config
+    prep = prepare(frame, cfg)
+    mc = cfg.model
+    w = make_windows(prep.features, prep.test_t0, mc.history_steps, mc.horizon_steps)
+    m64 = M.as_float64(tm.model)
+    seconds, values = [], None
+    for _ in range(repeats):
+        t0 = time.monotonic()
+        bounds = P.ProbeBounds.fit(prep.features, slice(0, prep.split.val_start), prep.scalers)
+        v = P.jacobian_search(tm.model, w, bounds, prep.scalers, cfg.seed, windows=cfg.jacobian_windows,
+                              steps=cfg.jacobian_steps)
+        v.update(P.trv_probe(m64, w, bounds, prep.scalers, cfg.seed, windows=cfg.probe_windows))
+        seconds.append(time.monotonic() - t0)
+        assert values is None or v == values, f"the checks are not reproducible: {values} vs {v}"
+        values = v
+    assert values is not None
+    return statistics.median(seconds), values
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--weather", nargs="+", default=["usa_co_denver", "usa_il_chicago", "usa_nj_newark"])
+    ap.add_argument("--readings", nargs="+", help="readings CSVs instead of simulated summers")
+    ap.add_argument("--days", type=int, default=92, help="first N days of each summer")
+    ap.add_argument("--kinds", nargs="+", default=["lstm", "modnn"])
+    ap.add_argument("--repeats", type=int, default=5, help="runs of the checks per trained model (median)")
+    ap.add_argument("--json", help="write the rows as JSON here")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.readings:
+            sources = [(Path(p).parent.name or Path(p).stem, Path(p)) for p in args.readings]
+        else:
+            sources = [(w, simulate_summer(w, Path(tmp) / w)) for w in args.weather]
+        rows = []
+        for name, path in sources:
+            frame = first_days(load_readings_csv(path), args.days)
+            for kind in args.kinds:
+                tm = train_and_evaluate(frame, kind, TrainConfig())
+                checks_s, values = time_checks(tm, frame, args.repeats)
+                m = tm.metrics
+                assert all(values[k] == m[k] for k in ("jacobian_min", "trv_probe_ch")), "training's values differ"
+                gate = evaluate_gate(m)
+                failed = [c.name for c in gate.checks if not c.passed]
+                row = {"source": name, "days": args.days, "kind": kind, "fit_s": round(m["fit_seconds"], 1),
+                       "epochs": int(m["epochs"]), "checks_s": round(checks_s, 2),
+                       "checks_pct_of_fit": round(100 * checks_s / m["fit_seconds"], 1),
+                       "jacobian_min": round(m["jacobian_min"], 4), "lag": int(m["jacobian_min_lag_steps"]),
+                       "trv_probe_ch": round(m["trv_probe_ch"], 2), "trv_plus_ch": round(m["trv_plus_ch"], 2),
+                       "trv_minus_ch": round(m["trv_minus_ch"], 2), "mmd": round(m["mmd"], 3),
+                       "mae_c": round(m["mae_c"], 3),
+                       "physics": "rejected" if any(f in PHYSICS for f in failed) else "passed",
+                       "gate": "passed" if gate.passed else "rejected (" + ", ".join(failed) + ")"}
+                rows.append(row)
+                print(json.dumps(row), file=sys.stderr, flush=True)
+    cols = list(rows[0]) if rows else []
+    print(f"\nChecks beyond the recorded data, {args.repeats} runs each, 1 torch thread\n")
+    print("| " + " | ".join(cols) + " |")
+    print("|" + "---|" * len(cols))
+    for r in rows:
+        print("| " + " | ".join(str(r[c]) for c in cols) + " |")
+    if rows:
+        print(f"\nmedian checks {statistics.median(r['checks_s'] for r in rows):.2f} s, "
+              f"median share of the epoch loop {statistics.median(r['checks_pct_of_fit'] for r in rows):.1f} %")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
