@@ -129,9 +129,16 @@ def building_series(
     building_id: str,
     _admin: AdminDep,
     session: SessionDep,
-    start: Annotated[Timestamp | None, Query(description="inclusive; default 7 days before end")] = None,
+    start: Annotated[
+        Timestamp | None, Query(description="inclusive; default 7 days before end; before end", examples=["2024-06-01T00:00:00Z"])
+    ] = None,
     end: Annotated[
-        Timestamp | None, Query(description="exclusive; default just after the latest reading")
+        Timestamp | None,
+        Query(
+            description="exclusive; default just after the latest reading (or 7 days after start); "
+            f"after start, at most {MAX_SERIES_SPAN.days} days after it",
+            examples=["2024-06-02T00:00:00Z"],
+        ),
     ] = None,
     max_points: Annotated[int, Query(ge=10, le=5000, description="most buckets per series")] = 600,
 ) -> SeriesPublic:

@@ -27,7 +27,7 @@ from service.api.deps import (
     authorize_building,
     bearer_scheme,
 )
-from service.api.schemas.common import Timestamp
+from service.api.schemas.common import GRID_RULE, GRID_TIMESTAMP_PATTERN, Timestamp
 from service.api.schemas.decisions import (
     DecisionPublic,
     DecisionsPublic,
@@ -98,9 +98,9 @@ async def get_decision(
     at: Annotated[
         str,
         Query(
-            description="start of the interval to control, on the 15-minute grid: ISO 8601 with a UTC offset",
+            description=f"start of the interval to control: ISO 8601 with a UTC offset, {GRID_RULE}",
             examples=["2024-06-01T15:00:00-07:00"],
-            json_schema_extra={"format": "date-time"},
+            json_schema_extra={"format": "date-time", "pattern": GRID_TIMESTAMP_PATTERN},
         ),
     ],
 ) -> Response:
@@ -277,8 +277,12 @@ def get_decisions(
     _recorded: RecordedDecisionsDep,
     building: BuildingAccessDep,
     session: SessionDep,
-    start: Annotated[Timestamp | None, Query(description="inclusive")] = None,
-    end: Annotated[Timestamp | None, Query(description="exclusive")] = None,
+    start: Annotated[
+        Timestamp | None, Query(description="inclusive; before end when both are given", examples=["2024-06-01T00:00:00Z"])
+    ] = None,
+    end: Annotated[
+        Timestamp | None, Query(description="exclusive; after start when both are given", examples=["2024-06-02T00:00:00Z"])
+    ] = None,
     limit: Annotated[int, Query(ge=1, le=MAX_PAGE_ROWS)] = 1000,
 ) -> DecisionsPublic:
     """Retrieve the decisions served with ``start <= timestamp < end``, ordered by time."""

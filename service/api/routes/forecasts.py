@@ -46,9 +46,14 @@ def post_forecast(
 def get_forecast(
     building: BuildingAccessDep,
     session: SessionDep,
-    start: Annotated[Timestamp, Query(description="inclusive")],
-    end: Annotated[Timestamp, Query(description="exclusive")],
-    as_of: Annotated[Timestamp | None, Query(description="only issues issued at or before this time")] = None,
+    start: Annotated[Timestamp, Query(description="inclusive; before end", examples=["2024-06-01T00:00:00Z"])],
+    end: Annotated[
+        Timestamp,
+        Query(description=f"exclusive; after start, at most {forecasts.MAX_RANGE.days} days after it", examples=["2024-06-02T00:00:00Z"]),
+    ],
+    as_of: Annotated[
+        Timestamp | None, Query(description="only issues issued at or before this time", examples=["2024-06-02T00:00:00Z"])
+    ] = None,
 ) -> ForecastPublic:
     """Retrieve the winning forecast point per timestamp over ``start <= timestamp < end``."""
     if start >= end:

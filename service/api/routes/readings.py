@@ -71,8 +71,12 @@ def post_readings(
 def get_readings(
     building: BuildingAccessDep,
     session: SessionDep,
-    start: Annotated[Timestamp | None, Query(description="inclusive")] = None,
-    end: Annotated[Timestamp | None, Query(description="exclusive")] = None,
+    start: Annotated[
+        Timestamp | None, Query(description="inclusive; before end when both are given", examples=["2024-06-01T00:00:00Z"])
+    ] = None,
+    end: Annotated[
+        Timestamp | None, Query(description="exclusive; after start when both are given", examples=["2024-06-02T00:00:00Z"])
+    ] = None,
     limit: Annotated[int, Query(ge=1, le=MAX_PAGE_ROWS)] = 1000,
 ) -> ReadingsPublic:
     """Retrieve readings with ``start <= timestamp < end``, ordered by time, one page at a time."""

@@ -5,17 +5,20 @@ from __future__ import annotations
 import dataclasses
 from datetime import datetime, time
 from typing import Annotated, Any
+from zoneinfo import available_timezones
 
 from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
     StringConstraints,
+    WithJsonSchema,
     field_serializer,
     field_validator,
     model_validator,
 )
 
+from service.api.schemas.common import NOT_BLANK_PATTERN
 from service.domain import buildings as domain
 from service.storage.models import Building
 
@@ -24,7 +27,8 @@ Airflow = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0, le=10)]
 
 
 class ComfortSettings(BaseModel):
-    """Allowed zone air temperature band, degC, when occupied and when unoccupied."""
+    """Allowed zone air temperature band, degC, when occupied and when unoccupied; each lower bound
+    below its upper bound (422 otherwise)."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -43,7 +47,8 @@ class ComfortSettings(BaseModel):
 
 
 class HvacSettings(BaseModel):
-    """Supply air temperature, degC, and the supply airflow range, m3/s."""
+    """Supply air temperature, degC, and the supply airflow range, m3/s (``airflow_min_m3s`` below
+    ``airflow_max_m3s``, 422 otherwise)."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -58,13 +63,23 @@ class HvacSettings(BaseModel):
         return self
 
 
+# A local wall-clock time as the API reads and writes it: "HH:MM" (validation also takes "HH:MM:00").
+# The schema is stated by hand: pydantic's would be RFC 3339 ``format: time``, which requires seconds
+# and an offset, and an offset is refused here.
+HHMM_PATTERN = "^(?:[01][0-9]|2[0-3]):[0-5][0-9]$"
+LocalTime = Annotated[
+    time, WithJsonSchema({"type": "string", "pattern": HHMM_PATTERN, "description": 'local time "HH:MM"'})
+]
+
+
 class PeakWindowSettings(BaseModel):
-    """Daily high-price window, local time "HH:MM" in the building's zone; must not wrap midnight."""
+    """Daily high-price window, local time "HH:MM" in the building's zone; ``start`` before ``end``
+    (the window must not wrap midnight)."""
 
     model_config = ConfigDict(extra="forbid")
 
-    start: time = Field(default=time(15, 0), examples=["15:00"])
-    end: time = Field(default=time(18, 0), examples=["18:00"])
+    start: LocalTime = Field(default=time(15, 0), examples=["15:00"], json_schema_extra={"default": "15:00"})
+    end: LocalTime = Field(default=time(18, 0), examples=["18:00"], json_schema_extra={"default": "18:00"})
 
     @field_validator("start", "end")
     @classmethod
@@ -98,13 +113,17 @@ _MODE_DOC = 'how decisions are planned: "policy" (the control-law network) or "m
 
 
 def _control_number(name: str, example: float) -> Any:
+    bound = domain.CONTROL_BOUNDS[name]
+    # The range goes into the schema only (the domain checks it, with its own 422 message).
+    limits = {"exclusiveMinimum" if bound.low_open else "minimum": bound.low, "maximum": bound.high}
     return Annotated[
         float,
         Field(
             strict=True,  # no "50" strings or booleans; ints are fine
             allow_inf_nan=False,
-            description=f"{_CONTROL_MEANING[name]}; {domain.CONTROL_BOUNDS[name].text()}",
+            description=f"{_CONTROL_MEANING[name]}; {bound.text()}",
             examples=[example],
+            json_schema_extra=limits,
         ),
     ]
 
@@ -113,7 +132,15 @@ ComfortWeight = _control_number("comfort_weight", domain.DEFAULT_COMFORT_WEIGHT)
 PeakPrice = _control_number("peak_price", domain.DEFAULT_PEAK_PRICE)
 DemandWeight = _control_number("demand_weight", domain.DEFAULT_DEMAND_WEIGHT)
 ComfortMargin = _control_number("comfort_margin_c", domain.DEFAULT_COMFORT_MARGIN_C)
-Mode = Annotated[str, Field(strict=True, description=_MODE_DOC, examples=list(domain.CONTROL_MODES))]
+Mode = Annotated[
+    str,
+    Field(
+        strict=True,
+        description=_MODE_DOC,
+        examples=list(domain.CONTROL_MODES),
+        json_schema_extra={"enum": list(domain.CONTROL_MODES)},  # checked by the domain
+    ),
+]
 
 
 class ControlSettingsPublic(BaseModel):
@@ -143,21 +170,35 @@ class ControlSettingsCreate(ControlSettingsPublic):
     comfort_margin_c: ComfortMargin = domain.DEFAULT_COMFORT_MARGIN_C
 
 
+def _control_update_schema(schema: dict[str, Any]) -> None:
+    """The example, and each setting as its type without null (the domain refuses a null; None in the
+    model only means "left out")."""
+    schema["examples"] = [{"comfort_weight": 80, "peak_price": 4, "reason": "tenants complained at 17:00"}]
+    for name in domain.CONTROL_FIELDS:
+        field = schema["properties"][name]
+        field.pop("default", None)
+        branches = [b for b in field.pop("anyOf", []) if b.get("type") != "null"]
+        if len(branches) == 1:
+            field.update({**branches[0], **field})
+
+
 class ControlUpdate(BaseModel):
     """A change of some control settings and why (goes into the audit log); a field left out keeps its value."""
 
-    model_config = ConfigDict(
-        extra="forbid",
-        json_schema_extra={"examples": [{"comfort_weight": 80, "peak_price": 4, "reason": "tenants complained at 17:00"}]},
-    )
+    model_config = ConfigDict(extra="forbid", json_schema_extra=_control_update_schema)
 
-    # A field given as null is refused by the domain like any bad value; left out, it is kept.
+    # A field given as null is refused by the domain like any bad value; left out, it is kept. (None is
+    # only the "left out" default, so the schema does not offer null: _control_update_schema.)
     mode: Mode | None = None
     comfort_weight: ComfortWeight | None = None
     peak_price: PeakPrice | None = None
     demand_weight: DemandWeight | None = None
     comfort_margin_c: ComfortMargin | None = None
-    reason: str = Field(max_length=2000, description="why; required, goes into the audit log")
+    reason: str = Field(
+        max_length=2000,
+        description="why; required and not blank, goes into the audit log",
+        json_schema_extra={"pattern": NOT_BLANK_PATTERN},  # the domain refuses a blank one
+    )
 
     def changes(self) -> dict[str, Any]:
         """Return the settings the request gives (not the reason), by name."""
@@ -168,7 +209,9 @@ class BuildingBase(BaseModel):
     """What identifies a building to people and places it in time."""
 
     name: Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=200)] = Field(
-        examples=["Denver test house"]
+        examples=["Denver test house"],
+        description="1 to 200 characters once leading and trailing spaces are stripped",
+        json_schema_extra={"pattern": NOT_BLANK_PATTERN},
     )
     timezone: str = Field(description="IANA time zone name", examples=["America/Denver", "Etc/GMT+7"])
 
@@ -197,6 +240,12 @@ class BuildingCreate(BuildingBase):
         },
     )
 
+    # The zones this server knows (its tz database), stated as the enum; validated as before.
+    timezone: str = Field(
+        description="IANA time zone name",
+        examples=["America/Denver", "Etc/GMT+7"],
+        json_schema_extra={"enum": sorted(available_timezones())},
+    )
     comfort: ComfortSettings = Field(default_factory=ComfortSettings)
     hvac: HvacSettings = Field(default_factory=HvacSettings)
     peak: PeakWindowSettings = Field(default_factory=PeakWindowSettings)

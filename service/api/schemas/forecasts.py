@@ -6,7 +6,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.api.schemas.common import Timestamp, bounded
+from service.api.schemas.common import GridTimestamp, Timestamp, bounded
 from service.domain.readings import READING_RANGES as R
 
 _POINT: dict[str, Any] = {
@@ -19,7 +19,7 @@ _POINT: dict[str, Any] = {
 class ForecastPointBase(BaseModel):
     """One forecast point."""
 
-    timestamp: Timestamp
+    timestamp: GridTimestamp
     outdoor_temp_c: bounded(*R["outdoor_temp_c"], "degC, outdoor dry bulb", 32.5)  # type: ignore[valid-type]
     solar_w_m2: bounded(*R["solar_w_m2"], "W/m2, global horizontal", 520.0)  # type: ignore[valid-type]
 

@@ -7,6 +7,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from service.api.schemas.common import NOT_BLANK_PATTERN
 from service.storage.models import ModelAuditEntry, ModelVersion
 
 
@@ -107,12 +108,18 @@ class ModelVersionsPublic(BaseModel):
     models: list[ModelVersionSummary]
 
 
-class PromoteRequest(BaseModel):
-    """Make a version the champion. ``force`` overrides a failed gate or a missing control law, with a reason."""
+def _promote_schema(schema: dict[str, Any]) -> None:
+    """The example, and the rule the registry checks: ``force: true`` needs a reason that is not blank."""
+    schema["examples"] = [{"reason": "better on the heat wave", "force": False}]
+    schema["if"] = {"properties": {"force": {"const": True}}, "required": ["force"]}
+    schema["then"] = {"properties": {"reason": {"pattern": NOT_BLANK_PATTERN}}, "required": ["reason"]}
 
-    model_config = ConfigDict(
-        extra="forbid", json_schema_extra={"examples": [{"reason": "better on the heat wave", "force": False}]}
-    )
+
+class PromoteRequest(BaseModel):
+    """Make a version the champion. ``force`` overrides a failed gate or a missing control law, with a
+    reason that is not blank (422 otherwise)."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra=_promote_schema)
 
     reason: str = Field(default="", max_length=2000)
     force: bool = False

@@ -6,7 +6,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.api.schemas.common import Timestamp, bounded
+from service.api.schemas.common import GridTimestamp, Timestamp, bounded
 from service.domain.readings import READING_RANGES as R
 
 _EXAMPLE: dict[str, Any] = {
@@ -23,7 +23,7 @@ _EXAMPLE: dict[str, Any] = {
 class ReadingBase(BaseModel):
     """A reading; ``zone_temp_c`` at the instant, the other values the interval's means."""
 
-    timestamp: Timestamp
+    timestamp: GridTimestamp
     zone_temp_c: bounded(*R["zone_temp_c"], "degC, zone air at the timestamp", 24.3)  # type: ignore[valid-type]
     outdoor_temp_c: bounded(*R["outdoor_temp_c"], "degC, outdoor dry bulb", 31.0)  # type: ignore[valid-type]
     solar_w_m2: bounded(*R["solar_w_m2"], "W/m2, global horizontal", 640.0)  # type: ignore[valid-type]

@@ -21,12 +21,21 @@ class TrainingRunCreate(BaseModel):
         json_schema_extra={"examples": [{}, {"kinds": ["modnn"], "data_end": "2017-06-15T00:00:00-07:00"}]},
     )
 
-    data_start: Timestamp | None = Field(default=None, description="first reading to use (inclusive)")
+    data_start: Timestamp | None = Field(
+        default=None,
+        description="first reading to use (inclusive); before data_end when both are given",
+        examples=["2017-06-01T00:00:00-07:00"],
+    )
     data_end: Timestamp | None = Field(
-        default=None, description="last reading to use (inclusive); default: the latest reading now"
+        default=None,
+        description="last reading to use (inclusive); default: the latest reading now",
+        examples=["2017-06-15T00:00:00-07:00"],
     )
     kinds: list[ModelKind] | None = Field(
-        default=None, min_length=1, description="model kinds to train; default MODNN_TRAINING_KINDS (modnn, lstm)"
+        default=None,
+        min_length=1,
+        description="model kinds to train, each at most once; default MODNN_TRAINING_KINDS (modnn, lstm)",
+        json_schema_extra={"uniqueItems": True},  # checked below, with its own message
     )
 
     @model_validator(mode="after")
