@@ -142,6 +142,8 @@ def test_model_page_renders_every_chart(open_page, live_service: LiveService, sc
     curves = chart_points(page, "chart-training")
     assert len(curves) == 2 and all(n >= 1 for n in curves)
     assert page.locator("#gate tr.check-pass").count() >= 3
+    for name in ("jacobian_min", "trv_probe_ch"):  # the checks beyond the recorded data are listed too
+        assert page.locator(f"#gate tr[data-check='{name}'].check-pass").count() == 1
     page.screenshot(path=str(screenshots / "model.png"), full_page=True)
 
     # Another window: the view follows the window index in the fragment.

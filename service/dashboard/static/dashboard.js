@@ -664,7 +664,7 @@
       checks.length ? tableWrap(el('table', { id: 'gate' },
         el('thead', {}, el('tr', {}, el('th', { text: 'Check' }), el('th', { class: 'num', text: 'Value' }),
           el('th', { class: 'num', text: 'Threshold' }), el('th', { text: 'Verdict' }), el('th', { text: 'Reason' }))),
-        el('tbody', {}, checks.map((ch) => el('tr', { class: ch.passed ? 'check-pass' : 'check-fail' },
+        el('tbody', {}, checks.map((ch) => el('tr', { class: ch.passed ? 'check-pass' : 'check-fail', 'data-check': ch.name },
           el('td', { text: ch.name }), el('td', { class: 'num', text: fmt(ch.value, 4) }),
           el('td', { class: 'num', text: fmt(ch.threshold, 4) }),
           el('td', { class: 'verdict', text: ch.passed ? 'pass' : 'fail' }), el('td', { class: 'reason', text: ch.reason || '' })))))) : null,
