@@ -6,6 +6,8 @@
     modnn-bridge run --controller constant --airflow 0.08 --out out/const --start 2017-07-01 --end 2017-07-07
     modnn-bridge run --controller thermostat --setpoint 23.5 --out out/thermostat
     modnn-bridge run --controller pi --setpoint 23.75 [--kp 0.16] [--ki 0.16] --out out/pi
+    modnn-bridge run --controller bacnet --bacnet-address 127.0.0.1:47808 --out out/bacnet \\
+        [--bacnet-step-timeout 10] [--bacnet-pause-at 2017-07-01T12:00]    (the house as a BACnet device)
     modnn-bridge provision --service-url http://127.0.0.1:8000 --admin-token-env MODNN_ADMIN_TOKEN \\
         --name "house A" --timezone Etc/GMT+7 --credentials data/credentials.json
     modnn-bridge run --controller service --service-url http://127.0.0.1:8000 \\
@@ -28,7 +30,7 @@ import shlex
 import sys
 import time
 from collections.abc import Sequence
-from datetime import date
+from datetime import date, datetime
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +44,13 @@ def _date(text: str) -> date:
         return date.fromisoformat(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a date (YYYY-MM-DD): {text!r}") from None
+
+
+def _datetime(text: str) -> datetime:
+    try:
+        return datetime.fromisoformat(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a date and time (YYYY-MM-DDTHH:MM): {text!r}") from None
 
 
 def _house_option(text: str) -> tuple[str, float]:
@@ -64,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--controller",
         default="baseline",
-        help="baseline | service | constant | thermostat | pi (default baseline)",
+        help="baseline | service | bacnet | constant | thermostat | pi (default baseline)",
     )
     run.add_argument("--out", type=Path, help="output directory (required)")
     run.add_argument("--start", type=_date, default=date(2017, 6, 1), help="first day (default 2017-06-01)")
@@ -156,6 +165,30 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=3600.0,
         help="with --wait-for-training: give up waiting for one training run after this many s (default 3600)",
+    )
+    run.add_argument(
+        "--bacnet-address",
+        metavar="IP:PORT",
+        help="bacnet controller: the house's BACnet/IP address (e.g. 127.0.0.1:47808; IP/prefix:port also)",
+    )
+    run.add_argument(
+        "--bacnet-device-instance", type=int, default=599, help="bacnet controller: device instance (default 599)"
+    )
+    run.add_argument(
+        "--bacnet-step-timeout",
+        type=float,
+        default=10.0,
+        metavar="SECONDS",
+        help="bacnet controller: run an interval after this long without the gateway's acknowledgement (default 10)",
+    )
+    run.add_argument(
+        "--bacnet-pause-at",
+        action="append",
+        type=_datetime,
+        default=[],
+        metavar="YYYY-MM-DDTHH:MM",
+        help="bacnet controller: hold the simulation before this interval (local standard time; repeatable) "
+        "until binary-value,1 is written inactive",
     )
     run.add_argument(
         "--plot-day", type=_date, help="day of the one-day plot (default: the middle of the period)"
@@ -306,6 +339,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             design_day=args.design_day,
             progress=progress.day,
             progress_message=progress.message,
+            bacnet_address=args.bacnet_address,
+            bacnet_device_instance=args.bacnet_device_instance,
+            bacnet_step_timeout_s=args.bacnet_step_timeout,
+            bacnet_pause_at=tuple(args.bacnet_pause_at),
         )
         config.validate()
     except ValueError as exc:
@@ -335,8 +372,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             "wall_time_s",
         )
     }
-    if "service" in k:
-        summary["service"] = k["service"]
+    for key in ("service", "bacnet"):
+        if key in k:
+            summary[key] = k[key]
     print(json.dumps(summary, indent=2))
     print(f"wrote {', '.join(sorted(result.files.values()))}", file=sys.stderr)
     unsent = (result.service_stats or {}).get("readings_unsent", 0)

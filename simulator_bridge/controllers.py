@@ -12,7 +12,9 @@ Decision sources recorded per step (and counted in kpis.json):
   controller, or the service controller when the service failed this step),
 - "local-constant": the constant-airflow test controller,
 - "local-thermostat": the on-off thermostat at a constant setpoint (reference),
-- "local-pi": the PI loop at a constant setpoint (reference).
+- "local-pi": the PI loop at a constant setpoint (reference),
+- "bacnet-command": a BACnet client (the gateway) commands the house as a BACnet device
+  (`--controller bacnet`; when nobody does, the relinquish default is "local-baseline").
 
 The two reference controllers are what a building owner would install instead of
 a model-based controller; `modnn demo` scores the service against them on the same
@@ -35,6 +37,7 @@ SOURCE_LOCAL_BASELINE = "local-baseline"
 SOURCE_CONSTANT = "local-constant"
 SOURCE_THERMOSTAT = "local-thermostat"
 SOURCE_PI = "local-pi"
+SOURCE_BACNET = "bacnet-command"
 DECISION_SOURCES = (
     SOURCE_POLICY,
     SOURCE_SERVICE_FALLBACK,
@@ -42,6 +45,7 @@ DECISION_SOURCES = (
     SOURCE_CONSTANT,
     SOURCE_THERMOSTAT,
     SOURCE_PI,
+    SOURCE_BACNET,
 )
 
 STEP_HOURS = 0.25  # one control interval
@@ -257,6 +261,15 @@ CONTROLLERS: dict[str, ControllerFactory] = {
     "thermostat": lambda cfg: ThermostatController(cfg.setpoint_c, cfg.deadband_c),
     "pi": lambda cfg: PIController(cfg.setpoint_c, cfg.kp_m3s_per_k, cfg.ki_m3s_per_kh),
 }
+
+
+def _make_bacnet(cfg: Any) -> Controller:
+    from .bacnet_device import make_bacnet_controller  # bacpypes3 only when a device runs
+
+    return make_bacnet_controller(cfg)
+
+
+CONTROLLERS["bacnet"] = _make_bacnet
 
 
 def make_controller(name: str, config: Any) -> Controller:

@@ -330,7 +330,7 @@ def run_simulation(config: SimulationConfig) -> SimulationResult:
     if latencies:
         kpis["controller_ms_per_step_mean"] = round(sum(latencies) / len(latencies), 3)
     if service_stats is not None:
-        kpis["service"] = service_stats
+        kpis[getattr(controller, "stats_key", "service")] = service_stats
     result = SimulationResult(
         config=config,
         readings=run.readings,

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import date
+from datetime import date, datetime
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +22,7 @@ class SimulationConfig:
     """Everything one run needs; `validate()` raises ValueError with a message for the CLI."""
 
     out_dir: Path | None = None  # readings.csv, kpis.json, decisions.csv, plot, eplus/; None = no files
-    controller: str = "baseline"  # baseline | service | constant | thermostat | pi (controllers.CONTROLLERS)
+    controller: str = "baseline"  # baseline | service | bacnet | constant | thermostat | pi (controllers.CONTROLLERS)
     start: date = date(2017, 6, 1)  # first simulated day
     end: date = date(2017, 8, 31)  # last simulated day, inclusive
     seed: int = 0  # occupancy draws
@@ -49,6 +49,10 @@ class SimulationConfig:
     progress: Callable[[dict[str, Any]], None] | None = None  # called once per simulated day
     progress_message: Callable[[str], None] | None = None  # human-readable events (training waits)
     controller_instance: Controller | None = None  # overrides `controller` (tests, embedding)
+    bacnet_address: str | None = None  # bacnet controller: the device's BACnet/IP address (IP[/prefix]:port)
+    bacnet_device_instance: int = 599
+    bacnet_step_timeout_s: float = 10.0  # an interval runs after this long without the gateway's acknowledgement
+    bacnet_pause_at: tuple[datetime, ...] = ()  # hold the simulation before these interval starts
 
     def validate(self) -> None:
         """Raise ValueError if the configuration cannot run."""
@@ -70,6 +74,12 @@ class SimulationConfig:
                 if missing:
                     flags = ", ".join("--" + n.replace("_", "-") for n in missing)
                     raise ValueError(f"the service controller needs {flags}")
+            if self.controller == "bacnet" and not self.bacnet_address:
+                raise ValueError("the bacnet controller needs --bacnet-address IP:PORT")
+        if self.bacnet_step_timeout_s <= 0:
+            raise ValueError("the BACnet step timeout must be positive")
+        if not 0 <= self.bacnet_device_instance < 4194303:
+            raise ValueError("the BACnet device instance must be within 0..4194302")
         if not 1 <= self.batch_size <= 1000:
             raise ValueError("batch size must be within 1..1000")
         if self.timeout_s <= 0:

@@ -98,7 +98,7 @@ def run_cli(*args: str) -> subprocess.CompletedProcess:
         (["--controller", "service", "--service-url", "http://x", "--token", "t"], "needs --building-id"),
         (
             ["--controller", "nope"],
-            "unknown controller 'nope'; valid: baseline, constant, pi, service, thermostat",
+            "unknown controller 'nope'; valid: bacnet, baseline, constant, pi, service, thermostat",
         ),
         (["--start", "June"], "not a date (YYYY-MM-DD): 'June'"),
         (["--house", "colour=3"], "unknown house option(s) ['colour']"),
