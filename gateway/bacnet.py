@@ -160,6 +160,7 @@ class BacnetClient:
                 try:
                     host = socket.getaddrinfo(host, None, socket.AF_INET)[0][4][0]
                 except OSError as exc:
+                    self._unanswered(device, f"cannot resolve {host!r}: {exc}")
                     raise PointError("resolve", f"device {device.name}: cannot resolve {host!r}: {exc}") from None
             target = Address(f"{host}:{port or DEFAULT_PORT}")
             self._targets[device.name] = target

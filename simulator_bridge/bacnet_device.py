@@ -397,9 +397,15 @@ class BacnetController:
         return self.device.call(lambda: int(self.device.obj(HOLD_OBJECT).presentValue) == 1)
 
     def _maybe_hold(self, t: datetime) -> None:
-        if self._key(t) in self.pause_at:
-            self.device.call(lambda: setattr(self.device.obj(HOLD_OBJECT), "presentValue", "active"))
-        if not self._hold_active():
+        pause = self._key(t) in self.pause_at
+
+        def check() -> bool:  # one trip to the device's loop per interval
+            hold = self.device.obj(HOLD_OBJECT)
+            if pause:
+                hold.presentValue = "active"
+            return int(hold.presentValue) == 1
+
+        if not self.device.call(check):
             return
         self.holds += 1
         self.progress(f"simulation held before {t.isoformat()}: write inactive to binary-value,1 to go on")
