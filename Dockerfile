@@ -1,5 +1,6 @@
 # One image for the API (`modnn serve`), the scheduler/worker (`modnn scheduler`),
-# the one-shot migration (`modnn migrate`) and the EnergyPlus bridge (`modnn-bridge`);
+# the one-shot migration (`modnn migrate`), the EnergyPlus bridge (`modnn-bridge`) and the
+# BACnet gateway (`modnn-gateway`);
 # deploy/docker-compose.yml runs each as its own service (see deploy/README.md).
 #
 # Torch: the project pins the CPU build (torch==2.13.0). Where the default package
@@ -31,6 +32,7 @@ RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml
 COPY README.md ./
 COPY service ./service
 COPY simulator_bridge ./simulator_bridge
+COPY gateway ./gateway
 COPY migrations ./migrations
 # Not editable: the migrations and the dashboard's static files are package data in the venv.
 # pip and setuptools leave the venv afterwards: nothing installs at run time.

@@ -1,6 +1,7 @@
-# The virtual testbed on Postgres: the service (one-shot migration, API, scheduler/worker) and two
-# EnergyPlus houses that drive it over HTTP like BMS gateways. deploy/README.md says how to run,
-# watch, scale and back it up.
+# The virtual testbed on Postgres: the service (one-shot migration, API, scheduler/worker), two
+# EnergyPlus houses that drive it over HTTP like BMS gateways, and a third house behind BACnet/IP
+# (the house as a BACnet device, modnn-gateway between it and the API, as at a real building).
+# deploy/README.md says how to run, watch, scale and back it up.
 #
 #   cd deploy && cp .env.example .env   # then set the secrets in .env
 #   docker compose up -d --build
@@ -170,7 +171,56 @@ services:
       disable: true
     restart: "no"
 
+  # House C: Denver, seed 2, behind BACnet/IP. The simulated house is a BACnet device
+  # (house-c-device, bound to its container's address) and modnn-gateway (house-c-gateway) reads
+  # its points and writes its commands at priority 10, talking HTTP to the API like the houses
+  # above (docs/bacnet.md; the mapping is deploy/gateway-house-c.toml). The device's simulation
+  # waits for the gateway's acknowledgement of each interval (--bacnet-step-timeout 3600: the
+  # gateway holds it while a training run is queued or running, wait_for_training in the file).
+  provision-house-c:
+    <<: *modnn-image
+    command: ["modnn-bridge", "provision", "--service-url", "http://api:8000", "--admin-token-env", "MODNN_ADMIN_TOKEN", "--name", "testbed house C (Denver, seed 2, BACnet)", "--timezone", "Etc/GMT+7", "--credentials", "/data/credentials.json"]
+    environment:
+      MODNN_ADMIN_TOKEN: ${MODNN_ADMIN_TOKEN:?set MODNN_ADMIN_TOKEN in deploy/.env}
+    volumes:
+      - house-c:/data
+    depends_on:
+      api:
+        condition: service_healthy
+    healthcheck:
+      disable: true
+    restart: "no"
+
+  house-c-device:
+    <<: *modnn-image
+    command: ["modnn-bridge", "run", "--controller", "bacnet", "--bacnet-address", "host:47808", "--bacnet-step-timeout", "3600", "--out", "/data/out", "--weather", "usa_co_denver", "--seed", "2", "--start", "2017-06-01", "--end", "2017-08-31"]
+    volumes:
+      - house-c:/data
+    depends_on:
+      provision-house-c:
+        condition: service_completed_successfully
+    healthcheck:
+      disable: true
+    restart: "no"
+
+  house-c-gateway:
+    <<: *modnn-image
+    command: ["modnn-gateway", "run", "--config", "/etc/modnn/gateway-house-c.toml"]
+    volumes:
+      - house-c:/data
+      - ./gateway-house-c.toml:/etc/modnn/gateway-house-c.toml:ro
+    depends_on:
+      api:
+        condition: service_healthy
+      provision-house-c:
+        condition: service_completed_successfully
+    healthcheck:
+      disable: true
+    # A gateway runs as long as its building does; SIGTERM relinquishes its commands first.
+    restart: unless-stopped
+
 volumes:
   pgdata:
   house-a:
   house-b:
+  house-c:

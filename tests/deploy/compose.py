@@ -152,7 +152,7 @@ def command_of(service: Mapping[str, Any]) -> list[str]:
 class ParsedCommand:
     """A compose command parsed by the project's own argparse parser."""
 
-    program: str  # "modnn" or "modnn-bridge"
+    program: str  # "modnn", "modnn-bridge" or "modnn-gateway"
     subcommand: str  # e.g. "serve", "run"
     args: argparse.Namespace
 
@@ -171,7 +171,7 @@ def _parse(parser: argparse.ArgumentParser, argv: list[str], shown: str) -> argp
 
 
 def parse_command(argv: list[str]) -> ParsedCommand:
-    """Parse a command with ``service.cli``'s sub-command parsers or ``simulator_bridge.cli``'s parser."""
+    """Parse a command with ``service.cli``'s sub-command parsers, ``simulator_bridge.cli``'s or ``gateway.cli``'s."""
     shown = " ".join(argv)
     if not argv:
         raise InvalidCommand("empty command")
@@ -189,7 +189,12 @@ def parse_command(argv: list[str]) -> ParsedCommand:
 
         args = _parse(build_parser(), argv[1:], shown)
         return ParsedCommand("modnn-bridge", args.command, args)
-    raise InvalidCommand(f"{shown}: not a command of this project (modnn, modnn-bridge)")
+    if argv[0] == "modnn-gateway":
+        from gateway.cli import build_parser as gateway_parser
+
+        args = _parse(gateway_parser(), argv[1:], shown)
+        return ParsedCommand("modnn-gateway", args.command, args)
+    raise InvalidCommand(f"{shown}: not a command of this project (modnn, modnn-bridge, modnn-gateway)")
 
 
 def settings_env_names() -> set[str]:

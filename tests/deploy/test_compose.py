@@ -52,21 +52,78 @@ def services(dotenv: dict[str, str]) -> dict[str, dict[str, Any]]:
     return compose.load(dotenv)["services"]
 
 
-@pytest.fixture(scope="module")
-def bridges(services: dict[str, dict[str, Any]]) -> dict[str, compose.ParsedCommand]:
-    """The bridge services that run a house (`modnn-bridge run`), parsed."""
+def _runs(services: dict[str, dict[str, Any]], controller: str) -> dict[str, compose.ParsedCommand]:
     found = {}
     for name, svc in services.items():
         if svc.get("command") and compose.command_of(svc)[:2] == ["modnn-bridge", "run"]:
-            found[name] = compose.parse_command(compose.command_of(svc))
+            parsed = compose.parse_command(compose.command_of(svc))
+            if parsed.args.controller == controller:
+                found[name] = parsed
     return found
 
 
-def test_required_services_and_two_houses(services: dict[str, dict[str, Any]], bridges) -> None:
+@pytest.fixture(scope="module")
+def bridges(services: dict[str, dict[str, Any]]) -> dict[str, compose.ParsedCommand]:
+    """The bridge services that run a house over HTTP (`modnn-bridge run --controller service`), parsed."""
+    return _runs(services, "service")
+
+
+@pytest.fixture(scope="module")
+def bacnet_devices(services: dict[str, dict[str, Any]]) -> dict[str, compose.ParsedCommand]:
+    """The houses served as BACnet devices (`modnn-bridge run --controller bacnet`), parsed."""
+    return _runs(services, "bacnet")
+
+
+@pytest.fixture(scope="module")
+def gateways(services: dict[str, dict[str, Any]]) -> dict[str, compose.ParsedCommand]:
+    """The `modnn-gateway run` services, parsed."""
+    return {n: compose.parse_command(compose.command_of(s)) for n, s in services.items()
+            if s.get("command") and compose.command_of(s)[:2] == ["modnn-gateway", "run"]}
+
+
+def test_required_services_and_two_houses(services: dict[str, dict[str, Any]], bridges, bacnet_devices) -> None:
     assert set(REQUIRED) <= set(services), sorted(services)
     assert len(bridges) >= 2, f"at least two houses needed, found {sorted(bridges)}"
-    houses = {(b.args.weather, b.args.seed) for b in bridges.values()}
-    assert len(houses) == len(bridges), f"houses must differ in climate or seed: {houses}"
+    every = [*bridges.values(), *bacnet_devices.values()]
+    houses = {(b.args.weather, b.args.seed) for b in every}
+    assert len(houses) == len(every), f"houses must differ in climate or seed: {houses}"
+
+
+def test_a_bacnet_house_beside_the_http_houses(services, bacnet_devices, gateways, tmp_path) -> None:
+    """The BACnet house: the device, its gateway (the file it reads: deploy/gateway-*.toml) and its provisioning."""
+    from gateway.config import load
+    from gateway.house import simulated_house_toml
+
+    assert len(bacnet_devices) == len(gateways) == 1, (sorted(bacnet_devices), sorted(gateways))
+    (device_name, device), (gateway_name, gw) = next(iter(bacnet_devices.items())), next(iter(gateways.items()))
+    host, port = device.args.bacnet_address.split(":")
+    assert host == "host", "the device binds its container's own address"
+    assert device.args.bacnet_step_timeout >= 600, "the simulation waits for the gateway (and training)"
+    assert device.args.weather in set(bundled_weather_names()) and device.args.start <= device.args.end
+    assert device.args.service_url is None and device.args.credentials is None, "the device talks BACnet only"
+    # The gateway's file is the repository's, mounted read-only, and the simulated house's mapping.
+    mounts = dict(v.rsplit(":", 2)[:2] for v in services[gateway_name]["volumes"] if v.startswith("./"))
+    (source,) = [src for src, target in mounts.items() if target == str(gw.args.config)]
+    assert f"./{source.removeprefix('./')}:{gw.args.config}:ro" in services[gateway_name]["volumes"]
+    text = (DEPLOY / source).read_text()
+    assert text == simulated_house_toml(
+        device_address=f"{device_name}:{port}", gateway_address="host:47808", service_url="http://api:8000",
+        credentials="/data/credentials.json", spool="/data/gateway_unsent_readings.jsonl",
+        record="/data/gateway_record.csv", timeout_s=15.0, wait_for_training=True)
+    # It loads (credentials and spool on the house's volume, as provisioning writes them).
+    (tmp_path / "credentials.json").write_text('{"building_id": "b", "gateway_token": "t", "timezone": "Etc/GMT+7"}')
+    (tmp_path / "gw.toml").write_text(text.replace('"/data/', f'"{tmp_path}/'))
+    cfg = load(tmp_path / "gw.toml", environ={})
+    assert cfg.clock_source == "device" and cfg.wait_for_training and cfg.priority == 10
+    assert cfg.service_url == "http://api:8000" and cfg.building_id == "b"
+    # Start order and volumes: provisioning first; the gateway needs the API, the device only the building.
+    deps_device, deps_gateway = compose.depends_on(services[device_name]), compose.depends_on(services[gateway_name])
+    (provision,) = [d for d, c in deps_device.items() if c == "service_completed_successfully"]
+    assert compose.command_of(services[provision])[:2] == ["modnn-bridge", "provision"]
+    assert deps_gateway == {"api": "service_healthy", provision: "service_completed_successfully"}
+    house_volume = services[provision]["volumes"][0]
+    assert house_volume in services[device_name]["volumes"] and house_volume in services[gateway_name]["volumes"]
+    assert services[device_name]["restart"] == "no" and services[gateway_name]["restart"] == "unless-stopped"
 
 
 def test_one_image_for_every_project_service(services: dict[str, dict[str, Any]]) -> None:
@@ -188,7 +245,14 @@ def test_every_command_is_a_valid_cli_invocation(services: dict[str, dict[str, A
     api_port = serve.args.port
     assert parsed["scheduler"].subcommand == "scheduler"
     for name, p in parsed.items():
+        if p.program == "modnn-gateway":
+            assert p.subcommand == "run" and p.args.config is not None, name
+            continue
         if p.program != "modnn-bridge":
+            continue
+        if p.subcommand == "run" and p.args.controller == "bacnet":
+            assert p.args.bacnet_address and p.args.service_url is None, f"{name}: the device talks BACnet only"
+            assert p.args.weather in weather and p.args.start <= p.args.end, name
             continue
         assert p.args.service_url == f"http://api:{api_port}", f"{name} talks to the api service"
         if p.subcommand == "run":
@@ -249,10 +313,10 @@ def test_no_secret_inline(services: dict[str, dict[str, Any]]) -> None:
         assert "--token" not in command.split() and "mgw_" not in command, (
             f"{name}: token on the command line"
         )
-    # The provisioning step gets the admin token; a running house never does.
+    # The provisioning step gets the admin token; a running house or gateway never does.
     for name, svc in services.items():
         env = compose.service_environment(svc, {})
-        if svc.get("command") and compose.command_of(svc)[:2] == ["modnn-bridge", "run"]:
+        if svc.get("command") and compose.command_of(svc)[:2] in (["modnn-bridge", "run"], ["modnn-gateway", "run"]):
             assert not any(SECRET_NAME.search(k) for k in env), f"{name} needs no secret"
             assert not compose.env_files(svc), f"{name}: no env_file (it would carry the admin token)"
 
@@ -307,7 +371,7 @@ def test_readme_quotes_the_compose_commands(services: dict[str, dict[str, Any]])
         assert shlex.split(table[name]) == compose.command_of(svc), name
 
 
-@pytest.mark.parametrize("program", ["modnn", "modnn-bridge"])
+@pytest.mark.parametrize("program", ["modnn", "modnn-bridge", "modnn-gateway"])
 def test_readme_commands_parse(program: str, services: dict[str, dict[str, Any]]) -> None:
     commands = _readme_commands(program, set(services))
     assert commands, f"deploy/README.md and docs/operations.md show no {program} command"

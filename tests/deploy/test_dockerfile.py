@@ -150,7 +150,7 @@ def test_the_wheel_carries_every_package_file(tmp_path: Path) -> None:
     (wheel,) = tmp_path.glob("*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     tracked = subprocess.run(
-        ["git", "ls-files", "service", "simulator_bridge", "migrations"],
+        ["git", "ls-files", "service", "simulator_bridge", "gateway", "migrations"],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -159,6 +159,7 @@ def test_the_wheel_carries_every_package_file(tmp_path: Path) -> None:
     assert tracked, "git ls-files found nothing"
     missing = [p for p in tracked if p not in names]
     assert not missing, f"not in the wheel (the image would lack them): {missing}"
-    for console in ("modnn = service.cli:main", "modnn-bridge = simulator_bridge.cli:main"):
+    for console in ("modnn = service.cli:main", "modnn-bridge = simulator_bridge.cli:main",
+                    "modnn-gateway = gateway.cli:main"):
         (entry_points,) = [n for n in names if n.endswith("entry_points.txt")]
         assert console in zipfile.ZipFile(wheel).read(entry_points).decode()

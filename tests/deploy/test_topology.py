@@ -14,12 +14,17 @@ file fails here instead of silently running something else):
   service's native address, ``127.0.0.1:P`` in a health check -> the same port;
 - a named volume's mount point (``/data``) -> a directory per volume, shared by the services
   that mount it (a house and its provisioning step);
-- the houses' ``--start/--end`` -> a few simulated days (the issue: small training settings).
+- the houses' ``--start/--end`` -> a few simulated days (the issue: small training settings);
+- BACnet/IP: ``host:PORT`` (a container's own address) -> a loopback address and port per service
+  (the device's ``--bacnet-address``, the gateway's own address), the device's compose name in
+  the gateway's file -> the device's loopback address; a read-only bind-mounted file (the
+  gateway's TOML) -> a copy with these substitutions and the volume and API ones.
 
 ``proxy`` (nginx) is not run (no nginx here); nothing in the project depends on it.
 
-Then it checks what the deployment promises: every house step decided by the service, every
-decision stored, one training run per building that produced a champion, the champion's policy
+Then it checks what the deployment promises: every house step decided by the service (the BACnet
+house: every step commanded by its gateway or, where the gateway relinquished, by the device's own
+baseline, one for one with the gateway's record), every decision stored, one training run per building that produced a champion, the champion's policy
 serving the days after it, provisioning idempotent on a restart, the README's backup and
 token-rotation procedures, and a clean SIGTERM shutdown of the long-running services.
 """
@@ -29,6 +34,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import secrets
 import shlex
 import signal
@@ -85,6 +91,12 @@ VENV_BIN = Path(sys.executable).parent
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _free_udp_port(host: str) -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((host, 0))
         return int(s.getsockname()[1])
 
 
@@ -146,12 +158,17 @@ def _substitute_argv(
     internal_ports: dict[str, int],
     ports: dict[str, int],
     mounts: dict[str, Path],
+    bacnet: dict[str, str],
     applied: Counter[str],
 ) -> list[str]:
     out = list(argv)
     for i, arg in enumerate(out):
         prev = out[i - 1] if i else ""
-        if prev == "--host" and arg == "0.0.0.0":
+        if prev == "--bacnet-address":
+            assert arg.startswith("host:"), arg
+            out[i] = bacnet[name]
+            applied["bacnet_address"] += 1
+        elif prev == "--host" and arg == "0.0.0.0":
             out[i] = "127.0.0.1"
             applied["host"] += 1
         elif prev == "--port":
@@ -170,9 +187,38 @@ def _substitute_argv(
                 if out[i] == target or out[i].startswith(target + "/"):
                     out[i] = str(directory) + out[i][len(target) :]
                     applied["volume_path"] += 1
-    if out and out[0] in ("modnn", "modnn-bridge", "python"):
+    if out and out[0] in ("modnn", "modnn-bridge", "modnn-gateway", "python"):
         out[0] = str(VENV_BIN / out[0])  # the image's PATH starts with its venv
     return out
+
+
+def _substitute_file(
+    text: str,
+    name: str,
+    *,
+    internal_ports: dict[str, int],
+    ports: dict[str, int],
+    mounts: dict[str, Path],
+    bacnet: dict[str, str],
+    applied: Counter[str],
+) -> str:
+    """A bind-mounted file (the gateway's TOML) with the native addresses, URLs and volume paths."""
+    for svc, port in internal_ports.items():
+        if f"http://{svc}:{port}" in text:
+            text = text.replace(f"http://{svc}:{port}", f"http://127.0.0.1:{ports[svc]}")
+            applied["file_service_url"] += 1
+    for svc, native in bacnet.items():
+        if svc != name and f'"{svc}:' in text:  # another service's BACnet address, by its compose name
+            text = re.sub(rf'"{re.escape(svc)}:\d+"', f'"{native}"', text)
+            applied["bacnet_address"] += 1
+    if name in bacnet and 'address = "host:' in text:  # its own
+        text = re.sub(r'address = "host:\d+"', f'address = "{bacnet[name]}"', text)
+        applied["bacnet_address"] += 1
+    for target, directory in mounts.items():
+        if directory.is_dir() and f'"{target}/' in text:
+            text = text.replace(f'"{target}/', f'"{directory}/')
+            applied["file_volume_path"] += 1
+    return text
 
 
 def build_topology(tmp: Path, db_url: str) -> Topology:
@@ -194,6 +240,15 @@ def build_topology(tmp: Path, db_url: str) -> Topology:
             if "--port" in argv:
                 internal_ports[name] = int(argv[argv.index("--port") + 1])
     ports = {name: _free_port() for name in internal_ports}
+    # BACnet/IP: one loopback address per service that binds "host:PORT" (a device or a gateway).
+    bacnet: dict[str, str] = {}
+    for name, svc in services.items():
+        if not compose.is_project_service(svc):
+            continue
+        argv = compose.command_of(svc)
+        if "--bacnet-address" in argv or argv[:1] == ["modnn-gateway"]:
+            host = f"127.0.0.{len(bacnet) + 1}"
+            bacnet[name] = f"{host}:{_free_udp_port(host)}"
     volumes = {name: tmp / "volumes" / name for name in compose.load_raw()["volumes"]}
     for directory in volumes.values():
         directory.mkdir(parents=True)
@@ -209,15 +264,26 @@ def build_topology(tmp: Path, db_url: str) -> Topology:
             assert name == "db" and svc["image"].startswith("postgres:"), f"unexpected service {name}"
             continue
         mounts = {}
+        files = {}
         for spec in svc.get("volumes", []):
             source, target = spec.split(":")[:2]
-            mounts[target] = volumes[source]
+            if source.startswith("./"):
+                files[target] = compose.DEPLOY / source
+            else:
+                mounts[target] = volumes[source]
+        for target, source in files.items():  # read-only files: a substituted copy each
+            copy = tmp / "mounts" / name / source.name
+            copy.parent.mkdir(parents=True, exist_ok=True)
+            copy.write_text(_substitute_file(source.read_text(), name, internal_ports=internal_ports, ports=ports,
+                                             mounts=mounts, bacnet=bacnet, applied=applied))
+            mounts[target] = copy
         argv = _substitute_argv(
             name,
             compose.command_of(svc),
             internal_ports=internal_ports,
             ports=ports,
             mounts=mounts,
+            bacnet=bacnet,
             applied=applied,
         )
         env = base | compose.image_env() | compose.service_environment(svc, dotenv)
@@ -247,12 +313,17 @@ def build_topology(tmp: Path, db_url: str) -> Topology:
             log_path=tmp / f"{name}.log",
             stop_grace_s=float(grace.rstrip("s")),
         )
-    n_bridges = sum(1 for n in natives.values() if n.argv[1:2] == ["run"] and "modnn-bridge" in n.argv[0])
-    assert n_bridges >= 2
+    n_http = sum(1 for n in natives.values() if _controller(n) == "service")
+    n_devices = sum(1 for n in natives.values() if _controller(n) == "bacnet")
+    n_gateways = sum(1 for n in natives.values() if "modnn-gateway" in n.argv[0])
+    assert n_http >= 2 and n_devices == n_gateways == 1
     # Every substitution the docstring promises happened, as often as the compose file implies.
     assert applied["host"] == 1 and applied["port"] == 1 and applied["healthcheck_port"] == 1, applied
-    assert applied["database_url"] == 3 and applied["period"] == 2 * n_bridges, applied
-    assert applied["service_url"] == 2 * n_bridges and applied["volume_path"] >= 3 * n_bridges, applied
+    assert applied["database_url"] == 3 and applied["period"] == 2 * (n_http + n_devices), applied
+    assert applied["service_url"] == 2 * n_http + n_devices, applied  # + the BACnet house's provisioning
+    assert applied["volume_path"] >= 3 * n_http + 2 * n_devices, applied
+    assert applied["bacnet_address"] == 3 * n_devices and applied["file_service_url"] == n_gateways, applied
+    assert applied["file_volume_path"] == n_gateways, applied
     return Topology(natives, ports, volumes, admin_token, db_url, applied)
 
 
@@ -348,8 +419,25 @@ def _admin(topo: Topology) -> dict[str, str]:
     return {"Authorization": f"Bearer {topo.admin_token}"}
 
 
+def _controller(native: Native) -> str | None:
+    """The --controller of a `modnn-bridge run` (None for anything else)."""
+    if native.argv[1:2] != ["run"] or "modnn-bridge" not in native.argv[0]:
+        return None
+    return native.argv[native.argv.index("--controller") + 1] if "--controller" in native.argv else "baseline"
+
+
 def _houses(topo: Topology) -> dict[str, Native]:
-    return {n: s for n, s in topo.services.items() if s.argv[1:2] == ["run"] and "modnn-bridge" in s.argv[0]}
+    """The HTTP houses (`modnn-bridge run --controller service`)."""
+    return {n: s for n, s in topo.services.items() if _controller(s) == "service"}
+
+
+def _bacnet_house(topo: Topology) -> tuple[Native, Native, Native]:
+    """The BACnet house: (device, gateway, provisioning step)."""
+    (device,) = [s for s in topo.services.values() if _controller(s) == "bacnet"]
+    (gateway,) = [s for s in topo.services.values() if "modnn-gateway" in s.argv[0]]
+    raw = compose.load_raw()["services"]
+    (provision,) = [d for d, c in compose.depends_on(raw[device.name]).items() if c == "service_completed_successfully"]
+    return device, gateway, topo.services[provision]
 
 
 def _arg(native: Native, flag: str) -> str:
@@ -402,11 +490,45 @@ def test_every_step_was_decided_by_the_service(topology: Topology) -> None:
         assert service["readings_rejected"] == 0 and service["training_waits"] == 1, (name, service)
 
 
+def test_the_bacnet_house_ran_through_its_gateway(topology: Topology) -> None:
+    device, gateway, provision = _bacnet_house(topology)
+    out = Path(_arg(device, "--out"))
+    kpis = json.loads((out / "kpis.json").read_text())
+    counts = kpis["controller_counts"]
+    assert sum(counts.values()) == STEPS and set(counts) <= {"bacnet-command", "local-baseline"}, counts
+    assert counts.get("bacnet-command", 0) > 0, f"the champion never commanded the BACnet house: {counts}"
+    assert kpis["bacnet"]["step_timeouts"] == 0, kpis["bacnet"]
+    with (out / "decisions.csv").open() as f:
+        steps = {r["interval_start"]: r for r in csv.DictReader(f)}
+    volume = Path(_arg(device, "--out")).parent
+    with (volume / "gateway_record.csv").open() as f:
+        record = {r["timestamp"]: r for r in csv.DictReader(f)}
+    assert len(record) == STEPS + 1  # every interval start, and the run's end
+    for start, step in steps.items():
+        # One for one: the gateway wrote (a policy decision) or relinquished (fallback, no answer in time).
+        action = record[start]["action"]
+        assert action in ("write", "relinquish"), (start, record[start])
+        assert step["source"] == ("bacnet-command" if action == "write" else "local-baseline"), (start, step, record[start])
+        assert (record[start]["decision"] == "policy") == (action == "write"), record[start]
+    log = gateway.log_path.read_text(errors="replace")
+    assert "the simulation waits" in log and "the simulation goes on" in log, gateway.tail()
+    creds = json.loads(Path(_arg(provision, "--credentials")).read_text())
+    bid = creds["building_id"]
+    with httpx.Client(base_url=topology.url(), headers=_admin(topology), timeout=30) as api:
+        readings = api.get(f"/v1/buildings/{bid}/readings", params={"limit": 10000}).json()["readings"]
+        assert len(readings) == STEPS
+        runs = api.get(f"/v1/buildings/{bid}/training-runs").json()["training_runs"]
+        assert [(r["status"], r["trigger"]) for r in runs] == [("succeeded", "data")], runs
+        decisions = api.get(f"/v1/buildings/{bid}/decisions", params={"limit": 10000}).json()["decisions"]
+        first_policy = min(_ts(d["timestamp"]) for d in decisions if d["source"] == "policy")
+        assert first_policy >= _ts(runs[0]["data_end"]), (first_policy, runs[0]["data_end"])
+
+
 def test_the_service_stored_every_decision_and_one_training_run_per_building(topology: Topology) -> None:
     houses = _houses(topology)
     with httpx.Client(base_url=topology.url(), headers=_admin(topology), timeout=30) as api:
         buildings = api.get("/v1/buildings").json()["buildings"]
-        assert len(buildings) == len(houses)
+        assert len(buildings) == len(houses) + 1  # and the BACnet house
         for name, house in houses.items():
             bid = _credentials(house)["building_id"]
             decisions = api.get(f"/v1/buildings/{bid}/decisions", params={"limit": 10000}).json()["decisions"]
@@ -424,7 +546,7 @@ def test_the_service_stored_every_decision_and_one_training_run_per_building(top
 
 def test_credentials_are_private_and_provisioning_is_idempotent(topology: Topology) -> None:
     provisions = {n: s for n, s in topology.services.items() if s.argv[1:2] == ["provision"]}
-    assert len(provisions) == len(_houses(topology))
+    assert len(provisions) == len(_houses(topology)) + 1  # and the BACnet house
     for name, native in provisions.items():
         path = Path(_arg(native, "--credentials"))
         assert stat.S_IMODE(path.stat().st_mode) == 0o600
@@ -547,7 +669,10 @@ def test_zz_long_running_services_stop_cleanly_on_sigterm(topology: Topology) ->
     """Last in the module: `docker compose stop` sends SIGTERM; api and scheduler exit 0 in their grace."""
     codes = stop_all(topology)
     long_running = [n for n, s in topology.services.items() if not s.one_shot]
-    assert sorted(long_running) == ["api", "scheduler"]
+    _, gateway, _ = _bacnet_house(topology)
+    assert sorted(long_running) == sorted(["api", "scheduler", gateway.name])
+    assert codes[gateway.name] == 0, topology.logs()
+    assert "stopped after" in gateway.log_path.read_text(), topology.logs()
     # Within the grace period (None = needed SIGKILL); uvicorn re-raises SIGTERM after its graceful
     # shutdown, so the api ends "killed by SIGTERM" (Docker shows 143) once shutdown is complete.
     assert codes["scheduler"] == 0, topology.logs()
