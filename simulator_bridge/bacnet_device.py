@@ -24,7 +24,8 @@ relinquishing its commands) or `step_timeout_s` passes; then the airflow object'
 interval. So a simulated summer goes as fast as the gateway answers. Before the first recorded
 interval the measurements report fault (there is no reading yet).
 
-bacpypes3 runs in its own thread with its own event loop; EnergyPlus stays in the calling thread.
+bacpypes3 runs in its own thread with its own event loop; EnergyPlus stays in the calling thread
+(and is imported only when a device starts: importing this module registers the "bacnet" controller).
 """
 
 from __future__ import annotations
@@ -42,7 +43,14 @@ from datetime import datetime
 from typing import Any
 
 from .building import MAX_AIRFLOW_M3S
-from .controllers import SOURCE_BACNET, SOURCE_LOCAL_BASELINE, BaselineController, Decision, StepContext
+from .controllers import (
+    CONTROLLERS,
+    SOURCE_BACNET,
+    SOURCE_LOCAL_BASELINE,
+    BaselineController,
+    Decision,
+    StepContext,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -429,3 +437,6 @@ def make_bacnet_controller(cfg: Any) -> BacnetController:
     return BacnetController(device, baseline=BaselineController(cfg.deadband_c),
                             step_timeout_s=cfg.bacnet_step_timeout_s, pause_at=cfg.bacnet_pause_at,
                             progress=cfg.progress_message)
+
+
+CONTROLLERS["bacnet"] = make_bacnet_controller

@@ -253,7 +253,8 @@ class ConstantController:
         """Nothing to release."""
 
 
-# name -> factory(config) ; the service controller registers itself in service_client.py.
+# name -> factory(config) ; the service and bacnet controllers register themselves in service_client.py
+# and bacnet_device.py.
 ControllerFactory = Callable[[Any], Controller]
 CONTROLLERS: dict[str, ControllerFactory] = {
     "baseline": lambda cfg: BaselineController(cfg.deadband_c),
@@ -261,15 +262,6 @@ CONTROLLERS: dict[str, ControllerFactory] = {
     "thermostat": lambda cfg: ThermostatController(cfg.setpoint_c, cfg.deadband_c),
     "pi": lambda cfg: PIController(cfg.setpoint_c, cfg.kp_m3s_per_k, cfg.ki_m3s_per_kh),
 }
-
-
-def _make_bacnet(cfg: Any) -> Controller:
-    from .bacnet_device import make_bacnet_controller  # bacpypes3 only when a device runs
-
-    return make_bacnet_controller(cfg)
-
-
-CONTROLLERS["bacnet"] = _make_bacnet
 
 
 def make_controller(name: str, config: Any) -> Controller:

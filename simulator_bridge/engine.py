@@ -248,7 +248,7 @@ def run_simulation(config: SimulationConfig) -> SimulationResult:
     """
     from pyenergyplus.api import EnergyPlusAPI
 
-    from . import service_client  # noqa: F401  (registers the "service" controller)
+    from . import bacnet_device, service_client  # noqa: F401  (register the "bacnet" and "service" controllers)
     from .kpis import compute_kpis
 
     t_wall = time.perf_counter()

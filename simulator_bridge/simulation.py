@@ -62,7 +62,7 @@ class SimulationConfig:
         if (self.end - self.start).days >= 366:
             raise ValueError("the run period must be at most one year")
         if self.controller_instance is None:
-            from . import service_client  # noqa: F401  (registers "service")
+            from . import bacnet_device, service_client  # noqa: F401  (register "bacnet" and "service")
             from .controllers import CONTROLLERS
 
             if self.controller not in CONTROLLERS:

@@ -1,8 +1,8 @@
 """docs/architecture.md's layout and its import table are the code's.
 
 The table "Who imports whom" lists, for each part (a sub-package of ``service``, a top-level
-module of ``service``, a module of ``simulator_bridge``), the other parts it imports, anywhere in
-its files (function-level imports included). The test reads every import of the two packages with
+module of ``service``, a module of ``simulator_bridge`` or of ``gateway``), the other parts it imports, anywhere in
+its files (function-level imports included). The test reads every import of the packages with
 ``ast`` and compares: a new import between parts needs its row changed in the same commit. It also
 checks that the import graph of modules has no cycle and that every path the layout names exists.
 """
@@ -17,7 +17,7 @@ from pathlib import Path
 from service.procs import REPO
 
 DOC = REPO / "docs" / "architecture.md"
-PACKAGES = ("service", "simulator_bridge")
+PACKAGES = ("service", "simulator_bridge", "gateway")
 
 
 def _modules() -> dict[str, Path]:
@@ -113,6 +113,12 @@ def test_the_bridge_never_imports_the_service() -> None:
     for module, targets in _module_graph().items():
         if module.startswith("simulator_bridge"):
             assert not [t for t in targets if t.startswith("service")], module
+
+
+def test_the_gateway_never_imports_the_service() -> None:
+    for module, targets in _module_graph().items():
+        if module.startswith("gateway"):
+            assert not [t for t in targets if t.startswith("service")], module  # HTTP only, like the bridge
 
 
 def test_every_path_of_the_layout_exists() -> None:
