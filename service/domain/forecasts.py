@@ -22,6 +22,9 @@ of overlapping issues is stored.
 
 from __future__ import annotations
 
+import logging
+import random
+import time
 from collections.abc import Sequence
 from datetime import UTC, datetime, timedelta
 from typing import Any, Protocol
@@ -39,9 +42,11 @@ from service.storage.base import utcnow
 from service.storage.db import begin_write
 from service.storage.models import ForecastLatest, ForecastPoint, Reading
 
+logger = logging.getLogger(__name__)
+
 FORECAST_FIELDS: tuple[str, ...] = ("outdoor_temp_c", "solar_w_m2")
 MAX_RANGE = timedelta(days=31)  # longest range one GET may ask for (~3000 points)
-_MAX_ATTEMPTS = 3
+_MAX_ATTEMPTS = 6
 # Postgres deadlock_detected, serialization_failure: the transaction is rolled back whole and retried
 # (two concurrent issues lock forecast_latest rows in ts order, so they queue; only an issue with points
 # older than another transaction's retention cutoff could interleave with its prune).
@@ -90,9 +95,14 @@ def ingest(
             return result
         except DBAPIError as exc:
             session.rollback()
-            retry = isinstance(exc, IntegrityError) or getattr(exc.orig, "sqlstate", None) in _RETRY_SQLSTATES
+            sqlstate = getattr(exc.orig, "sqlstate", None)
+            retry = isinstance(exc, IntegrityError) or sqlstate in _RETRY_SQLSTATES
             if not retry or attempt == _MAX_ATTEMPTS:
                 raise
+            logger.info("forecast issue for %s raced a concurrent write (%s); retrying (%d)",
+                        building_id, sqlstate or type(exc).__name__, attempt)
+            # A short random pause, so two transactions that collided do not collide again in step.
+            time.sleep(random.uniform(0.0, 0.01 * attempt))
     raise AssertionError("unreachable")
 
 
