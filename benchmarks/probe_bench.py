@@ -3,13 +3,16 @@
 Usage::
 
     python -m benchmarks.probe_bench [--weather usa_co_denver usa_il_chicago usa_nj_newark] [--days 92]
-                                     [--kinds lstm modnn] [--repeats 5] [--readings CSV ...] [--json out.json]
+                                     [--kinds lstm modnn] [--seeds 0] [--repeats 5] [--readings CSV ...]
+                                     [--save DIR] [--json out.json]
 
 For each climate it simulates the EnergyPlus summer (June 1 - Aug 31, the bridge's baseline on-off,
 occupancy seed 0), or reads ``--readings`` CSVs instead, keeps the first ``--days`` days, trains each
 kind with the default TrainConfig (one torch thread) and then runs the two checks ``--repeats`` times
 on the trained model (asserting the same values each time: they are seeded). Prints a markdown table:
-the epoch loop's seconds, the checks' median seconds and their share of it, the values, and two
+the epoch loop's wall seconds and the checks' median wall seconds and share of it; the CPU seconds of
+the whole training (train_and_evaluate, one thread: its share is the one a loaded machine does not
+blur) and of the checks; the values; and two
 verdicts without a champion: the physics checks alone (TRV+, TRV-, jacobian_min, trv_probe_ch) and
 the whole gate (with MMD and MAE).
 """
@@ -51,25 +54,27 @@ def first_days(frame: ReadingsFrame, days: int) -> ReadingsFrame:
     return frame.slice(0, int(np.searchsorted(d, d[0] + days, side="left")))
 
 
-def time_checks(tm: TrainedModel, frame: ReadingsFrame, repeats: int) -> tuple[float, dict[str, float]]:
-    """Median seconds of the two checks on ``tm`` (as service.ml.train.evaluate runs them), and their values."""
+def time_checks(tm: TrainedModel, frame: ReadingsFrame, repeats: int) -> tuple[float, float, dict[str, float]]:
+    """Median wall and CPU seconds of the two checks on ``tm`` (as service.ml.train.evaluate runs them), and
+    their values."""
     cfg = tm.config
     prep = prepare(frame, cfg)
     mc = cfg.model
     w = make_windows(prep.features, prep.test_t0, mc.history_steps, mc.horizon_steps)
     m64 = M.as_float64(tm.model)
-    seconds, values = [], None
+    seconds, cpu, values = [], [], None
     for _ in range(repeats):
-        t0 = time.monotonic()
+        t0, c0 = time.monotonic(), time.process_time()
         bounds = P.ProbeBounds.fit(prep.features, slice(0, prep.split.val_start), prep.scalers)
         v = P.jacobian_search(tm.model, w, bounds, prep.scalers, cfg.seed, windows=cfg.jacobian_windows,
                               steps=cfg.jacobian_steps)
         v.update(P.trv_probe(m64, w, bounds, prep.scalers, cfg.seed, windows=cfg.probe_windows))
         seconds.append(time.monotonic() - t0)
+        cpu.append(time.process_time() - c0)
         assert values is None or v == values, f"the checks are not reproducible: {values} vs {v}"
         values = v
     assert values is not None
-    return statistics.median(seconds), values
+    return statistics.median(seconds), statistics.median(cpu), values
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -78,6 +83,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--readings", nargs="+", help="readings CSVs instead of simulated summers")
     ap.add_argument("--days", type=int, default=92, help="first N days of each summer")
     ap.add_argument("--kinds", nargs="+", default=["lstm", "modnn"])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds (TrainConfig.seed)")
+    ap.add_argument("--save", help="write each trained model's checkpoint into this directory")
     ap.add_argument("--repeats", type=int, default=5, help="runs of the checks per trained model (median)")
     ap.add_argument("--json", help="write the rows as JSON here")
     args = ap.parse_args(argv)
@@ -90,16 +97,24 @@ def main(argv: list[str] | None = None) -> int:
         rows = []
         for name, path in sources:
             frame = first_days(load_readings_csv(path), args.days)
-            for kind in args.kinds:
-                tm = train_and_evaluate(frame, kind, TrainConfig())
-                checks_s, values = time_checks(tm, frame, args.repeats)
+            for kind, seed in ((k, s) for k in args.kinds for s in args.seeds):
+                c0 = time.process_time()
+                tm = train_and_evaluate(frame, kind, TrainConfig(seed=seed))
+                train_cpu = time.process_time() - c0
+                if args.save:
+                    Path(args.save).mkdir(parents=True, exist_ok=True)
+                    (Path(args.save) / f"{name}-{args.days}d-{kind}-{seed}.pt").write_bytes(tm.to_bytes())
+                checks_s, checks_cpu, values = time_checks(tm, frame, args.repeats)
                 m = tm.metrics
                 assert all(values[k] == m[k] for k in ("jacobian_min", "trv_probe_ch")), "training's values differ"
                 gate = evaluate_gate(m)
                 failed = [c.name for c in gate.checks if not c.passed]
-                row = {"source": name, "days": args.days, "kind": kind, "fit_s": round(m["fit_seconds"], 1),
+                row = {"source": name, "days": args.days, "kind": kind, "seed": seed,
+                       "fit_s": round(m["fit_seconds"], 1),
                        "epochs": int(m["epochs"]), "checks_s": round(checks_s, 2),
                        "checks_pct_of_fit": round(100 * checks_s / m["fit_seconds"], 1),
+                       "train_cpu_s": round(train_cpu, 1), "checks_cpu_s": round(checks_cpu, 2),
+                       "checks_pct_of_train_cpu": round(100 * checks_cpu / train_cpu, 1),
                        "jacobian_min": round(m["jacobian_min"], 4), "lag": int(m["jacobian_min_lag_steps"]),
                        "trv_probe_ch": round(m["trv_probe_ch"], 2), "trv_plus_ch": round(m["trv_plus_ch"], 2),
                        "trv_minus_ch": round(m["trv_minus_ch"], 2), "mmd": round(m["mmd"], 3),
@@ -115,8 +130,10 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         print("| " + " | ".join(str(r[c]) for c in cols) + " |")
     if rows:
-        print(f"\nmedian checks {statistics.median(r['checks_s'] for r in rows):.2f} s, "
-              f"median share of the epoch loop {statistics.median(r['checks_pct_of_fit'] for r in rows):.1f} %")
+        print(f"\nmedian checks {statistics.median(r['checks_s'] for r in rows):.2f} s wall "
+              f"({statistics.median(r['checks_pct_of_fit'] for r in rows):.1f} % of the epoch loop), "
+              f"{statistics.median(r['checks_cpu_s'] for r in rows):.2f} s CPU "
+              f"({statistics.median(r['checks_pct_of_train_cpu'] for r in rows):.1f} % of the training's CPU)")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
     return 0

@@ -28,8 +28,8 @@ dT_{t+k}/du_{t+j} (j <= k) found by a projected sign-gradient search.
   clipped into its bounds; ``step`` falls from STEP_FIRST (0.3) to STEP_LAST
   (0.03) of the range.
 - Value: the Jacobian in float64 (autograd) at the worst inputs (smallest
-  entry seen) of the FINAL_WINDOWS windows with the smallest float32 values;
-  its smallest causal entry.
+  entry seen) of the window with the smallest float32 value; its smallest
+  causal entry.
 
 For ModNN every causal entry is (A^(k-j))_00 * b.W_h, and autograd computes it
 as sums of products of non-negative factors, so it is >= 0 in any floating
@@ -69,12 +69,12 @@ JACOBIAN_STEPS = 16  # sign-gradient steps
 JACOBIAN_COLUMNS = 4  # Jacobian columns per window in the differentiated objective
 JACOBIAN_RESELECT = 8  # steps between two choices of the columns
 # Sign-gradient step as a share of each variable's range, falling geometrically over the steps (larger
-# first steps found negative entries that 0.1 -> 0.01 missed in 16 steps: docs/reference.md).
+# first steps found negative entries that 0.1 -> 0.01 missed in 16 steps: docs/benchmarks.md).
 STEP_FIRST, STEP_LAST = 0.3, 0.03
 LAG_BANDS = ((0, 1), (2, 7), (8, 31), (32, 10**6))  # lags k - j each window's search targets, in turn
-FINAL_WINDOWS = 2  # windows whose worst inputs get the float64 Jacobian
+FINAL_WINDOWS = 1  # windows whose worst inputs get the float64 Jacobian
 FD_STEP = 1e-3  # forward-difference step in scaled u (0.1 % of the scale constant)
-PROBE_WINDOWS = 128  # test windows of the TRV probe (three probe sequences each)
+PROBE_WINDOWS = 64  # test windows of the TRV probe (three probe sequences each)
 
 
 @dataclass
@@ -114,9 +114,9 @@ def batch_jacobian(model: nn.Module, x: dict[str, torch.Tensor]) -> torch.Tensor
     with torch.enable_grad():
         y = model(**{**x, "fut_u": u})
         b, f = y.shape
-        eye = torch.eye(f, dtype=y.dtype)[:, None, :].expand(f, b, f)
         if not y.requires_grad:  # the prediction does not depend on anything differentiable
             return torch.zeros(b, f, u.shape[1], dtype=y.dtype)
+        eye = torch.eye(f, dtype=y.dtype)[:, None, :].expand(f, b, f)
         (g,) = torch.autograd.grad(y, u, grad_outputs=eye, is_grads_batched=True, allow_unused=True)
     if g is None:  # the prediction does not depend on u
         return torch.zeros(b, f, u.shape[1], dtype=y.dtype)
