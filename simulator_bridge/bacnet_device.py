@@ -276,6 +276,8 @@ class BacnetController:
         self.progress = progress or (lambda msg: logger.warning("%s", msg))
         self.on_publish = on_publish  # (time, device) on the device's loop before the time moves: fault injection
         self.pending: dict[str, Any] | None = None  # the reading of the interval that just ended
+        self._ctx: StepContext | None = None  # the interval now published
+        self._resolved: tuple[float, int | None, float, int | None] | None = None  # at its acknowledgement
         self.published = ""  # the simulation time now shown
         self._acked = threading.Event()
         self.acks = 0
@@ -290,7 +292,9 @@ class BacnetController:
         return t.replace(tzinfo=None).isoformat(timespec="minutes")
 
     def _on_ack(self, text: str) -> None:  # on the device's loop
-        if text and text == self.published:
+        if text and text == self.published and not self._acked.is_set():
+            ctx = self._ctx
+            self._resolved = None if ctx is None else self._resolve(ctx)  # EnergyPlus needs no trip here
             self._acked.set()
 
     # -- Controller protocol -------------------------------------------------------------
@@ -301,19 +305,21 @@ class BacnetController:
     def decide(self, ctx: StepContext) -> Decision:
         """Publish the reading and the time, wait for the gateway, return what the priority arrays say."""
         t = ctx.interval_start
-        self._maybe_hold(t)
-        self._publish(t.isoformat(), ctx)
+        self._hold_then_publish(t.isoformat(), ctx, pause=self._key(t) in self.pause_at)
         t0 = time.perf_counter()
         acked = self._acked.wait(self.step_timeout_s)
         wait_ms = (time.perf_counter() - t0) * 1e3
-        if acked:
+        resolved = self._resolved
+        if acked and resolved is not None:
             self.acks += 1
             self.wait_ms.append(wait_ms)
         else:
-            self.timeouts += 1
-            self.progress(f"no gateway acknowledged {t.isoformat()} within {self.step_timeout_s:g} s: the interval "
-                          "runs with the priority arrays as they are")
-        airflow, priority, setpoint, sp_priority = self.device.call(lambda: self._resolve(ctx))
+            if not acked:
+                self.timeouts += 1
+                self.progress(f"no gateway acknowledged {t.isoformat()} within {self.step_timeout_s:g} s: the "
+                              "interval runs with the priority arrays as they are")
+            resolved = self.device.call(lambda: self._resolve(ctx))
+        airflow, priority, setpoint, sp_priority = resolved
         self.priorities["relinquish-default" if priority is None else f"priority-{priority}"] += 1
         if priority is None:
             source = SOURCE_LOCAL_BASELINE
@@ -330,8 +336,7 @@ class BacnetController:
         try:
             if self.pending is not None:
                 end = datetime.fromisoformat(self.pending["timestamp"])
-                self._maybe_hold(end)
-                self._publish(end.isoformat(), None)
+                self._hold_then_publish(end.isoformat(), None, pause=self._key(end) in self.pause_at)
                 if self._acked.wait(self.step_timeout_s):
                     self.acks += 1
                 else:
@@ -353,13 +358,21 @@ class BacnetController:
         }
 
     # -- on the device's loop --------------------------------------------------------------
-    def _publish(self, t_iso: str, ctx: StepContext | None) -> None:
+    def _hold_then_publish(self, t_iso: str, ctx: StepContext | None, *, pause: bool) -> None:
+        """One trip to the device's loop: unless held, publish the reading, then the time t."""
         self._acked.clear()
         reading = self.pending
+        first = [True]
 
-        def publish() -> None:
+        def step() -> bool:
             from bacpypes3.basetypes import Reliability
 
+            hold = self.device.obj(HOLD_OBJECT)
+            if pause and first[0]:
+                hold.presentValue = "active"
+            first[0] = False
+            if int(hold.presentValue) == 1:
+                return False
             for field_name, otype, inst, _name, _units in MEASUREMENTS:
                 obj = self.device.obj((otype, inst))
                 if reading is None:
@@ -377,10 +390,18 @@ class BacnetController:
                 self._baseline(ctx)
             if self.on_publish is not None:
                 self.on_publish(t_iso, self.device)
+            self._ctx, self._resolved = ctx, None
             self.published = t_iso
             self.device.obj(CLOCK_OBJECT).presentValue = t_iso  # last: the reading is complete before the time moves
+            return True
 
-        self.device.call(publish)
+        if self.device.call(step):
+            return
+        self.holds += 1
+        self.progress(f"simulation held before {t_iso}: write inactive to binary-value,1 to go on")
+        while not self.device.call(step):
+            time.sleep(self.hold_poll_s)
+        self.progress(f"simulation goes on at {t_iso}")
 
     def _baseline(self, ctx: StepContext) -> None:
         """The airflow's relinquish default: the on-off baseline at the setpoint object's present value."""
@@ -400,27 +421,6 @@ class BacnetController:
             real_value(float(setpoint.presentValue)),
             _priority(setpoint.currentCommandPriority),
         )
-
-    def _hold_active(self) -> bool:
-        return self.device.call(lambda: int(self.device.obj(HOLD_OBJECT).presentValue) == 1)
-
-    def _maybe_hold(self, t: datetime) -> None:
-        pause = self._key(t) in self.pause_at
-
-        def check() -> bool:  # one trip to the device's loop per interval
-            hold = self.device.obj(HOLD_OBJECT)
-            if pause:
-                hold.presentValue = "active"
-            return int(hold.presentValue) == 1
-
-        if not self.device.call(check):
-            return
-        self.holds += 1
-        self.progress(f"simulation held before {t.isoformat()}: write inactive to binary-value,1 to go on")
-        while self._hold_active():
-            time.sleep(self.hold_poll_s)
-        self.progress(f"simulation goes on at {t.isoformat()}")
-
 
 def _priority(value: Any) -> int | None:
     """bacpypes3's OptionalUnsigned current-command-priority as an int (None: relinquish default)."""
