@@ -541,9 +541,17 @@ class Gateway:
         return ok
 
     async def _command_all(self, commands: list[tuple[Point, float | None]], verb: str) -> bool:
-        """Write every command at our priority, concurrently (one device answers them in turn)."""
-        results = await asyncio.gather(*(self.bacnet.command(p, v, self.cfg.priority) for p, v in commands),
-                                       return_exceptions=True)
+        """Write every command at our priority, concurrently (one device answers them in turn).
+
+        A value is never written to a point whose units are not the configured ones (null is).
+        """
+
+        async def one(point: Point, value: float | None) -> None:
+            if value is not None and point.key in self.units_errors:
+                raise self.units_errors[point.key]
+            await self.bacnet.command(point, value, self.cfg.priority)
+
+        results = await asyncio.gather(*(one(p, v) for p, v in commands), return_exceptions=True)
         ok = True
         for (point, value), result in zip(commands, results, strict=True):
             if isinstance(result, PointError):

@@ -209,3 +209,36 @@ def test_a_longer_lease_holds_the_commands_until_it_ends(tmp_path: Path) -> None
     record = _records(tmp_path / "record.csv")
     assert [record[t.isoformat()]["action"] for t in ts] == ["write", "hold", "hold", "relinquish", "relinquish",
                                                              "relinquish", "relinquish", "relinquish"]
+
+
+def test_a_point_whose_units_are_not_the_configured_ones_is_never_used(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    house = House()
+    ts = intervals(3)
+    caplog.set_level(logging.ERROR, logger="gateway")
+    cfg_path = tmp_path / "gateway.toml"
+    try:
+        with FakeService() as svc:
+            config(tmp_path, house, svc.url)  # writes gateway.toml, edited below
+            text = cfg_path.read_text()
+            text = text.replace('object = "analog-output,1"\nunits = "cubic-meters-per-second"\nmax = 0.16',
+                                'object = "analog-output,1"\nunits = "liters-per-second"')
+            text = text.replace('[readings.hvac_power_w]\nobject = "analog-input,4"\nunits = "watts"',
+                                '[readings.hvac_power_w]\nobject = "analog-input,4"\nunits = "kilowatts"')
+            cfg_path.write_text(text)
+            from gateway.config import load
+
+            with GatewayThread(load(cfg_path, environ={"MODNN_GATEWAY_TOKEN": "gw-token"})):
+                for t in ts:
+                    house.step(t, reading_for(t), zone_temp_c=26.0)
+    finally:
+        house.close()
+    assert svc.stored == {}, "no reading posted with a point in the wrong units"
+    for t in ts:  # the airflow never written (the baseline runs it); the setpoint still commanded
+        d = house.decisions[t.isoformat()]
+        assert d.source == "local-baseline" and d.reason.endswith("setpoint 24 C at priority 10"), d
+    errors = [r.getMessage() for r in caplog.records]
+    assert any("commands.supply_airflow_m3s" in m and "the device says cubic-meters-per-second, the "
+               "configuration liters-per-second" in m for m in errors), errors
+    assert any("readings.hvac_power_w" in m and "the device says watts" in m for m in errors), errors
