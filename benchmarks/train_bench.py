@@ -9,6 +9,14 @@ trains with the default TrainConfig on the first N days (time split inside
 them) and reports wall seconds (training + evaluation), epochs and the
 test metrics; ``--policy`` also trains the control law on the frozen ModNN.
 Prints a markdown table. Target (issue 2): 60 days under 90 s on 2 cores.
+
+``--summer`` trains the versions of a summer instead (as the data trigger does: the first after
+``--days[0]`` days, then every ``--every`` days, the last ``--fixed-test-days`` days held out of all
+of them), fresh and warm-started from the previous version of the same chain, and reports per
+version the epochs, CPU seconds, the gate's MAE / MMD on its own test days and the MAE on the one
+fixed test window (the held-out days)::
+
+    python benchmarks/train_bench.py --readings out/den/readings.csv --summer --days 14 --every 14
 """
 
 from __future__ import annotations
@@ -24,14 +32,59 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from service.ml.data import ReadingsFrame, load_readings_csv  # noqa: E402
-from service.ml.train import TrainConfig, train_and_evaluate  # noqa: E402
+from service.ml.data import ReadingsFrame, load_readings_csv, window_starts  # noqa: E402
+from service.ml.metrics import accuracy  # noqa: E402
+from service.ml.train import TrainConfig, TrainedModel, train_and_evaluate  # noqa: E402
 
 
 def first_days(frame: ReadingsFrame, days: int) -> ReadingsFrame:
     """Return the rows of the first ``days`` local days."""
     d = frame.local_day()
     return frame.slice(0, int(np.searchsorted(d, d[0] + days, side="left")))
+
+
+def fixed_window_mae(tm: TrainedModel, frame: ReadingsFrame, start_row: int) -> float:
+    """MAE (degC, 96 steps ahead) of ``tm`` on every window of ``frame`` from ``start_row`` on."""
+    mc = tm.model_config
+    rows = window_starts(frame, mc.history_steps, mc.horizon_steps, start_row, len(frame), 1)
+    w = tm.windows(frame, rows)
+    return accuracy(tm.predict_windows(w), tm.scalers.t_inv(w.target))["mae_c"]
+
+
+def summer(frame: ReadingsFrame, first: int, every: int, fixed_days: int, cfg: TrainConfig,
+           policy: bool, modes: tuple[str, ...] = ("warm", "fresh")) -> list[dict]:
+    """The versions of a summer, fresh and warm-started (module docstring)."""
+    d = frame.local_day()
+    n_days = int(d[-1] - d[0]) + 1
+    fixed_start = int(np.searchsorted(d, d[0] + n_days - fixed_days, side="left"))
+    rows: list[dict] = []
+    for mode in modes:
+        prev, prev_policy = None, None
+        for days in range(first, n_days - fixed_days + 1, every):
+            sub = first_days(frame, days)
+            c0 = time.process_time()
+            tm = train_and_evaluate(sub, "modnn", cfg, init=prev if mode == "warm" else None)
+            cpu = time.process_time() - c0
+            m = tm.metrics
+            row = {"mode": mode, "days": days, "epochs": int(m["epochs"]), "cpu_s": round(cpu, 1),
+                   "mae_c": round(m["mae_c"], 3), "mmd": round(m["mmd"], 3),
+                   "trv_ch": round(m["trv_plus_ch"] + m["trv_minus_ch"], 3),
+                   "fixed_mae_c": round(fixed_window_mae(tm, frame, fixed_start), 3)}
+            if policy:
+                from service.ml.policy import PolicyConfig, train_policy
+
+                c1 = time.process_time()
+                tp = train_policy(tm, sub, PolicyConfig(max_train_seconds=1e9),
+                                  init=prev_policy if mode == "warm" else None)
+                row["policy_cpu_s"] = round(time.process_time() - c1, 1)
+                row["policy_epochs"] = len(tp.history)
+                row["policy_cost"] = round(tp.evaluation["policy"]["cost"], 2)
+                row["policy_violation_ch"] = round(tp.evaluation["policy"]["violation_occupied_ch"], 2)
+                prev_policy = tp
+            prev = tm
+            rows.append(row)
+            print(json.dumps(row), file=sys.stderr)
+    return rows
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -42,6 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--policy", action="store_true", help="also train the control-law policy on the ModNN")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (the trainer's default is 1)")
     ap.add_argument("--json", help="write the rows as JSON here")
+    ap.add_argument("--summer", action="store_true", help="the versions of a summer, fresh and warm-started")
+    ap.add_argument("--every", type=int, default=7, help="--summer: days between versions")
+    ap.add_argument("--fixed-test-days", type=int, default=7, help="--summer: days held out of every version")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.readings:
@@ -52,6 +108,18 @@ def main(argv: list[str] | None = None) -> int:
 
         frame = simulate(days=max(args.days), seed=0)
         source = "RC fake"
+    if args.summer:
+        rows = summer(frame, args.days[0], args.every, args.fixed_test_days, TrainConfig(num_threads=args.threads),
+                      args.policy)
+        cols = list(rows[0])
+        print(f"Versions of a summer on {source}, {torch.get_num_threads()} torch thread(s)\n")
+        print("| " + " | ".join(cols) + " |")
+        print("|" + "---|" * len(cols))
+        for r in rows:
+            print("| " + " | ".join(str(r.get(c, "")) for c in cols) + " |")
+        if args.json:
+            Path(args.json).write_text(json.dumps({"source": source, "rows": rows}, indent=2))
+        return 0
     rows = []
     for days in args.days:
         sub = first_days(frame, days)

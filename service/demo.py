@@ -180,15 +180,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "paper's comparison (default lstm; 'none' to skip)",
     )
     parser.add_argument("--max-epochs", type=int, default=None, help="cap training epochs (default: the service's)")
-    # Twelve runs over a summer: the per-run budgets keep the whole job near 15 minutes on 2 cores;
-    # 20 s is where ModNN's MAE and MMD stop improving on the summer's later windows (docs/benchmarks.md,
-    # "Measurements behind the design").
-    parser.add_argument("--max-train-seconds", type=float, default=20.0,
-                        help="training wall-time budget per model, s (default 20)")
-    # The control law's epochs (60) bound it; the wall budget is only a guard, so a loaded machine does
-    # not cut its training short and change the result (a 90-day run takes ~10-30 s).
-    parser.add_argument("--policy-max-seconds", type=float, default=90.0,
-                        help="control-law training wall-time guard per run, s (default 90)")
+    # Training budgets are epochs (the service's: a fresh model up to TrainConfig.max_epochs, a retrain
+    # warm-started from the champion up to fine_tune_epochs), so the runs do not depend on the machine's
+    # load; the wall-time options are only safety bounds (docs/benchmarks.md, "Where a demo's time goes").
+    parser.add_argument("--max-train-seconds", type=float, default=None,
+                        help="training wall-time safety bound per model, s (default: the service's)")
+    parser.add_argument("--policy-max-seconds", type=float, default=None,
+                        help="control-law training wall-time safety bound per run, s (default: the service's)")
     parser.add_argument("--control-mode", choices=("policy", "mpc"), default=None,
                         help="the building's control mode (default: the service's default for a new building)")
     parser.add_argument("--port", type=int, default=0, help="service port (default: a free one)")

@@ -260,11 +260,23 @@ class Trained:
 
 
 def train_policy(tm: TrainedModel, frame: ReadingsFrame, building: Building, settings: Settings,
-                 progress: Callable[[int, float, float], None] | None = None) -> tuple[bytes, dict[str, Any]]:
-    """Train the control law on the frozen model; return its artifact and offline evaluation."""
+                 progress: Callable[[int, float, float], None] | None = None,
+                 init: bytes | None = None) -> tuple[bytes, dict[str, Any]]:
+    """Train the control law on the frozen model; return its artifact and offline evaluation.
+
+    ``init``: the champion's control law (artifact bytes), fine-tuned when the model was warm-started
+    from the champion (same input scaling); one that does not load is ignored.
+    """
+    from service.ml.policy import load_policy
     from service.ml.policy import train_policy as _train
 
-    tp = _train(tm, frame, policy_config(building, settings), progress=progress)
+    start = None
+    if init is not None and tm.metrics.get("warm_start"):
+        try:
+            start = load_policy(init)
+        except Exception:  # a fresh control law is always possible
+            logger.warning("the champion's control law does not load; training one afresh", exc_info=True)
+    tp = _train(tm, frame, policy_config(building, settings), progress=progress, init=start)
     evaluation = dict(tp.evaluation)
     evaluation["optimality_gap"] = policy_optimality_gap(tp, frame, building)
     return tp.to_bytes(), _jsonable(evaluation)
@@ -324,6 +336,7 @@ def _execute(sm: sessionmaker[Session], *, run_id: str, owner: str, settings: Se
         kinds = list(run.kinds)
         champion_row = registry.get_champion(session, building_id=building.id)
         champion_bytes = (champion_row.version, champion_row.artifact) if champion_row is not None else None
+        champion_policy = champion_row.policy_artifact if champion_row is not None else None
     frame = frame_of(rows, building.timezone)
     digest = data_digest(rows)
     data_start, data_end = rows[0].ts, rows[-1].ts
@@ -339,7 +352,9 @@ def _execute(sm: sessionmaker[Session], *, run_id: str, owner: str, settings: Se
     trained: list[Trained] = []
     for kind in kinds:
         progress.stage(f"training {kind}", kind=kind, max_epochs=cfg.max_epochs)
-        tm = train_and_evaluate(frame, kind, cfg, progress=progress.epoch)
+        # Fine-tuned from the champion when it is of this kind and architecture (TrainConfig.warm_start).
+        tm = train_and_evaluate(frame, kind, cfg, progress=progress.epoch,
+                                init=champion[1] if champion is not None else None)
         progress.stage("evaluating", kind=kind)
         report = gate_report(tm, frame, settings, champion, champion_error)
         artifact = tm.to_bytes()
@@ -359,7 +374,8 @@ def _execute(sm: sessionmaker[Session], *, run_id: str, owner: str, settings: Se
         t = trained[chosen.key]
         progress.stage("training policy", kind=t.kind)
         try:
-            t.policy_artifact, t.policy_metrics = train_policy(t.model, frame, building, settings, progress=progress.epoch)
+            t.policy_artifact, t.policy_metrics = train_policy(t.model, frame, building, settings, progress=progress.epoch,
+                                                               init=champion_policy)
             _check_policy_artifact(t.policy_artifact)
         except LeaseLost:
             raise

@@ -111,13 +111,16 @@ class PolicyConfig:
     # Weight of the squared comfort violation term (degC^2): the comfort/energy knob (docs/control.md,
     # "How the control law's defaults were chosen").
     w_comfort: float = 10.0
-    epochs: int = 60  # max passes over the training windows
+    epochs: int = 60  # passes over the training windows (the budget; the best validation epoch is kept)
+    # Warm start (train_policy's ``init``: the champion's control law, same input scaling and size): its
+    # weights, then this many epochs on the new windows.
+    fine_tune_epochs: int = 20
     batch_size: int = 256  # windows per step
     learning_rate: float = 1e-3  # Adam step size
     # Penalty on the squared sigmoid logits: keeps the output off the flat ends of the sigmoid, where the
     # gradient vanishes (without it the plan saturates at full cooling everywhere).
     logit_penalty: float = 1e-3
-    max_train_seconds: float = 45.0  # wall budget
+    max_train_seconds: float = 600.0  # a safety bound on the wall time, far above a normal run: the epochs decide
     stride: int = 2  # step between training windows
     n_augment: int = 3  # augmented copies of the training windows (plus the original)
     temp_shift_c: float = 1.0  # std of the shift of the initial (history) temperature, degC
@@ -403,18 +406,24 @@ def policy_loss(u_w: torch.Tensor, temp_c: torch.Tensor, upper_c: torch.Tensor, 
 
 
 def train_policy(trained_model: TrainedModel, frame: ReadingsFrame, policy_cfg: PolicyConfig | None = None,
-                 progress: Callable[[int, float, float], None] | None = None) -> TrainedPolicy:
+                 progress: Callable[[int, float, float], None] | None = None,
+                 init: TrainedPolicy | None = None) -> TrainedPolicy:
     """Train the control law on the training (and validation) days of ``frame`` against the frozen model.
 
     ``progress(epoch, train_loss, val_loss)``; the validation loss is on the validation days, unaugmented.
-    The returned policy carries ``evaluation`` = evaluate_policy on the test days.
+    ``init``: a control law (the champion's) to fine-tune for ``fine_tune_epochs`` when its inputs are
+    scaled as this model's and its network has this size. The returned policy carries ``evaluation`` =
+    evaluate_policy on the test days.
     """
     cfg = fit_actuator(policy_cfg or PolicyConfig(), trained_model, frame)
+    if init is not None and (init.model.scalers != trained_model.scalers or init.config.hidden_size != cfg.hidden_size
+                             or init.model.model_config != trained_model.model_config):
+        init = None
     threads = torch.get_num_threads()
     if trained_model.config.num_threads:
         torch.set_num_threads(trained_model.config.num_threads)  # same reason as TrainConfig.num_threads
     try:
-        return _train_policy(trained_model, frame, cfg, progress)
+        return _train_policy(trained_model, frame, cfg, progress, init)
     finally:
         torch.set_num_threads(threads)
 
@@ -438,7 +447,7 @@ def fit_actuator(cfg: PolicyConfig, tm: TrainedModel, frame: ReadingsFrame) -> P
 
 
 def _train_policy(tm: TrainedModel, frame: ReadingsFrame, cfg: PolicyConfig,
-                  progress: Callable[[int, float, float], None] | None) -> TrainedPolicy:
+                  progress: Callable[[int, float, float], None] | None, init: TrainedPolicy | None) -> TrainedPolicy:
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     mc, sc = tm.model_config, tm.scalers
@@ -454,6 +463,8 @@ def _train_policy(tm: TrainedModel, frame: ReadingsFrame, cfg: PolicyConfig,
     tr_w = _concat(copies)
     va_w = make_windows(feat, va_rows, h, f)
     net = _build_net(tm, cfg)
+    if init is not None:
+        net.load_state_dict(init.net.state_dict())
     u_max = cfg.u_max_w or sc.max_cooling_w
     prob = typical_occupancy(frame, 0, split.test_start)
     data = {}
@@ -473,7 +484,7 @@ def _train_policy(tm: TrainedModel, frame: ReadingsFrame, cfg: PolicyConfig,
     n = x.shape[0]
     best, best_state, history = math.inf, None, []
     t0 = time.monotonic()
-    for epoch in range(1, cfg.epochs + 1):
+    for epoch in range(1, (min(cfg.fine_tune_epochs, cfg.epochs) if init is not None else cfg.epochs) + 1):
         net.train()
         perm = torch.randperm(n, generator=gen)
         tot = 0.0

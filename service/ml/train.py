@@ -73,7 +73,11 @@ class TrainConfig:
     """Training hyperparameters; ``model`` holds the architecture."""
 
     model: ModelConfig = field(default_factory=ModelConfig)  # architecture (history/horizon, sizes)
-    max_epochs: int = 80  # hard cap on epochs
+    max_epochs: int = 80  # the budget of a fresh model: epochs (early stopping may end it sooner)
+    # Warm start (train_and_evaluate's ``init``, the champion of the same kind and architecture): its
+    # weights and scalers, then at most this many epochs on the new window (docs/benchmarks.md).
+    warm_start: bool = True
+    fine_tune_epochs: int = 10
     batch_size: int = 128  # windows per optimiser step
     learning_rate: float | None = None  # Adam step size; None = per kind (DEFAULT_LEARNING_RATE)
     weight_decay: float = 0.0  # Adam L2 penalty
@@ -86,7 +90,9 @@ class TrainConfig:
     short_horizon_weight: float = 4.0
     lr_decay_patience: int = 3  # epochs without improvement before the step size is halved
     min_delta: float = 1e-4  # relative improvement of validation loss that counts
-    max_train_seconds: float = 60.0  # wall-time budget of the epoch loop (evaluation comes on top)
+    # A safety bound on the epoch loop's wall time, far above a normal run: the epochs decide, so a
+    # version does not depend on the machine's load (evaluation comes on top).
+    max_train_seconds: float = 900.0
     train_stride: int = 2  # step between training windows' decision points
     val_stride: int = 4  # step between validation windows
     test_stride: int = 1  # step between test windows (1 = every test window, as the paper)
@@ -256,11 +262,12 @@ class Prepared:
     test_t0: np.ndarray
 
 
-def prepare(frame: ReadingsFrame, cfg: TrainConfig) -> Prepared:
-    """Split by time, fit scalers on the training rows, list the window decision rows of each split."""
+def prepare(frame: ReadingsFrame, cfg: TrainConfig, scalers: Scalers | None = None) -> Prepared:
+    """Split by time, fit scalers on the training rows (or keep ``scalers``), list the window decision
+    rows of each split."""
     mc = cfg.model
     split = time_split(frame, cfg.test_fraction, cfg.val_fraction)
-    sc = Scalers.fit(frame, rows=slice(0, split.val_start), max_cooling_w=cfg.max_cooling_w)
+    sc = scalers or Scalers.fit(frame, rows=slice(0, split.val_start), max_cooling_w=cfg.max_cooling_w)
     feat = build_features(frame, sc)
     h, f = mc.history_steps, mc.horizon_steps
     tr = window_starts(frame, h, f, 0, split.val_start, cfg.train_stride)
@@ -307,8 +314,13 @@ def _batch_tensors(w: Windows) -> dict[str, torch.Tensor]:
 
 
 def fit(model: nn.Module, train_w: Windows, val_w: Windows, cfg: TrainConfig, temp_scale_c: float,
-        progress: ProgressFn | None = None, learning_rate: float = 3e-3) -> list[dict]:
-    """Train ``model`` in place; restores the best validation epoch. Returns the per-epoch history."""
+        progress: ProgressFn | None = None, learning_rate: float = 3e-3, max_epochs: int | None = None,
+        keep_initial: bool = False) -> list[dict]:
+    """Train ``model`` in place; restores the best validation epoch. Returns the per-epoch history.
+
+    ``keep_initial``: the weights before the first epoch count as a candidate (a warm start that no
+    epoch improves on the validation days stays as it was).
+    """
     gen = torch.Generator().manual_seed(cfg.seed)
     tr = _batch_tensors(train_w)
     tr_y = torch.as_tensor(train_w.target, dtype=torch.float32)
@@ -318,10 +330,15 @@ def fit(model: nn.Module, train_w: Windows, val_w: Windows, cfg: TrainConfig, te
     to_c2 = temp_scale_c**2  # report MSE in degC^2
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=cfg.lr_decay_patience)
     best, best_state, bad = math.inf, None, 0
+    if keep_initial:
+        model.eval()
+        with torch.no_grad():
+            best = float(torch.mean((model(**va) - va_y) ** 2)) * to_c2
+        best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
     history: list[dict] = []
     t_start = time.monotonic()
     n = tr_y.shape[0]
-    for epoch in range(1, cfg.max_epochs + 1):
+    for epoch in range(1, (max_epochs or cfg.max_epochs) + 1):
         model.train()
         perm = torch.randperm(n, generator=gen)
         tot = 0.0
@@ -410,9 +427,21 @@ def _data_window(frame: ReadingsFrame, split: Split, prep: Prepared) -> dict:
     }
 
 
+def warm_start_from(init: TrainedModel | None, kind: str, cfg: TrainConfig) -> TrainedModel | None:
+    """``init`` if a model of ``kind`` under ``cfg`` can start from it (same kind and architecture,
+    ``cfg.warm_start``), else None."""
+    if init is None or not cfg.warm_start or init.kind != kind or init.model_config != cfg.model:
+        return None
+    return init
+
+
 def train_and_evaluate(frame: ReadingsFrame, kind: str, cfg: TrainConfig | None = None,
-                       progress: ProgressFn | None = None) -> TrainedModel:
-    """Train a model of ``kind`` on ``frame`` by time split and evaluate it on the test split."""
+                       progress: ProgressFn | None = None, init: TrainedModel | None = None) -> TrainedModel:
+    """Train a model of ``kind`` on ``frame`` by time split and evaluate it on the test split.
+
+    ``init``: a trained model (the champion) to fine-tune instead of starting afresh, when
+    :func:`warm_start_from` allows it: its weights and scalers, at most ``cfg.fine_tune_epochs``.
+    """
     cfg = cfg or TrainConfig()
     if kind not in MODEL_KINDS:
         raise ValueError(f"unknown model kind {kind!r}; valid kinds: {', '.join(sorted(MODEL_KINDS))}")
@@ -420,27 +449,35 @@ def train_and_evaluate(frame: ReadingsFrame, kind: str, cfg: TrainConfig | None 
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     try:
-        return _train_and_evaluate(frame, kind, cfg, progress)
+        return _train_and_evaluate(frame, kind, cfg, progress, warm_start_from(init, kind, cfg))
     finally:
         torch.set_num_threads(threads)
 
 
-def _train_and_evaluate(frame: ReadingsFrame, kind: str, cfg: TrainConfig, progress: ProgressFn | None) -> TrainedModel:
+def _train_and_evaluate(frame: ReadingsFrame, kind: str, cfg: TrainConfig, progress: ProgressFn | None,
+                        init: TrainedModel | None) -> TrainedModel:
     torch.manual_seed(cfg.seed)
-    prep = prepare(frame, cfg)
+    prep = prepare(frame, cfg, scalers=init.scalers if init is not None else None)
     mc = cfg.model
     model = build_model(kind, mc)
-    prior = arx_prior(frame, prep) if cfg.linear_prior and kind == "modnn" else None
-    _apply_prior(model, prior)
+    prior = None
+    if init is not None:
+        model.load_state_dict(init.model.state_dict())
+    else:
+        prior = arx_prior(frame, prep) if cfg.linear_prior and kind == "modnn" else None
+        _apply_prior(model, prior)
     t0 = time.monotonic()
     history = fit(model, make_windows(prep.features, prep.train_t0, mc.history_steps, mc.horizon_steps),
                   make_windows(prep.features, prep.val_t0, mc.history_steps, mc.horizon_steps),
                   cfg, prep.scalers.temp_scale_c, progress,
-                  learning_rate=cfg.learning_rate or DEFAULT_LEARNING_RATE[kind])
+                  learning_rate=cfg.learning_rate or DEFAULT_LEARNING_RATE[kind],
+                  max_epochs=min(cfg.fine_tune_epochs, cfg.max_epochs) if init is not None else None,
+                  keep_initial=init is not None)
     fit_s = time.monotonic() - t0
     metrics = evaluate(model, frame, prep, cfg)
     metrics["fit_seconds"] = fit_s
     metrics["epochs"] = float(len(history))
+    metrics["warm_start"] = float(init is not None)
     if prior is not None:
         sc = prep.scalers
         metrics["prior_hvac_gain_c_per_kw"] = prior["hvac_gain"] * sc.temp_scale_c / sc.u_scale_w * 1000.0

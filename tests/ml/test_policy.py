@@ -152,3 +152,10 @@ def test_optimality_gap_against_the_exact_mpc(policy, rc_frame, trained_lstm):
     lstm_policy = TrainedPolicy(net=policy.net, model=trained_lstm, config=policy.config, history=[], evaluation={})
     none = optimality_gap(lstm_policy, rc_frame, MpcWeights(), stride=16)
     assert none["windows"] == 0 and "not affine" in none["note"]
+
+
+def test_warm_start_fine_tunes_the_champions_control_law(policy, trained_modnn, rc_frame):
+    cfg = PolicyConfig(epochs=12, fine_tune_epochs=2, n_augment=1)
+    warm = train_policy(trained_modnn, rc_frame, cfg, init=policy)
+    assert len(warm.history) == 2
+    assert warm.history[0]["val_loss"] <= policy.history[0]["val_loss"]  # it starts where the champion ended

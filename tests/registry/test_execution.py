@@ -186,10 +186,10 @@ def test_a_champion_changed_during_the_run_is_not_overridden(
 
     real_train_policy = training_worker.train_policy
 
-    def admin_acts_meanwhile(tm, frame, building, settings, progress=None):  # type: ignore[no-untyped-def]
+    def admin_acts_meanwhile(tm, frame, building, settings, progress=None, init=None):  # type: ignore[no-untyped-def]
         with make_sessionmaker(engine)() as s:
             registry.promote(s, building_id=b.id, version=2, actor="admin", reason="meanwhile", force=True)
-        return real_train_policy(tm, frame, building, settings, progress=progress)
+        return real_train_policy(tm, frame, building, settings, progress=progress, init=init)
 
     monkeypatch.setattr(training_worker, "train_policy", admin_acts_meanwhile)
     run = run_in_process(engine, loose, b.id, ["modnn"])
