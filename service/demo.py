@@ -180,13 +180,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "paper's comparison (default lstm; 'none' to skip)",
     )
     parser.add_argument("--max-epochs", type=int, default=None, help="cap training epochs (default: the service's)")
-    # Training budgets are epochs (the service's: a fresh model up to TrainConfig.max_epochs, a retrain
-    # warm-started from the champion up to fine_tune_epochs), so the runs do not depend on the machine's
+    # Training budgets are epochs (a fresh model up to TrainConfig.max_epochs; a retrain fine-tunes the
+    # champion for fine_tune_epochs unless --fresh-retrains), so the runs do not depend on the machine's
     # load; the wall-time options are only safety bounds (docs/benchmarks.md, "Where a demo's time goes").
     parser.add_argument("--max-train-seconds", type=float, default=None,
                         help="training wall-time safety bound per model, s (default: the service's)")
     parser.add_argument("--policy-max-seconds", type=float, default=None,
                         help="control-law training wall-time safety bound per run, s (default: the service's)")
+    parser.add_argument("--fresh-retrains", action="store_true",
+                        help="train every version afresh (the service's default) instead of fine-tuning the champion")
     parser.add_argument("--control-mode", choices=("policy", "mpc"), default=None,
                         help="the building's control mode (default: the service's default for a new building)")
     parser.add_argument("--port", type=int, default=0, help="service port (default: a free one)")
@@ -244,6 +246,10 @@ def run(args: argparse.Namespace) -> int:
             "MODNN_MODEL_KEEP_ARTIFACTS": "0",
         }
     )
+    if not args.fresh_retrains:
+        # Each retrain fine-tunes the champion (TrainConfig.warm_start): a third of a fresh fit's CPU.
+        config = json.loads(env.get("MODNN_TRAINING_CONFIG") or "{}")
+        env["MODNN_TRAINING_CONFIG"] = json.dumps({"warm_start": True, **config})
     if args.max_epochs is not None:
         env["MODNN_TRAINING_MAX_EPOCHS"] = str(args.max_epochs)
     if args.max_train_seconds is not None:

@@ -75,8 +75,10 @@ class TrainConfig:
     model: ModelConfig = field(default_factory=ModelConfig)  # architecture (history/horizon, sizes)
     max_epochs: int = 80  # the budget of a fresh model: epochs (early stopping may end it sooner)
     # Warm start (train_and_evaluate's ``init``, the champion of the same kind and architecture): its
-    # weights and scalers, then at most this many epochs on the new window (docs/benchmarks.md).
-    warm_start: bool = True
+    # weights and scalers, then at most this many epochs on the new window. Off by default: ~1/3 of the
+    # CPU of a fresh fit, but a less accurate version on the same days (docs/benchmarks.md, "Where a
+    # demo's time goes"); the demo turns it on.
+    warm_start: bool = False
     fine_tune_epochs: int = 10
     batch_size: int = 128  # windows per optimiser step
     learning_rate: float | None = None  # Adam step size; None = per kind (DEFAULT_LEARNING_RATE)

@@ -118,14 +118,14 @@ def test_warm_start_fine_tunes_the_champion_on_more_days(trained_modnn, trained_
     # The champion's weights and scalers, at most fine_tune_epochs, and never worse on the new validation
     # days than the champion itself was before the first epoch.
     more = simulate(days=12, seed=3)
-    cfg = small_cfg(fine_tune_epochs=2)
+    cfg = small_cfg(warm_start=True, fine_tune_epochs=2)
     warm = train_and_evaluate(more, "modnn", cfg, init=trained_modnn)
     assert warm.metrics["warm_start"] == 1.0 and len(warm.history) <= 2
     assert warm.scalers == trained_modnn.scalers and "prior_hvac_gain_c_per_kw" not in warm.metrics
     assert warm.metrics["trv_plus_ch"] == 0.0 and warm.metrics["trv_minus_ch"] == 0.0
     # Another kind, another architecture or warm_start off: a fresh model.
     assert train_and_evaluate(more, "modnn", cfg, init=trained_lstm).metrics["warm_start"] == 0.0
-    other = small_cfg(model=ModelConfig(hidden_size=8), max_epochs=1)
+    other = small_cfg(model=ModelConfig(hidden_size=8), max_epochs=1, warm_start=True)
     assert train_and_evaluate(more, "modnn", other, init=trained_modnn).metrics["warm_start"] == 0.0
     off = small_cfg(warm_start=False, max_epochs=1)
     assert train_and_evaluate(more, "modnn", off, init=trained_modnn).metrics["warm_start"] == 0.0
