@@ -19,8 +19,12 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/modnn demo --out out/demo
 
+# Two workers, one test file per worker at a time (module fixtures stay in one process); most of the
+# suite's time is real processes (serve, EnergyPlus, training children) that overlap well on two cores.
+TEST_WORKERS ?= 2
+
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 lint: $(STAMP)
 	$(BIN)/ruff check service simulator_bridge gateway tests migrations
