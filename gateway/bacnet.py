@@ -15,11 +15,12 @@ import ipaddress
 import logging
 import math
 import socket
-import struct
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
+
+from simulator_bridge.bacnet_device import real_value
 
 from .config import BINARY_TYPES, Device, Point
 
@@ -42,18 +43,6 @@ class Sample:
 
     raw: Any
     value: float | str
-
-
-def real_value(x: float) -> float:
-    """The shortest decimal that a BACnet REAL (float32) came from: 0.16 stays 0.16, not 0.1599999964."""
-    if not math.isfinite(x):
-        return x
-    packed = struct.pack("<f", x)
-    for digits in range(6, 10):
-        candidate = float(f"{x:.{digits}g}")
-        if struct.pack("<f", candidate) == packed:
-            return candidate
-    return x
 
 
 def _status_problem(flags: Any) -> str | None:
