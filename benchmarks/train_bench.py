@@ -111,14 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.summer:
         rows = summer(frame, args.days[0], args.every, args.fixed_test_days, TrainConfig(num_threads=args.threads),
                       args.policy)
-        cols = list(rows[0])
-        print(f"Versions of a summer on {source}, {torch.get_num_threads()} torch thread(s)\n")
-        print("| " + " | ".join(cols) + " |")
-        print("|" + "---|" * len(cols))
-        for r in rows:
-            print("| " + " | ".join(str(r.get(c, "")) for c in cols) + " |")
-        if args.json:
-            Path(args.json).write_text(json.dumps({"source": source, "rows": rows}, indent=2))
+        _report(f"Versions of a summer on {source}", list(rows[0]), rows, source, args.json)
         return 0
     rows = []
     for days in args.days:
@@ -146,14 +139,19 @@ def main(argv: list[str] | None = None) -> int:
     cols = ["days", "kind", "seconds", "epochs", "mae_c", "trv_plus_ch", "trv_minus_ch", "mmd"]
     if args.policy:
         cols.append("policy_seconds")
-    print(f"Training benchmark on {source}, {torch.get_num_threads()} torch thread(s)\n")
+    _report(f"Training benchmark on {source}", cols, rows, source, args.json)
+    return 0
+
+
+def _report(title: str, cols: list[str], rows: list[dict], source: str, json_path: str | None) -> None:
+    """Print ``rows`` as a markdown table under ``title``; write them to ``json_path`` if given."""
+    print(f"{title}, {torch.get_num_threads()} torch thread(s)\n")
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))
     for r in rows:
         print("| " + " | ".join(str(r.get(c, "")) for c in cols) + " |")
-    if args.json:
-        Path(args.json).write_text(json.dumps({"source": source, "rows": rows}, indent=2))
-    return 0
+    if json_path:
+        Path(json_path).write_text(json.dumps({"source": source, "rows": rows}, indent=2))
 
 
 if __name__ == "__main__":

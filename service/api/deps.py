@@ -24,17 +24,21 @@ from __future__ import annotations
 
 from collections.abc import Awaitable, Callable, Iterator, Sequence
 from dataclasses import dataclass
+from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from fastapi import Depends, Path, Request
+from fastapi import Depends, Path, Query, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
+from service.api.schemas.common import Timestamp
 from service.config import Settings
 from service.domain import buildings
 from service.domain.errors import (
     AuthenticationRequiredError,
     BatchTooLargeError,
+    ErrorDetail,
+    InvalidInputError,
     InvalidTokenError,
     PermissionDeniedError,
 )
@@ -207,3 +211,18 @@ def batch_row_limit(key: str) -> Callable[..., Awaitable[None]]:
 
 ReadingsRowLimitDep = Annotated[None, Depends(batch_row_limit("readings"))]
 ForecastRowLimitDep = Annotated[None, Depends(batch_row_limit("points"))]
+
+
+# The optional [start, end) of the paged GETs (readings, decisions).
+RangeStart = Annotated[
+    Timestamp | None, Query(description="inclusive; before end when both are given", examples=["2024-06-01T00:00:00Z"])
+]
+RangeEnd = Annotated[
+    Timestamp | None, Query(description="exclusive; after start when both are given", examples=["2024-06-02T00:00:00Z"])
+]
+
+
+def check_range(start: datetime | None, end: datetime | None) -> None:
+    """Refuse ``start >= end`` (when both are given) with the 422 naming ``start``."""
+    if start is not None and end is not None and start >= end:
+        raise InvalidInputError("start must be before end", [ErrorDetail(field="start", reason="must be before end")])

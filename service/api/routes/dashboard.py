@@ -19,7 +19,7 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import HTMLResponse, Response
 
-from service.api.deps import AdminDep, RecordedDecisionsDep, SessionDep, SettingsDep
+from service.api.deps import AdminDep, RecordedDecisionsDep, SessionDep, SettingsDep, check_range
 from service.api.schemas.common import Timestamp
 from service.api.schemas.dashboard import BuildingStatusPublic, OverviewPublic, SeriesPublic
 from service.api.schemas.errors import error_responses
@@ -154,10 +154,7 @@ def building_series(
         if start is None:
             start = end - timedelta(days=DEFAULT_SERIES_DAYS)
     start, end = start.astimezone(UTC), end.astimezone(UTC)
-    if start >= end:
-        raise InvalidInputError(
-            "start must be before end", [ErrorDetail(field="start", reason="must be before end")]
-        )
+    check_range(start, end)
     if end - start > MAX_SERIES_SPAN:
         raise InvalidInputError(
             "range too long",

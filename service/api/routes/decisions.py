@@ -22,10 +22,13 @@ from starlette.types import Scope
 
 from service.api.deps import (
     BuildingAccessDep,
+    RangeEnd,
+    RangeStart,
     RecordedDecisionsDep,
     SessionDep,
     authorize_building,
     bearer_scheme,
+    check_range,
 )
 from service.api.schemas.common import GRID_RULE, GRID_TIMESTAMP_PATTERN, Timestamp
 from service.api.schemas.decisions import (
@@ -36,7 +39,7 @@ from service.api.schemas.decisions import (
 from service.api.schemas.errors import error_responses
 from service.config import Settings
 from service.domain import decisions
-from service.domain.errors import AuthenticationRequiredError, ErrorDetail, InvalidInputError
+from service.domain.errors import AuthenticationRequiredError, InvalidInputError
 from service.domain.metrics import Metrics
 from service.domain.recorder import DecisionRecorder
 from service.domain.security import hash_token, is_admin_token
@@ -277,17 +280,12 @@ def get_decisions(
     _recorded: RecordedDecisionsDep,
     building: BuildingAccessDep,
     session: SessionDep,
-    start: Annotated[
-        Timestamp | None, Query(description="inclusive; before end when both are given", examples=["2024-06-01T00:00:00Z"])
-    ] = None,
-    end: Annotated[
-        Timestamp | None, Query(description="exclusive; after start when both are given", examples=["2024-06-02T00:00:00Z"])
-    ] = None,
+    start: RangeStart = None,
+    end: RangeEnd = None,
     limit: Annotated[int, Query(ge=1, le=MAX_PAGE_ROWS)] = 1000,
 ) -> DecisionsPublic:
     """Retrieve the decisions served with ``start <= timestamp < end``, ordered by time."""
-    if start is not None and end is not None and start >= end:
-        raise InvalidInputError("start must be before end", [ErrorDetail(field="start", reason="must be before end")])
+    check_range(start, end)
     rows = decisions.get_all(session, building_id=building.id, start=start, end=end, limit=limit)
     page = [
         StoredDecisionPublic(

@@ -6,7 +6,14 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query
 
-from service.api.deps import BuildingAccessDep, ForecastRowLimitDep, MetricsDep, SessionDep, SettingsDep
+from service.api.deps import (
+    BuildingAccessDep,
+    ForecastRowLimitDep,
+    MetricsDep,
+    SessionDep,
+    SettingsDep,
+    check_range,
+)
 from service.api.schemas.common import Timestamp
 from service.api.schemas.errors import error_responses
 from service.api.schemas.forecasts import (
@@ -56,10 +63,7 @@ def get_forecast(
     ] = None,
 ) -> ForecastPublic:
     """Retrieve the winning forecast point per timestamp over ``start <= timestamp < end``."""
-    if start >= end:
-        raise InvalidInputError(
-            "start must be before end", [ErrorDetail(field="start", reason="must be before end")]
-        )
+    check_range(start, end)
     if end - start > forecasts.MAX_RANGE:
         raise InvalidInputError(
             "range too long", [ErrorDetail(field="end", reason=f"at most {forecasts.MAX_RANGE} after start")]

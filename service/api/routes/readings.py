@@ -9,8 +9,16 @@ from typing import Annotated
 from fastapi import APIRouter, Query
 from sqlalchemy.exc import SQLAlchemyError
 
-from service.api.deps import BuildingAccessDep, MetricsDep, ReadingsRowLimitDep, SessionDep, SettingsDep
-from service.api.schemas.common import Timestamp
+from service.api.deps import (
+    BuildingAccessDep,
+    MetricsDep,
+    RangeEnd,
+    RangeStart,
+    ReadingsRowLimitDep,
+    SessionDep,
+    SettingsDep,
+    check_range,
+)
 from service.api.schemas.errors import error_responses
 from service.api.schemas.readings import (
     ReadingBatchCreate,
@@ -20,7 +28,6 @@ from service.api.schemas.readings import (
     TrainingRunRef,
 )
 from service.domain import readings, training
-from service.domain.errors import ErrorDetail, InvalidInputError
 
 logger = logging.getLogger(__name__)
 
@@ -71,19 +78,12 @@ def post_readings(
 def get_readings(
     building: BuildingAccessDep,
     session: SessionDep,
-    start: Annotated[
-        Timestamp | None, Query(description="inclusive; before end when both are given", examples=["2024-06-01T00:00:00Z"])
-    ] = None,
-    end: Annotated[
-        Timestamp | None, Query(description="exclusive; after start when both are given", examples=["2024-06-02T00:00:00Z"])
-    ] = None,
+    start: RangeStart = None,
+    end: RangeEnd = None,
     limit: Annotated[int, Query(ge=1, le=MAX_PAGE_ROWS)] = 1000,
 ) -> ReadingsPublic:
     """Retrieve readings with ``start <= timestamp < end``, ordered by time, one page at a time."""
-    if start is not None and end is not None and start >= end:
-        raise InvalidInputError(
-            "start must be before end", [ErrorDetail(field="start", reason="must be before end")]
-        )
+    check_range(start, end)
     rows = readings.get_all(session, building_id=building.id, start=start, end=end, limit=limit)
     page = [
         ReadingPublic(
