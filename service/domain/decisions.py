@@ -411,16 +411,17 @@ class ChampionCache:
 
 
 def warm_up_serving() -> None:
-    """Import what a champion load needs (torch, the control law, the MPC) and load the decision kernel
-    from numba's cache, once per process: the process-wide part of the first load, paid at start-up
-    instead of by the first champion (a load then builds only the champion's own planner)."""
+    """Import what a champion load needs (torch, the control law, the MPC) and compile the decision
+    kernels (or load them from numba's cache), once per process: the process-wide part of the first
+    load, paid at start-up instead of by the first champion (a load then builds only the champion's
+    own planner)."""
     try:
         import torch
 
         torch.set_num_threads(1)  # as load_controller (docs/benchmarks.md "Inside the control law's plan")
         from service.ml import mpc_planner, policy, serving  # noqa: F401
 
-        serving.kernel_ready()
+        serving.warm_up()
     except Exception:  # the load itself will say what is wrong, per champion
         logger.warning("serving warm-up failed", exc_info=True)
 

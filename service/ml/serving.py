@@ -278,6 +278,35 @@ def kernel_ready() -> bool:
         return bool(_kernel_state["ok"])
 
 
+def warm_up() -> float:
+    """Compile (or load from numba's cache) every kernel a champion's planner runs, the fused plan
+    kernel included, on a throwaway planner of an untrained default ModNN; return the seconds taken.
+
+    For the process's start-up: the first champion load then builds only its own planner. The fused
+    kernel's compilation alone takes seconds on a fresh install (no cache yet), longer than a day of
+    a fast simulated house's decisions."""
+    from service.ml.data import Scalers
+    from service.ml.models import ModelConfig
+    from service.ml.policy import PolicyConfig, _build_net
+    from service.ml.train import TrainConfig, TrainedModel
+
+    t0 = time.perf_counter()
+    if not kernel_ready():
+        return time.perf_counter() - t0
+    cfg = TrainConfig(model=ModelConfig())
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        tm = TrainedModel(model=ModNN(cfg.model).eval(), kind="modnn", config=cfg, scalers=Scalers(), metrics={},
+                          history=[], data_window={})
+        pcfg = PolicyConfig()
+        policy = TrainedPolicy(net=_build_net(tm, pcfg).eval(), model=tm, config=pcfg, history=[], evaluation={})
+    planner = ServingPlanner(policy)
+    seconds = time.perf_counter() - t0
+    log.info("serving kernels ready in %.0f ms (fused plan kernel: %s)", 1e3 * seconds,
+             "yes" if planner.fused else "no")
+    return seconds
+
+
 def _c64(a: np.ndarray) -> np.ndarray:
     """``a`` as a writable C-ordered float64 array (the kernel's one compiled signature), copied only if needed."""
     a = np.ascontiguousarray(a, dtype=np.float64)

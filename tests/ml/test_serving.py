@@ -165,6 +165,20 @@ def test_modnn_no_numba_env_switches_the_kernel_off():
     assert out == ["False", "True", "False"]
 
 
+def test_warm_up_compiles_every_kernel_a_champion_load_runs():
+    # A fresh process: after warm_up, the GRU kernel and the fused plan kernel each hold the signature a
+    # champion's planner calls, so the first load compiles nothing (the fused kernel alone takes seconds
+    # to compile on a fresh install).
+    _require_numba()
+    code = ("import service.ml.serving as s; "
+            "print(len(s._gru_kernel.signatures), len(s._plan_kernel.signatures)); "
+            "s.warm_up(); "
+            "print(len(s._gru_kernel.signatures), len(s._plan_kernel.signatures))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         cwd=Path(__file__).resolve().parents[2], check=True).stdout.split()
+    assert out == ["0", "0", "1", "1"]
+
+
 def test_a_wrong_merge_is_caught_by_the_comparison_and_the_self_check(policy, monkeypatch):
     # Swap the external and internal modules' input columns: the comparison must see it.
     monkeypatch.setattr(serving, "_DEC_EXT_COLS", list(range(3, 7)))

@@ -232,7 +232,7 @@ def test_postgres_terminated_backends_are_replaced_without_an_error(
             # pg_terminate_backend only signals: wait until those backends have exited (and so sent
             # their FATAL message and closed), as after a server restart or an operator's kill.
             pids = [pid for pid, _ in killed]
-            until(lambda: not pg_admin("SELECT pid FROM pg_stat_activity WHERE pid = ANY(:pids)", pids=pids), 10.0)
+            until(lambda pids=pids: not pg_admin("SELECT pid FROM pg_stat_activity WHERE pid = ANY(:pids)", pids=pids), 10.0)
             # The checkout sees the server closed the connection (storage.db) and opens a new one.
             assert api.post(readings_series(4, start=AT + timedelta(days=round_))).status_code == 200
             assert api.decide().status_code == 200
