@@ -1,6 +1,7 @@
 """One closed-loop step through a real ``modnn serve`` (SQLite), call by call, as the bridge makes it.
 
     python -m benchmarks.step_bench [--steps 384] [--mode mpc] [--profile out/step_client.prof]
+                                    [--server-profile out/step_server.txt]
 
 Set-up (not timed): two weeks of EnergyPlus testbed readings (baseline on-off, Denver) through the
 API and a champion of tiny training settings (``benchmarks.decision_bench``'s set-up), then the
@@ -9,7 +10,8 @@ controller does it (``simulator_bridge.service_client``): POST the one reading t
 the 96-point weather forecast on the hour, GET the decision for the interval. Reported per call: the
 client's p50 / mean ms, and the server's own mean per route (its ``/metrics`` timer, first
 middleware to the answer's last byte); the rest of a call is the client and loopback. ``--profile``
-writes the client side's cProfile (CPU time).
+writes the client side's cProfile (CPU time); ``--server-profile`` samples the server during the
+timed steps with py-spy (not a dependency: ``pip install py-spy``) and writes its collapsed stacks.
 """
 
 from __future__ import annotations
@@ -19,7 +21,9 @@ import cProfile
 import csv
 import datetime as dt
 import json
+import math
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -59,9 +63,18 @@ def _readings(tmp: Path, end: str) -> list[dict]:
         return [{k: (v if k == "timestamp" else float(v)) for k, v in row.items()} for row in csv.DictReader(f)]
 
 
-def bench(steps: int, mode: str, profile: str | None) -> dict:
+def _py_spy(pid: int, out: str) -> subprocess.Popen:
+    exe = shutil.which("py-spy") or str(Path(sys.executable).with_name("py-spy"))
+    if not Path(exe).exists():
+        raise SystemExit("--server-profile needs py-spy (pip install py-spy)")
+    return subprocess.Popen([exe, "record", "--pid", str(pid), "--format", "raw", "--rate", "250", "--threads",
+                             "--output", out], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def bench(steps: int, mode: str, profile: str | None, server_profile: str | None = None) -> dict:
     with tempfile.TemporaryDirectory(prefix="modnn-step-bench-") as tmp:
-        rows = _readings(Path(tmp), "2017-06-21")
+        end = dt.date(2017, 6, 15) + dt.timedelta(days=math.ceil(steps / 96))
+        rows = _readings(Path(tmp), end.isoformat())
         first, rest = rows[: 14 * 96], rows[14 * 96 :][:steps]
         server = Server(f"sqlite:///{Path(tmp) / 'step.db'}", extra_env=SERVER_ENV)
         try:
@@ -80,6 +93,9 @@ def bench(steps: int, mode: str, profile: str | None) -> dict:
                 times: dict[str, list[float]] = {k: [] for k in ROUTES}
                 sources: dict[str, int] = {}
                 prof = cProfile.Profile(time.process_time) if profile else None
+                spy = _py_spy(server.proc.pid, server_profile) if server_profile and server.proc else None
+                if spy:
+                    time.sleep(1.0)  # py-spy attaches
                 load = os.getloadavg()[0]
                 c0 = time.process_time()
                 if prof:
@@ -101,6 +117,9 @@ def bench(steps: int, mode: str, profile: str | None) -> dict:
                 if prof:
                     prof.disable()
                     prof.dump_stats(profile)
+                if spy:
+                    spy.send_signal(2)  # SIGINT: py-spy writes what it sampled
+                    spy.wait(timeout=60)
                 client_cpu = time.process_time() - c0
                 after = {k: _server_seconds(http, *r) for k, r in ROUTES.items()}
                 client.close()
@@ -124,8 +143,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=384, help="steps after the two weeks (default 384: 4 days)")
     ap.add_argument("--mode", choices=("policy", "mpc"), default="mpc")
     ap.add_argument("--profile", help="write the client side's cProfile here")
+    ap.add_argument("--server-profile", help="write the server's py-spy samples (collapsed stacks) here")
     args = ap.parse_args(argv)
-    print(json.dumps(bench(args.steps, args.mode, args.profile), indent=1))
+    print(json.dumps(bench(args.steps, args.mode, args.profile, args.server_profile), indent=1))
     return 0
 
 
