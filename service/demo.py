@@ -180,9 +180,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "paper's comparison (default lstm; 'none' to skip)",
     )
     parser.add_argument("--max-epochs", type=int, default=None, help="cap training epochs (default: the service's)")
-    # Training budgets are epochs (a fresh model up to TrainConfig.max_epochs; a retrain fine-tunes the
-    # champion for fine_tune_epochs unless --fresh-retrains), so the runs do not depend on the machine's
-    # load; the wall-time options are only safety bounds (docs/benchmarks.md, "Where a demo's time goes").
+    # Training budgets are epochs and steps (a fresh model up to TrainConfig.max_epochs; a retrain
+    # fine-tunes the champion for TrainConfig.fine_tune_steps / PolicyConfig.fine_tune_steps optimiser
+    # steps unless --fresh-retrains), so the runs do not depend on the machine's load nor, for a retrain,
+    # on the days so far; the wall-time options are only safety bounds (docs/benchmarks.md, "Where a
+    # demo's time goes").
     parser.add_argument("--max-train-seconds", type=float, default=None,
                         help="training wall-time safety bound per model, s (default: the service's)")
     parser.add_argument("--policy-max-seconds", type=float, default=None,
@@ -247,7 +249,7 @@ def run(args: argparse.Namespace) -> int:
         }
     )
     if not args.fresh_retrains:
-        # Each retrain fine-tunes the champion (TrainConfig.warm_start): a third of a fresh fit's CPU.
+        # Each retrain fine-tunes the champion (TrainConfig.warm_start) for a fixed number of steps.
         config = json.loads(env.get("MODNN_TRAINING_CONFIG") or "{}")
         env["MODNN_TRAINING_CONFIG"] = json.dumps({"warm_start": True, **config})
     if args.max_epochs is not None:

@@ -49,6 +49,10 @@ from service.storage.models import Building, ModelVersion, Reading, TrainingRun
 logger = logging.getLogger(__name__)
 
 PROGRESS_MIN_INTERVAL_S = 0.5  # at most two progress writes a second (a stage change always writes)
+# Test windows of the control law's optimality gap: its median ratio on 32 windows stayed within 2 % of
+# the one on 96 (docs/benchmarks.md, "Where a demo's time goes").
+OPTIMALITY_GAP_WINDOWS = 32
+STARTUP_CPU_S: float | None = None  # the child's CPU seconds when main() began (set there)
 
 
 class LeaseLost(RuntimeError):
@@ -213,11 +217,22 @@ class ProgressWriter:
         self.sm, self.run_id, self.owner, self.parent_pid = sm, run_id, owner, parent_pid
         self.state: dict[str, Any] = {}
         self._last_write = 0.0
+        self.stage_seconds: dict[str, float] = {}  # wall seconds per stage name (summed), for the result
+        self._stage_start: tuple[str, float] | None = None
 
     def stage(self, stage: str, **fields: Any) -> None:
         """Enter a stage (always written)."""
+        self.end_stage()
+        self._stage_start = (stage, time.monotonic())
         self.state = {"stage": stage, **fields}
         self._write(force=True)
+
+    def end_stage(self) -> None:
+        """Add the current stage's time to ``stage_seconds`` (the next stage() also does)."""
+        if self._stage_start is not None:
+            name, t0 = self._stage_start
+            self.stage_seconds[name] = round(self.stage_seconds.get(name, 0.0) + time.monotonic() - t0, 2)
+            self._stage_start = None
 
     def epoch(self, epoch: int, train_loss: float, val_loss: float) -> None:
         """Record an epoch of the current stage (written at most every PROGRESS_MIN_INTERVAL_S)."""
@@ -270,6 +285,7 @@ def train_policy(tm: TrainedModel, frame: ReadingsFrame, building: Building, set
     from service.ml.policy import load_policy
     from service.ml.policy import train_policy as _train
 
+    t0 = time.monotonic()
     start = None
     if init is not None and tm.metrics.get("warm_start"):
         try:
@@ -277,8 +293,11 @@ def train_policy(tm: TrainedModel, frame: ReadingsFrame, building: Building, set
         except Exception:  # a fresh control law is always possible
             logger.warning("the champion's control law does not load; training one afresh", exc_info=True)
     tp = _train(tm, frame, policy_config(building, settings), progress=progress, init=start)
+    t1 = time.monotonic()
     evaluation = dict(tp.evaluation)
     evaluation["optimality_gap"] = policy_optimality_gap(tp, frame, building)
+    evaluation["seconds"] = {**evaluation.get("seconds", {}), "total": round(t1 - t0, 2),
+                             "optimality_gap": round(time.monotonic() - t1, 2)}
     return tp.to_bytes(), _jsonable(evaluation)
 
 
@@ -292,7 +311,7 @@ def policy_optimality_gap(tp: Any, frame: ReadingsFrame, building: Building) -> 
     weights = MpcWeights(comfort_weight=c.comfort_weight, demand_weight=c.demand_weight,
                          comfort_margin_c=c.comfort_margin_c, cop=tp.config.cop)
     try:
-        return optimality_gap(tp, frame, weights)
+        return optimality_gap(tp, frame, weights, max_windows=OPTIMALITY_GAP_WINDOWS)
     except Exception as exc:  # an evaluation, not a gate
         logger.exception("optimality gap of the control law failed")
         return {"windows": 0, "note": f"{type(exc).__name__}: {exc}"}
@@ -391,6 +410,7 @@ def _execute(sm: sessionmaker[Session], *, run_id: str, owner: str, settings: Se
             )
 
     progress.stage("promoting")
+    progress.end_stage()
     return _record(
         sm,
         run_id=run_id,
@@ -403,12 +423,15 @@ def _execute(sm: sessionmaker[Session], *, run_id: str, owner: str, settings: Se
         policy_error=policy_error,
         seconds=time.monotonic() - started,
         keep_artifacts=settings.model_keep_artifacts,
+        stage_seconds={**progress.stage_seconds, "startup_cpu": round(STARTUP_CPU_S, 2)}
+        if STARTUP_CPU_S is not None else dict(progress.stage_seconds),
     )
 
 
 def _record(sm: sessionmaker[Session], *, run_id: str, owner: str, building_id: str, trained: list[Trained],
             chosen: int | None, champion_version: int | None, data: tuple[datetime, datetime, str, int],
-            policy_error: str | None, seconds: float, keep_artifacts: int) -> str:
+            policy_error: str | None, seconds: float, keep_artifacts: int,
+            stage_seconds: dict[str, float] | None = None) -> str:
     """Store the run's versions, swap the champion, apply retention and finish the run, in one transaction."""
     data_start, data_end, digest, n_readings = data
     with sm() as session:
@@ -489,6 +512,9 @@ def _record(sm: sessionmaker[Session], *, run_id: str, owner: str, building_id: 
             "data_end": data_end.isoformat(),
             "n_readings": n_readings,
             "seconds": round(seconds, 1),
+            # wall s per stage up to the promoting transaction, and "startup_cpu": the child's CPU s
+            # before the run (the interpreter, torch and the service's imports)
+            "stage_seconds": stage_seconds or {},
         })
         session.commit()
     logger.info("training run %s succeeded: %s", run_id, summary)
@@ -517,6 +543,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--owner", required=True, help="lease owner that claimed the run")
     parser.add_argument("--parent-pid", type=int, default=None, help="abandon the run if this process goes away")
     args = parser.parse_args(argv)
+    global STARTUP_CPU_S
+    STARTUP_CPU_S = time.process_time()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     settings = Settings(_env_file=None, **json.loads(sys.stdin.read()))  # type: ignore[call-arg]
     engine = make_engine(settings.database_url)

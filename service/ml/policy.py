@@ -113,8 +113,17 @@ class PolicyConfig:
     w_comfort: float = 10.0
     epochs: int = 60  # passes over the training windows (the budget; the best validation epoch is kept)
     # Warm start (train_policy's ``init``: the champion's control law, same input scaling and size): its
-    # weights, then this many epochs on the new windows.
+    # weights, then fine_tune_steps optimiser steps on a pool of fine_tune_windows training windows drawn
+    # uniformly over all the training days (each with its n_augment copies), validation every
+    # fine_tune_eval_steps steps: a retrain's cost, the frozen model's set-up on the pool included, does
+    # not grow with the days so far. None: fine_tune_epochs passes over all the training windows.
+    fine_tune_steps: int | None = 200
+    fine_tune_windows: int = 1024
+    fine_tune_eval_steps: int = 20
     fine_tune_epochs: int = 20
+    # The closed-loop evaluation (evaluate_policy) runs on the newest this many test days (None: all):
+    # a report of the control law, not a gate, whose cost otherwise grows with the test days.
+    eval_days: int | None = 7
     batch_size: int = 256  # windows per step
     learning_rate: float = 1e-3  # Adam step size
     # Penalty on the squared sigmoid logits: keeps the output off the flat ends of the sigmoid, where the
@@ -448,6 +457,7 @@ def fit_actuator(cfg: PolicyConfig, tm: TrainedModel, frame: ReadingsFrame) -> P
 
 def _train_policy(tm: TrainedModel, frame: ReadingsFrame, cfg: PolicyConfig,
                   progress: Callable[[int, float, float], None] | None, init: TrainedPolicy | None) -> TrainedPolicy:
+    t_setup = time.monotonic()
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     mc, sc = tm.model_config, tm.scalers
@@ -458,6 +468,9 @@ def _train_policy(tm: TrainedModel, frame: ReadingsFrame, cfg: PolicyConfig,
     va_rows = window_starts(frame, h, f, split.val_start, split.test_start, cfg.stride * 2)
     if len(tr_rows) == 0 or len(va_rows) == 0:
         raise ValueError("no complete training/validation window for the policy")
+    by_steps = init is not None and cfg.fine_tune_steps is not None
+    if by_steps and len(tr_rows) > cfg.fine_tune_windows:  # the fine-tune's pool, over all the training days
+        tr_rows = np.sort(rng.choice(tr_rows, size=cfg.fine_tune_windows, replace=False))
     base_w = make_windows(feat, tr_rows, h, f)
     copies = [base_w] + [augment(base_w, cfg, sc.temp_scale_c, sc.solar_scale_w_m2, rng) for _ in range(cfg.n_augment)]
     tr_w = _concat(copies)
@@ -484,12 +497,20 @@ def _train_policy(tm: TrainedModel, frame: ReadingsFrame, cfg: PolicyConfig,
     n = x.shape[0]
     best, best_state, history = math.inf, None, []
     t0 = time.monotonic()
-    for epoch in range(1, (min(cfg.fine_tune_epochs, cfg.epochs) if init is not None else cfg.epochs) + 1):
+    setup_s = t0 - t_setup  # windows, augmentation and the frozen model's set-up
+    if by_steps:  # "epochs" of fine_tune_eval_steps steps through shuffled passes over the pool
+        per_epoch = max(1, cfg.fine_tune_eval_steps)
+        n_epochs = -(-cfg.fine_tune_steps // per_epoch)
+    else:
+        per_epoch = -(-n // cfg.batch_size)
+        n_epochs = min(cfg.fine_tune_epochs, cfg.epochs) if init is not None else cfg.epochs
+    batches = _batches(n, cfg.batch_size, gen)
+    steps = 0
+    for epoch in range(1, n_epochs + 1):
         net.train()
-        perm = torch.randperm(n, generator=gen)
-        tot = 0.0
-        for i in range(0, n, cfg.batch_size):
-            idx = perm[i : i + cfg.batch_size]
+        tot, seen = 0.0, 0
+        for _ in range(min(per_epoch, cfg.fine_tune_steps - steps) if by_steps else per_epoch):
+            idx = next(batches)
             z = net.logits(x[idx])
             u_w = -u_max * torch.sigmoid(z)
             loss = policy_loss(u_w, frozen.temps(idx, u_w), up[idx], pr[idx], cfg, frozen.temp0[idx])
@@ -498,15 +519,18 @@ def _train_policy(tm: TrainedModel, frame: ReadingsFrame, cfg: PolicyConfig,
             loss.backward()
             opt.step()
             tot += float(loss.detach()) * len(idx)
+            seen += len(idx)
+            steps += 1
         net.eval()
         vf, vx, vup, vpr = data["val"]
         with torch.no_grad():
             vu = -u_max * net(vx)
             val = float(policy_loss(vu, vf.temps(torch.arange(vx.shape[0]), vu), vup, vpr, cfg, vf.temp0))
         elapsed = time.monotonic() - t0
-        history.append({"epoch": epoch, "train_loss": tot / n, "val_loss": val, "seconds": elapsed})
+        history.append({"epoch": epoch, "steps": steps, "train_loss": tot / seen, "val_loss": val,
+                        "seconds": elapsed})
         if progress is not None:
-            progress(epoch, tot / n, val)
+            progress(epoch, tot / seen, val)
         if val < best:
             best, best_state = val, copy.deepcopy(net.state_dict())
         if elapsed > cfg.max_train_seconds:
@@ -515,8 +539,20 @@ def _train_policy(tm: TrainedModel, frame: ReadingsFrame, cfg: PolicyConfig,
         net.load_state_dict(best_state)
     net.eval()
     tp = TrainedPolicy(net=net, model=tm, config=cfg, history=history, evaluation={})
+    t_eval = time.monotonic()
     tp.evaluation = evaluate_policy(tp, frame)
+    tp.evaluation["seconds"] = {"setup": round(setup_s, 2), "epochs": round(t_eval - t0, 2),
+                                "evaluation": round(time.monotonic() - t_eval, 2)}
+    tp.evaluation["steps"] = steps
     return tp
+
+
+def _batches(n: int, batch_size: int, gen: torch.Generator):
+    """Endless batches of indices: shuffled passes over ``n`` windows (one permutation a pass)."""
+    while True:
+        perm = torch.randperm(n, generator=gen)
+        for i in range(0, n, batch_size):
+            yield perm[i : i + batch_size]
 
 
 def _concat(ws: list[Windows]) -> Windows:
@@ -553,6 +589,7 @@ def simulate_closed_loop(tm: TrainedModel, frame: ReadingsFrame, starts: np.ndar
     w0 = make_windows(feat, starts, h, f)
     temp[:, :h], u[:, :h] = w0.hist_temp, w0.hist_u
     on = w0.hist_u[:, -1] < 0
+    fraction = torch_fraction(policy.net) if policy is not None else None
     out = {k: np.zeros((d, f)) for k in ("temp_c", "u_w", "upper_c", "price", "hour")}
     for s in range(f):
         w = make_windows(feat, starts + s, h, f)
@@ -561,10 +598,12 @@ def simulate_closed_loop(tm: TrainedModel, frame: ReadingsFrame, starts: np.ndar
         t_now = sc.t_inv(w.hist_temp[:, -1])
         if controller == "policy":
             assert policy is not None
-            if prob is not None and cfg.forecast_inputs:
-                plan_w, _ = policy.plan_windows(*forecast_inputs(w, prob, cfg))
-            else:
-                plan_w, _ = policy.plan_windows(w)
+            # The plan's first step only: its predicted temperatures (a whole-horizon run of the model) are
+            # not needed here, the plant below predicts the step.
+            w_in, upper_in, price_in = (forecast_inputs(w, prob, cfg) if prob is not None and cfg.forecast_inputs
+                                        else (w, None, None))
+            plan_w, _ = plan_windows_with(w_in, policy.config, policy.model.scalers, policy.u_max_w, fraction=fraction,
+                                          predict=lambda _w: None, upper_c=upper_in, price=price_in)
             u_w = plan_w[:, 0]
         elif controller == "baseline":
             sp = upper[:, 0]
@@ -575,9 +614,11 @@ def simulate_closed_loop(tm: TrainedModel, frame: ReadingsFrame, starts: np.ndar
         else:
             raise ValueError(f"unknown controller {controller!r}; valid: baseline, off, policy")
         u_w = np.maximum(u_w, -deliverable_cooling_w(t_now, cfg))  # what the airflow limit delivers
-        fut_u = np.zeros((d, f))
-        fut_u[:, 0] = sc.u(u_w)
-        nxt = M.predict_scaled(m64, w.with_u(fut_u))[:, 0]
+        # The plant's next step: the model over a one-step horizon (its decoder is causal, so the first
+        # step is the one of the whole horizon; a sixth of the time of the 96-step prediction).
+        step = Windows(**{**w.__dict__, "fut_ext": w.fut_ext[:, :1], "fut_int": w.fut_int[:, :1],
+                          "fut_u": sc.u(u_w)[:, None], "target": w.target[:, :1]})
+        nxt = M.predict_scaled(m64, step)[:, 0]
         temp[:, h + s], u[:, h + s] = nxt, sc.u(u_w)
         out["temp_c"][:, s] = sc.t_inv(nxt)
         out["u_w"][:, s] = u_w
@@ -609,11 +650,14 @@ def kpis(sim: dict[str, np.ndarray], cfg: PolicyConfig) -> dict[str, float]:
 
 
 def evaluate_policy(tp: TrainedPolicy, frame: ReadingsFrame) -> dict:
-    """Closed-loop KPIs on the frozen model over the test days: policy vs baseline on-off vs HVAC off."""
+    """Closed-loop KPIs on the frozen model over the test days (the newest ``config.eval_days`` of them):
+    policy vs baseline on-off vs HVAC off."""
     tm = tp.model
     mc = tm.model_config
     split = time_split(frame, tm.config.test_fraction, tm.config.val_fraction)
     starts = _day_starts(frame, split.test_start, mc.history_steps, mc.horizon_steps)
+    if tp.config.eval_days is not None:
+        starts = starts[-tp.config.eval_days:] if tp.config.eval_days > 0 else starts[:0]
     if len(starts) == 0:
         return {"days": 0, "note": "no complete test day with a horizon of forecasts after it"}
     res: dict = {"days": int(len(starts)), "first_day": frame.iso(int(starts[0]))}

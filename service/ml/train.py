@@ -75,10 +75,20 @@ class TrainConfig:
     model: ModelConfig = field(default_factory=ModelConfig)  # architecture (history/horizon, sizes)
     max_epochs: int = 80  # the budget of a fresh model: epochs (early stopping may end it sooner)
     # Warm start (train_and_evaluate's ``init``, the champion of the same kind and architecture): its
-    # weights and scalers, then at most this many epochs on the new window. Off by default: ~1/3 of the
-    # CPU of a fresh fit, but a less accurate version on the same days (docs/benchmarks.md, "Where a
-    # demo's time goes"); the demo turns it on.
+    # weights and scalers, then a fine-tune on the new window. Off by default: a fraction of the CPU of
+    # a fresh fit, but a less accurate version on the same days (docs/benchmarks.md, "Where a demo's
+    # time goes"); the demo turns it on.
     warm_start: bool = False
+    # The fine-tune's budget in optimiser steps (batches of batch_size windows drawn over all the
+    # training days), so a retrain costs the same whatever the days so far; validation every
+    # fine_tune_eval_steps steps, the best kept (the champion's weights included). None: fine_tune_epochs
+    # passes over all the training windows instead (a cost that grows with the data).
+    fine_tune_steps: int | None = 60
+    fine_tune_eval_steps: int = 10
+    # Share of each fine-tune batch drawn from the windows of the newest fine_tune_recent_days training
+    # days (the rest uniformly from all); 0 = uniform over all the training windows.
+    fine_tune_recent_share: float = 0.0
+    fine_tune_recent_days: float = 7.0
     fine_tune_epochs: int = 10
     batch_size: int = 128  # windows per optimiser step
     learning_rate: float | None = None  # Adam step size; None = per kind (DEFAULT_LEARNING_RATE)
@@ -317,12 +327,22 @@ def _batch_tensors(w: Windows) -> dict[str, torch.Tensor]:
 
 def fit(model: nn.Module, train_w: Windows, val_w: Windows, cfg: TrainConfig, temp_scale_c: float,
         progress: ProgressFn | None = None, learning_rate: float = 3e-3, max_epochs: int | None = None,
-        keep_initial: bool = False) -> list[dict]:
+        keep_initial: bool = False, max_steps: int | None = None, eval_steps: int = 10,
+        sample_weight: np.ndarray | None = None) -> list[dict]:
     """Train ``model`` in place; restores the best validation epoch. Returns the per-epoch history.
 
     ``keep_initial``: the weights before the first epoch count as a candidate (a warm start that no
     epoch improves on the validation days stays as it was).
+
+    ``max_steps``: a budget of optimiser steps instead of epochs (the fine-tune): exactly that many
+    batches, an "epoch" of the history being ``eval_steps`` steps (validation, early stopping and the
+    step-size schedule as per epoch). The batches run through shuffled passes over the training
+    windows, or with ``sample_weight`` (per training window) are drawn by those weights (without
+    replacement within a batch).
     """
+    if max_steps is not None:
+        return _fit_steps(model, train_w, val_w, cfg, temp_scale_c, progress, learning_rate, keep_initial,
+                          max_steps, eval_steps, sample_weight)
     gen = torch.Generator().manual_seed(cfg.seed)
     tr = _batch_tensors(train_w)
     tr_y = torch.as_tensor(train_w.target, dtype=torch.float32)
@@ -385,6 +405,104 @@ def fit(model: nn.Module, train_w: Windows, val_w: Windows, cfg: TrainConfig, te
     return history
 
 
+def _batches(n: int, batch_size: int, gen: torch.Generator, weight: np.ndarray | None):
+    """Endless batches of window indices: shuffled passes over ``n`` windows, or drawn by ``weight``."""
+    if weight is not None:
+        wt = torch.as_tensor(weight, dtype=torch.float64)
+        k = min(batch_size, int((wt > 0).sum()))
+        while True:
+            yield torch.multinomial(wt, k, replacement=False, generator=gen)
+    while True:
+        perm = torch.randperm(n, generator=gen)
+        for i in range(0, n, batch_size):
+            yield perm[i : i + batch_size]
+
+
+def _fit_steps(model: nn.Module, train_w: Windows, val_w: Windows, cfg: TrainConfig, temp_scale_c: float,
+               progress: ProgressFn | None, learning_rate: float, keep_initial: bool, max_steps: int,
+               eval_steps: int, sample_weight: np.ndarray | None) -> list[dict]:
+    """:func:`fit` with a budget of ``max_steps`` optimiser steps (its docstring)."""
+    gen = torch.Generator().manual_seed(cfg.seed)
+    tr = _batch_tensors(train_w)
+    tr_y = torch.as_tensor(train_w.target, dtype=torch.float32)
+    va = _batch_tensors(val_w)
+    va_y = torch.as_tensor(val_w.target, dtype=torch.float32)
+    opt = torch.optim.Adam(model.parameters(), lr=learning_rate, weight_decay=cfg.weight_decay)
+    to_c2 = temp_scale_c**2
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=cfg.lr_decay_patience)
+    best, best_state, bad = math.inf, None, 0
+    if keep_initial:
+        model.eval()
+        with torch.no_grad():
+            best = float(torch.mean((model(**va) - va_y) ** 2)) * to_c2
+        best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    history: list[dict] = []
+    t_start = time.monotonic()
+    batches = _batches(tr_y.shape[0], cfg.batch_size, gen, sample_weight)
+    eval_steps = max(1, eval_steps)
+    steps, epoch = 0, 0
+    while steps < max_steps:
+        epoch += 1
+        model.train()
+        tot, seen = 0.0, 0
+        for _ in range(min(eval_steps, max_steps - steps)):
+            idx = next(batches)
+            pred = model(**{k: v[idx] for k, v in tr.items()})
+            err2 = (pred - tr_y[idx]) ** 2
+            loss = err2.mean()
+            if cfg.short_horizon_weight:
+                loss = loss + cfg.short_horizon_weight * err2[:, : cfg.short_horizon_steps].mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            tot += float(loss.detach()) * len(idx)
+            seen += len(idx)
+            steps += 1
+        model.eval()
+        with torch.no_grad():
+            val = float(torch.mean((model(**va) - va_y) ** 2))
+        train_loss, val_loss = tot / seen * to_c2, val * to_c2
+        elapsed = time.monotonic() - t_start
+        history.append({"epoch": epoch, "steps": steps, "train_loss": train_loss, "val_loss": val_loss,
+                        "seconds": elapsed})
+        if progress is not None:
+            progress(epoch, train_loss, val_loss)
+        if not math.isfinite(val_loss):
+            log.warning("validation loss is not finite after step %d; stopping", steps)
+            break
+        sched.step(val_loss)
+        if val_loss < best * (1 - cfg.min_delta):
+            best, bad = val_loss, 0
+            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        else:
+            bad += 1
+            if bad >= cfg.patience:
+                break
+        if elapsed > cfg.max_train_seconds:
+            log.info("wall-time budget %.0fs reached after step %d", cfg.max_train_seconds, steps)
+            break
+    if best_state is not None:
+        model.load_state_dict(best_state)
+    model.eval()
+    return history
+
+
+def recent_weights(t0: np.ndarray, frame: ReadingsFrame, end_row: int, days: float, share: float) -> np.ndarray | None:
+    """Sampling weight per training window (decision rows ``t0``): ``share`` of the mass on the windows
+    whose decision point lies in the newest ``days`` local days before row ``end_row``, the rest spread
+    over the others. None when ``share`` is 0 or one of the two groups is empty (uniform)."""
+    if share <= 0 or len(t0) == 0:
+        return None
+    day = frame.local_day()
+    recent = day[t0] >= day[max(end_row - 1, 0)] - days + 1
+    n_recent = int(recent.sum())
+    if n_recent == 0 or n_recent == len(t0):
+        return None
+    share = min(share, 1.0)
+    return np.where(recent, share / n_recent, (1.0 - share) / (len(t0) - n_recent))
+
+
 def evaluate(model: nn.Module, frame: ReadingsFrame, prep: Prepared, cfg: TrainConfig) -> dict[str, float]:
     """Accuracy, TRV+/- and MMD of ``model`` on every test window (float64), then the checks beyond the
     recorded data (service.ml.probes: jacobian_min, trv_probe_ch; ``probe_seconds`` is their time)."""
@@ -442,7 +560,8 @@ def train_and_evaluate(frame: ReadingsFrame, kind: str, cfg: TrainConfig | None 
     """Train a model of ``kind`` on ``frame`` by time split and evaluate it on the test split.
 
     ``init``: a trained model (the champion) to fine-tune instead of starting afresh, when
-    :func:`warm_start_from` allows it: its weights and scalers, at most ``cfg.fine_tune_epochs``.
+    :func:`warm_start_from` allows it: its weights and scalers, then ``cfg.fine_tune_steps`` optimiser
+    steps (or, with it None, at most ``cfg.fine_tune_epochs``).
     """
     cfg = cfg or TrainConfig()
     if kind not in MODEL_KINDS:
@@ -468,17 +587,24 @@ def _train_and_evaluate(frame: ReadingsFrame, kind: str, cfg: TrainConfig, progr
     else:
         prior = arx_prior(frame, prep) if cfg.linear_prior and kind == "modnn" else None
         _apply_prior(model, prior)
-    t0 = time.monotonic()
+    t0, c0 = time.monotonic(), time.process_time()
+    by_steps = init is not None and cfg.fine_tune_steps is not None
+    weight = (recent_weights(prep.train_t0, frame, prep.split.val_start, cfg.fine_tune_recent_days,
+                             cfg.fine_tune_recent_share) if by_steps else None)
     history = fit(model, make_windows(prep.features, prep.train_t0, mc.history_steps, mc.horizon_steps),
                   make_windows(prep.features, prep.val_t0, mc.history_steps, mc.horizon_steps),
                   cfg, prep.scalers.temp_scale_c, progress,
                   learning_rate=cfg.learning_rate or DEFAULT_LEARNING_RATE[kind],
                   max_epochs=min(cfg.fine_tune_epochs, cfg.max_epochs) if init is not None else None,
-                  keep_initial=init is not None)
-    fit_s = time.monotonic() - t0
+                  keep_initial=init is not None, max_steps=cfg.fine_tune_steps if by_steps else None,
+                  eval_steps=cfg.fine_tune_eval_steps, sample_weight=weight)
+    fit_s, fit_cpu = time.monotonic() - t0, time.process_time() - c0
     metrics = evaluate(model, frame, prep, cfg)
     metrics["fit_seconds"] = fit_s
+    metrics["fit_cpu_seconds"] = fit_cpu
     metrics["epochs"] = float(len(history))
+    n_batches = -(-len(prep.train_t0) // cfg.batch_size)
+    metrics["steps"] = float(history[-1]["steps"] if by_steps and history else len(history) * n_batches)
     metrics["warm_start"] = float(init is not None)
     if prior is not None:
         sc = prep.scalers

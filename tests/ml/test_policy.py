@@ -155,7 +155,51 @@ def test_optimality_gap_against_the_exact_mpc(policy, rc_frame, trained_lstm):
 
 
 def test_warm_start_fine_tunes_the_champions_control_law(policy, trained_modnn, rc_frame):
-    cfg = PolicyConfig(epochs=12, fine_tune_epochs=2, n_augment=1)
+    cfg = PolicyConfig(epochs=12, fine_tune_steps=None, fine_tune_epochs=2, n_augment=1)  # by epochs
     warm = train_policy(trained_modnn, rc_frame, cfg, init=policy)
     assert len(warm.history) == 2
     assert warm.history[0]["val_loss"] <= policy.history[0]["val_loss"]  # it starts where the champion ended
+
+
+@pytest.mark.parametrize("days", [10, 16])
+def test_policy_fine_tune_stops_at_its_step_budget_on_a_bounded_pool(policy, trained_modnn, days, monkeypatch):
+    # Whatever the days, the same 5 gradient updates (validation every 2) on a pool of at most
+    # fine_tune_windows training windows (and their augmented copies): the frozen model's set-up on the
+    # pool does not grow with the data either.
+    from service.ml import policy as policy_mod
+    from tests.ml.rc_fake import simulate
+
+    frame = simulate(days=days, seed=3)
+    sizes, steps = [], [0]
+    frozen, adam_step = policy_mod._Frozen, torch.optim.Adam.step
+
+    def sized(tm, w):
+        sizes.append(len(w))
+        return frozen(tm, w)
+
+    def counting(self, *a, **kw):
+        steps[0] += 1
+        return adam_step(self, *a, **kw)
+
+    monkeypatch.setattr(policy_mod, "_Frozen", sized)
+    monkeypatch.setattr(torch.optim.Adam, "step", counting)
+    cfg = PolicyConfig(fine_tune_steps=5, fine_tune_eval_steps=2, fine_tune_windows=40, n_augment=1, batch_size=16)
+    warm = train_policy(trained_modnn, frame, cfg, init=policy)
+    assert steps[0] == 5 and warm.evaluation["steps"] == 5
+    assert [h["steps"] for h in warm.history] == [2, 4, 5]
+    assert sizes[0] == 2 * 40  # the pool and its one augmented copy (then the validation windows)
+
+
+def test_closed_loop_evaluation_on_the_newest_test_days(policy):
+    import dataclasses
+
+    from service.ml.policy import evaluate_policy
+    from tests.ml.rc_fake import simulate
+
+    frame = simulate(days=24, seed=3)  # 4-5 test days, at least two of them complete days with a horizon after
+    every = evaluate_policy(dataclasses.replace(policy, config=dataclasses.replace(policy.config, eval_days=None)),
+                            frame)
+    one = evaluate_policy(dataclasses.replace(policy, config=dataclasses.replace(policy.config, eval_days=1)),
+                          frame)
+    assert every["days"] >= 2 and one["days"] == 1
+    assert one["policy"]["cooling_kwh"] <= every["policy"]["cooling_kwh"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 
 import numpy as np
@@ -11,7 +12,14 @@ import torch
 from service.ml import metrics as M
 from service.ml.data import DataError, make_windows
 from service.ml.models import ModelConfig, build_model
-from service.ml.train import CheckpointError, TrainConfig, load_checkpoint, prepare, train_and_evaluate
+from service.ml.train import (
+    CheckpointError,
+    TrainConfig,
+    load_checkpoint,
+    prepare,
+    recent_weights,
+    train_and_evaluate,
+)
 from tests.ml.conftest import small_cfg
 from tests.ml.rc_fake import simulate
 
@@ -118,7 +126,7 @@ def test_warm_start_fine_tunes_the_champion_on_more_days(trained_modnn, trained_
     # The champion's weights and scalers, at most fine_tune_epochs, and never worse on the new validation
     # days than the champion itself was before the first epoch.
     more = simulate(days=12, seed=3)
-    cfg = small_cfg(warm_start=True, fine_tune_epochs=2)
+    cfg = small_cfg(warm_start=True, fine_tune_steps=None, fine_tune_epochs=2)  # the budget in epochs
     warm = train_and_evaluate(more, "modnn", cfg, init=trained_modnn)
     assert warm.metrics["warm_start"] == 1.0 and len(warm.history) <= 2
     assert warm.scalers == trained_modnn.scalers and "prior_hvac_gain_c_per_kw" not in warm.metrics
@@ -129,3 +137,55 @@ def test_warm_start_fine_tunes_the_champion_on_more_days(trained_modnn, trained_
     assert train_and_evaluate(more, "modnn", other, init=trained_modnn).metrics["warm_start"] == 0.0
     off = small_cfg(warm_start=False, max_epochs=1)
     assert train_and_evaluate(more, "modnn", off, init=trained_modnn).metrics["warm_start"] == 0.0
+
+
+def _count_steps(monkeypatch) -> list[int]:
+    """Count optimiser steps (one gradient clip per step) of service.ml.train."""
+    calls = [0]
+    clip = torch.nn.utils.clip_grad_norm_
+
+    def counting(*a, **kw):
+        calls[0] += 1
+        return clip(*a, **kw)
+
+    monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", counting)
+    return calls
+
+
+@pytest.mark.parametrize("days", [10, 16])
+def test_fine_tune_stops_at_its_step_budget_whatever_the_days(trained_modnn, monkeypatch, days):
+    # 10 and 16 days hold about 2 and 4 batches of training windows a pass: the same 7 gradient updates,
+    # validation every 3 steps (3 history entries), never more steps however many windows there are.
+    frame = simulate(days=days, seed=3)
+    calls = _count_steps(monkeypatch)
+    cfg = small_cfg(warm_start=True, fine_tune_steps=7, fine_tune_eval_steps=3, patience=100)
+    warm = train_and_evaluate(frame, "modnn", cfg, init=trained_modnn)
+    assert calls[0] == 7 and warm.metrics["steps"] == 7.0 and warm.metrics["warm_start"] == 1.0
+    assert [h["steps"] for h in warm.history] == [3, 6, 7] and warm.metrics["epochs"] == 3.0
+    assert warm.metrics["trv_plus_ch"] == 0.0 and warm.metrics["trv_minus_ch"] == 0.0
+    # The same budget with the batches weighted toward the newest training days.
+    calls[0] = 0
+    recent = train_and_evaluate(frame, "modnn", dataclasses.replace(cfg, fine_tune_recent_share=0.5),
+                                init=trained_modnn)
+    assert calls[0] == 7 and recent.metrics["steps"] == 7.0
+
+
+def test_fresh_fit_ignores_the_step_budget(rc_frame, monkeypatch):
+    # A first model (no champion) trains by epochs: every epoch one pass over the training windows.
+    calls = _count_steps(monkeypatch)
+    cfg = small_cfg(max_epochs=2, patience=100, fine_tune_steps=1)
+    tm = train_and_evaluate(rc_frame, "modnn", cfg)
+    n_batches = -(-tm.data_window["n_windows"]["train"] // cfg.batch_size)
+    assert len(tm.history) == 2 and calls[0] == 2 * n_batches == tm.metrics["steps"]
+
+
+def test_recent_weights_put_the_share_on_the_newest_days(rc_frame):
+    prep = prepare(rc_frame, small_cfg())
+    t0, end = prep.train_t0, prep.split.val_start
+    w = recent_weights(t0, rc_frame, end, days=2, share=0.5)
+    day = rc_frame.local_day()
+    recent = day[t0] >= day[end - 1] - 1
+    assert 0 < recent.sum() < len(t0)
+    assert w.sum() == pytest.approx(1.0) and w[recent].sum() == pytest.approx(0.5)
+    assert recent_weights(t0, rc_frame, end, days=2, share=0.0) is None
+    assert recent_weights(t0, rc_frame, end, days=100, share=0.5) is None  # every window is recent: uniform

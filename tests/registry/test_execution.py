@@ -61,6 +61,10 @@ def test_first_run_promotes_modnn_with_its_control_law_and_rejects_the_lstm(
     assert run.result is not None and run.result["promoted_version"] == 1 and run.result["versions"] == [1, 2]
     assert run.progress is not None and run.progress["stage"] == "done"
     assert run.finished_at is not None and run.lease_owner is None
+    # Where the run's wall time went, per stage (in process: no child start-up to report).
+    stages = run.result["stage_seconds"]
+    assert {"loading", "training modnn", "training lstm", "evaluating", "gating", "training policy"} <= set(stages)
+    assert all(v >= 0 for v in stages.values()) and sum(stages.values()) <= run.result["seconds"] + 0.1
 
     vs = versions(session, b.id)
     modnn, lstm = vs[1], vs[2]
