@@ -72,7 +72,10 @@ class DecisionRecorder:
                 if self._thread is None:
                     self._thread = threading.Thread(target=self._run, name="modnn-decision-recorder", daemon=True)
                     self._thread.start()
-                self._cond.notify_all()
+                # Wake the writer only when it waits for a first record or the batch is full: while it
+                # gathers, a wake-up per decision costs the deciding thread a GIL hand-over, for nothing.
+                if len(self._pending) == 1 or len(self._pending) >= self._max_batch:
+                    self._cond.notify_all()
                 return
         self._write([served])  # closed, or the queue is full: write it here
 

@@ -69,9 +69,8 @@ class MpcPlanner:
 
     def free_response(self, history: ReadingsFrame, *, outdoor_temp_c, solar_w_m2, occupancy) -> np.ndarray:
         """(K,) predicted zone temperature (degC) with the HVAC off after the last row of ``history``."""
-        w = self.model.future_windows(history, outdoor_temp_c=outdoor_temp_c, solar_w_m2=solar_w_m2,
-                                      occupancy=occupancy)
-        return self.planner.predict_windows(w)[0]
+        return self.planner.free_response(history, outdoor_temp_c=outdoor_temp_c, solar_w_m2=solar_w_m2,
+                                          occupancy=occupancy)
 
     def problem(self, history: ReadingsFrame, *, outdoor_temp_c, solar_w_m2, occupancy, occupied_upper_c,
                 unoccupied_upper_c, lower_c, price, peak, supply_temp_c: float, airflow_max_m3s: float,

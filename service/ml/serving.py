@@ -594,6 +594,8 @@ def _plan_steps(zone, hvac, tout_h, solar_h, occ_h, tout_f, solar_f, occ_f, uppe
     horizon steps, ``consts`` (ServingPlanner._consts: scalers, u_max, envelope rates, flags) and the
     planner's arrays (NumpyMLP's layers, the FastModNN's heads, gains and envelope responses: the
     same arrays, so a change in place is seen; the merged GRUs' weights split per half, _split_halves). Returns (u_w (F,) W, predicted temperature (F,) degC).
+    With ``consts[10]`` nonzero the policy is not run and u = 0: the model's free response (the MPC's
+    prediction with the HVAC off), ``upper`` and ``price`` unused.
 
     The same steps as the generic path: policy_inputs, NumpyMLP (sigmoid = (1 + tanh(x/2)) / 2),
     ``u = -u_max * fraction``, FastModNN.predict with the merged GRUs run as their halves (_halves_gru_run) and
@@ -606,7 +608,7 @@ def _plan_steps(zone, hvac, tout_h, solar_h, occ_h, tout_f, solar_f, occ_f, uppe
     n_h, n_f = zone.shape[0], tout_f.shape[0]
     t_c, t_s, sol_s, u_s = consts[0], consts[1], consts[2], consts[3]
     peak_price, u_max, a_out, a_mo = consts[4], consts[5], consts[6], consts[7]
-    two_nodes, nonneg = consts[8] != 0.0, consts[9] != 0.0
+    two_nodes, nonneg, free = consts[8] != 0.0, consts[9] != 0.0, consts[10] != 0.0
     # The policy's inputs (policy.policy_inputs): [hist_temp, hist_u, outdoor, solar, occupancy, upper, price, sin, cos].
     n_x = 2 * n_h + 5 * n_f + 2
     x = np.empty(n_x)
@@ -622,22 +624,23 @@ def _plan_steps(zone, hvac, tout_h, solar_h, occ_h, tout_f, solar_f, occ_f, uppe
         x[o + 4 * n_f + i] = price[i] / peak_price
     x[n_x - 2] = tt[n_h - 1, 0]
     x[n_x - 1] = tt[n_h - 1, 1]
-    # The policy network (NumpyMLP): tanh, tanh, sigmoid.
-    a1 = np.empty(w1_t.shape[1])
-    _dense(x, w1_t, b1, a1)
-    for j in range(a1.shape[0]):
-        a1[j] = _tanh_e(a1[j])
-    a2 = np.empty(w2_t.shape[1])
-    _dense(a1, w2_t, b2, a2)
-    for j in range(a2.shape[0]):
-        a2[j] = _tanh_e(a2[j])
-    z = np.empty(w3_t.shape[1])
-    _dense(a2, w3_t, b3, z)
-    u_w = np.empty(n_f)
-    fut_u = np.empty(n_f)
-    for i in range(n_f):
-        u_w[i] = -u_max * ((_tanh_e(0.5 * z[i]) + 1.0) * 0.5)
-        fut_u[i] = u_w[i] / u_s
+    u_w = np.zeros(n_f)
+    fut_u = np.zeros(n_f)
+    if not free:
+        # The policy network (NumpyMLP): tanh, tanh, sigmoid.
+        a1 = np.empty(w1_t.shape[1])
+        _dense(x, w1_t, b1, a1)
+        for j in range(a1.shape[0]):
+            a1[j] = _tanh_e(a1[j])
+        a2 = np.empty(w2_t.shape[1])
+        _dense(a1, w2_t, b2, a2)
+        for j in range(a2.shape[0]):
+            a2[j] = _tanh_e(a2[j])
+        z = np.empty(w3_t.shape[1])
+        _dense(a2, w3_t, b3, z)
+        for i in range(n_f):
+            u_w[i] = -u_max * ((_tanh_e(0.5 * z[i]) + 1.0) * 0.5)
+            fut_u[i] = u_w[i] / u_s
     # The ModNN's merged inputs: encoder rows [ext (4), int (3), temp, u], decoder rows [ext (4), int (3)].
     hx = np.empty((n_h, N_EXT + N_INT + 2))
     for i in range(n_h):
@@ -815,7 +818,9 @@ class ServingPlanner:
         sc, cfg, two = self.scalers, self.config, m.m_mass_t is not None
         self._consts = np.array([sc.temp_center_c, sc.temp_scale_c, sc.solar_scale_w_m2, sc.u_scale_w,
                                  cfg.peak_price, self.u_max_w, m.a_out, m.a_mo, float(two),
-                                 float(m.cfg.nonnegative_gains)], dtype=np.float64)
+                                 float(m.cfg.nonnegative_gains), 0.0], dtype=np.float64)
+        self._consts_free = self._consts.copy()
+        self._consts_free[10] = 1.0  # the free response: no policy, u = 0 (_plan_steps)
         none2, none1 = np.zeros((1, 1)), np.zeros(1)
         mass0 = (m.mass0.weight_t, m.mass0.bias) if two else (none2, none1)
         head_mass = (m.head_mass.weight_t, m.head_mass.bias) if two else (none2, none1)
@@ -857,6 +862,10 @@ class ServingPlanner:
             return math.inf
         u_ref, t_ref = self.plan_generic(hist, **kw)
         err_t = float(np.max(np.abs(t - t_ref)))
+        weather = {k: kw[k] for k in ("outdoor_temp_c", "solar_w_m2", "occupancy")}
+        err_free = float(np.max(np.abs(self.free_response(hist, **weather)
+                                       - self.free_response_generic(hist, **weather))))
+        err_t = max(err_t, err_free)
         return max(float(np.max(np.abs(u - u_ref))), err_t * 1e3 if err_t > SELF_CHECK_TOL_C else 0.0)
 
     @property
@@ -905,6 +914,25 @@ class ServingPlanner:
         _use_serving_threads()
         return _plan_kernel(*cols, self._per_step(upper_c), self._per_step(price), self._times(history),
                             self._consts, *self._fused)
+
+    def free_response(self, history: ReadingsFrame, *, outdoor_temp_c, solar_w_m2, occupancy) -> np.ndarray:
+        """(F,) predicted zone temperature (degC) with the HVAC off after the last row of ``history``.
+
+        With the fused kernel, one compiled call that skips the policy (u = 0); else
+        ``free_response_generic``."""
+        if self._fused is None:
+            return self.free_response_generic(history, outdoor_temp_c=outdoor_temp_c, solar_w_m2=solar_w_m2,
+                                              occupancy=occupancy)
+        cols = self._columns(history, outdoor_temp_c, solar_w_m2, occupancy)
+        _use_serving_threads()
+        unused = cols[-1]  # upper and price: not read with the free flag
+        return _plan_kernel(*cols, unused, unused, self._times(history), self._consts_free, *self._fused)[1]
+
+    def free_response_generic(self, history: ReadingsFrame, *, outdoor_temp_c, solar_w_m2, occupancy) -> np.ndarray:
+        """``free_response`` through TrainedModel.future_windows (its HVAC input zero) and ``predict_windows``."""
+        w = self.policy.model.future_windows(history, outdoor_temp_c=outdoor_temp_c, solar_w_m2=solar_w_m2,
+                                             occupancy=occupancy)
+        return self.predict_windows(w)[0]
 
     def plan_generic(self, history: ReadingsFrame, *, outdoor_temp_c, solar_w_m2, occupancy, upper_c=None,
                      price=None) -> tuple[np.ndarray, np.ndarray]:

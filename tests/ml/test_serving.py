@@ -155,6 +155,27 @@ def test_the_numpy_fallback_plans_the_reference_plan(policy, planner, rc_frame, 
     assert np.abs(t_fast - t).max() <= 1e-9  # kernel and numpy loop: summation order and libm rounding
 
 
+def test_the_fused_free_response_is_the_models_prediction_with_the_hvac_off(policy, planner, rc_frame):
+    # The MPC's free response through the fused kernel (policy skipped, u = 0) against the reference
+    # float64 model on future_windows, whose HVAC input is zero.
+    _require_numba()
+    assert planner.fused
+    for t0 in (400, 777):
+        fut = slice(t0 + 1, t0 + 97)
+        kw = dict(outdoor_temp_c=rc_frame.outdoor_temp_c[fut], solar_w_m2=rc_frame.solar_w_m2[fut],
+                  occupancy=rc_frame.occupancy[fut])
+        history = rc_frame.slice(0, t0 + 1)
+        w = policy.model.future_windows(history, **kw)
+        assert not np.asarray(w.fut_u).any()
+        want = policy.model.predict_windows(w)[0]
+        got = planner.free_response(history, **kw)
+        assert np.abs(got - want).max() <= TEMP_TOL_C
+        assert np.abs(got - planner.free_response_generic(history, **kw)).max() <= 1e-9
+        # and the plan's own prediction is not the free one (the kernel's flag is per call)
+        _, planned = planner.plan(history, **kw, upper_c=np.full(96, 24.0), price=np.ones(96))
+        assert np.abs(planned - got).max() > 1e-3
+
+
 def test_modnn_no_numba_env_switches_the_kernel_off():
     code = ("import service.ml.serving as s, torch; "
             "g = s.NumpyGRU(torch.nn.GRU(3, 4, batch_first=True)); "
