@@ -13,6 +13,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from sqlalchemy import Engine
 
 from service import __version__
+from service.api import fastpath
 from service.api.errors import install_error_handlers, is_database_unavailable
 from service.api.middleware import (
     BodySizeLimitMiddleware,
@@ -145,5 +146,6 @@ def create_app(settings: Settings, *, engine: Engine | None = None) -> FastAPI:
     app.include_router(training.router)
     app.include_router(models.router)
     app.include_router(dashboard.router)
+    fastpath.install(app)  # serves the readings and forecast POSTs a gateway makes (see there)
     install_openapi(app, settings)  # the settings' limits and the links between operations
     return app

@@ -19,13 +19,14 @@ from datetime import time
 from typing import Any
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
-from sqlalchemy import bindparam, select
+from sqlalchemy import Connection, bindparam, literal_column, select
 from sqlalchemy.orm import Session
 
 from service.domain import registry
 from service.domain.errors import ErrorDetail, InvalidInputError, NotFoundError
 from service.domain.security import hash_token, new_gateway_token, tokens_equal
 from service.storage.db import begin_write
+from service.storage.driver import DriverStatement
 from service.storage.models import Building
 
 logger = logging.getLogger(__name__)
@@ -253,6 +254,29 @@ def get_by_gateway_token(session: Session, *, token: str, plain: bool = False) -
     if building is None or not tokens_equal(token_hash, building.gateway_token_hash):
         return None
     return building  # type: ignore[return-value]  # a Row of every Building column when plain
+
+
+# A row if the gateway token (by its hash) is still the building's: one primary-key row.
+_TOKEN_IS_CURRENT = DriverStatement(
+    select(literal_column("1")).where(
+        Building.id == bindparam("building_id"), Building.gateway_token_hash == bindparam("token_hash")
+    )
+)
+
+
+class TokenNotCurrentError(Exception):
+    """The gateway token a request was authorised by (from a per-process cache) is no longer the building's."""
+
+
+def token_is_current(session: Session | Connection, *, building_id: str, token_hash: str) -> bool:
+    """Whether ``token_hash`` is still the building's gateway token, read in the session's transaction.
+
+    What lets a write authorised from a cache of tokens (the ingestion routes' fast path) be refused
+    once the token is rotated: checked inside the write's own transaction (on SQLite under its write
+    lock, so a rotation is either before it, and refused, or after it), one primary-key row.
+    """
+    connection = session if isinstance(session, Connection) else session.connection()
+    return bool(_TOKEN_IS_CURRENT.rows(connection, {"building_id": building_id, "token_hash": token_hash}))
 
 
 def comfort_of(building: Building) -> ComfortBand:

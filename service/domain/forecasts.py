@@ -29,17 +29,19 @@ from collections.abc import Sequence
 from datetime import UTC, datetime, timedelta
 from typing import Any, Protocol
 
-from sqlalchemy import Table, and_, bindparam, delete, func, insert, select, update
+from sqlalchemy import Table, and_, bindparam, delete, func, select
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.dialects.postgresql import distinct_on as postgresql_distinct_on
 from sqlalchemy.exc import DBAPIError, IntegrityError
 from sqlalchemy.orm import Session
 
-from service.domain import readings
+from service.domain import buildings, readings
 from service.domain.errors import ErrorDetail, InvalidInputError
 from service.domain.readings import IngestResult, check_timestamps
+from service.storage import bulk
 from service.storage.base import utcnow
 from service.storage.db import begin_write
+from service.storage.driver import DriverStatement
 from service.storage.models import ForecastLatest, ForecastPoint, Reading
 
 logger = logging.getLogger(__name__)
@@ -69,11 +71,14 @@ def ingest(
     points: Sequence[ForecastPointLike],
     values_checked: bool = False,
     keep_days: float = 0.0,
+    token_hash: str | None = None,
 ) -> IngestResult:
     """Store one forecast issue atomically and idempotently; return the counts.
 
     ``keep_days`` > 0: also delete the building's points older than its latest reading minus that many
-    days (module docstring); 0 keeps everything.
+    days (module docstring); 0 keeps everything. ``token_hash``: as for readings (``readings.ingest``),
+    checked in the write transaction; no longer the building's, nothing is written
+    (``buildings.TokenNotCurrentError``).
     """
     if issued_at.tzinfo is None or issued_at.utcoffset() is None:
         raise InvalidInputError(
@@ -88,11 +93,14 @@ def ingest(
     table: Table = ForecastPoint.__table__  # type: ignore[assignment]
     for attempt in range(1, _MAX_ATTEMPTS + 1):
         try:
-            result = _upsert(session, table, building_id, issued_at, incoming)
+            result = _upsert(session, table, building_id, issued_at, incoming, token_hash)
             if keep_days > 0:
                 prune(session, building_id=building_id, keep_days=keep_days)
             session.commit()
             return result
+        except buildings.TokenNotCurrentError:
+            session.rollback()
+            raise
         except DBAPIError as exc:
             session.rollback()
             sqlstate = getattr(exc.orig, "sqlstate", None)
@@ -106,21 +114,40 @@ def ingest(
     raise AssertionError("unreachable")
 
 
+# The retention's read: the building's latest reading and its earliest stored forecast point (each one
+# seek of a primary key). forecast_latest holds no timestamp forecast_points does not (module
+# docstring), so when no point is older than the cutoff neither table has anything to delete.
+_BUILDING = bindparam("building_id")
+_PRUNE_STATE = DriverStatement(
+    select(
+        select(func.max(Reading.ts)).where(Reading.building_id == _BUILDING).scalar_subquery().label("latest_reading"),
+        select(func.min(ForecastPoint.ts)).where(ForecastPoint.building_id == _BUILDING).scalar_subquery().label("first_point"),
+    )
+)
+_PRUNE_POINTS = delete(ForecastPoint.__table__).where(  # type: ignore[arg-type]
+    ForecastPoint.__table__.c.building_id == _BUILDING, ForecastPoint.__table__.c.ts < bindparam("cutoff")
+)
+_PRUNE_LATEST = delete(ForecastLatest.__table__).where(  # type: ignore[arg-type]
+    ForecastLatest.__table__.c.building_id == _BUILDING, ForecastLatest.__table__.c.ts < bindparam("cutoff")
+)
+
+
 def prune(session: Session, *, building_id: str, keep_days: float) -> int:
     """Delete the building's forecast points with ``ts`` more than ``keep_days`` before its latest reading,
     and their winners in ``forecast_latest``; return how many points (0 without readings). Runs in the
-    caller's transaction: it does not commit."""
-    latest = session.scalar(select(func.max(Reading.ts)).where(Reading.building_id == building_id))
-    if latest is None:
+    caller's transaction: it does not commit. One read when there is nothing to delete (the usual
+    issue: an hour's points fall out of the window every hour, 4 of them per issue)."""
+    connection = session.connection()
+    ((latest, first_point),) = _PRUNE_STATE.rows(connection, {"building_id": building_id}, typed=True)
+    if latest is None or first_point is None:
         return 0
     cutoff = latest - timedelta(days=keep_days)
-    result = session.execute(
-        delete(ForecastPoint).where(ForecastPoint.building_id == building_id, ForecastPoint.ts < cutoff)
-    )
-    session.execute(
-        delete(ForecastLatest).where(ForecastLatest.building_id == building_id, ForecastLatest.ts < cutoff)
-    )
-    return int(result.rowcount or 0)  # type: ignore[attr-defined]
+    if first_point >= cutoff:
+        return 0
+    params = {"building_id": building_id, "cutoff": cutoff}
+    result = connection.execute(_PRUNE_POINTS, params)
+    connection.execute(_PRUNE_LATEST, params)
+    return int(result.rowcount or 0)
 
 
 def _check_values(points: Sequence[ForecastPointLike]) -> None:
@@ -133,20 +160,22 @@ def _upsert(
     building_id: str,
     issued_at: datetime,
     incoming: dict[datetime, tuple[float, float]],
+    token_hash: str | None = None,
 ) -> IngestResult:
-    begin_write(session)
+    connection = begin_write(session)
+    if token_hash is not None and not buildings.token_is_current(connection, building_id=building_id, token_hash=token_hash):
+        raise buildings.TokenNotCurrentError(building_id)
     existing: dict[datetime, tuple[float, ...]] = {}
     if incoming:
-        stmt = select(table.c.ts, table.c.outdoor_temp_c, table.c.solar_w_m2).where(
-            table.c.building_id == building_id,
-            table.c.issued_at == issued_at,
-            table.c.ts >= min(incoming),
-            table.c.ts <= max(incoming),
+        rows = _ISSUE_POINTS.rows(
+            connection,
+            {"building_id": building_id, "issued_at": issued_at, "lo": min(incoming), "hi": max(incoming)},
+            typed=True,
         )
-        existing = {row[0]: tuple(row[1:]) for row in session.execute(stmt)}
+        existing = {row[0]: tuple(row[1:]) for row in rows}
     now = utcnow()
-    inserts: list[dict[str, object]] = []
-    updates: list[dict[str, object]] = []
+    inserts: list[tuple[object, ...]] = []
+    updates: list[tuple[object, ...]] = []
     unchanged = 0
     changed: list[datetime] = []  # inserted or updated: where forecast_latest may change
     for ts, (outdoor, solar) in incoming.items():
@@ -156,39 +185,44 @@ def _upsert(
             continue
         changed.append(ts)
         if old is None:
-            inserts.append(
-                {
-                    "building_id": building_id,
-                    "ts": ts,
-                    "issued_at": issued_at,
-                    "outdoor_temp_c": outdoor,
-                    "solar_w_m2": solar,
-                    "created_at": now,
-                }
-            )
+            inserts.append((ts, float(outdoor), float(solar)))
         else:
-            updates.append({"b_ts": ts, "outdoor_temp_c": outdoor, "solar_w_m2": solar})
-    if inserts:
-        session.execute(insert(table), inserts)
-    if updates:
-        update_stmt = (
-            update(table)
-            .where(
-                table.c.building_id == building_id,
-                table.c.issued_at == issued_at,
-                table.c.ts == bindparam("b_ts"),
-            )
-            .values(outdoor_temp_c=bindparam("outdoor_temp_c"), solar_w_m2=bindparam("solar_w_m2"))
-        )
-        session.execute(update_stmt, updates)
+            updates.append((ts, float(outdoor), float(solar)))
+    # Driver-level bulk statements (service/storage/bulk.py), as for readings.
+    bulk.insert_rows(
+        connection,
+        table,
+        ("ts", *FORECAST_FIELDS),
+        inserts,
+        constants={"building_id": building_id, "issued_at": issued_at, "created_at": now},
+    )
+    bulk.update_rows(
+        connection,
+        table,
+        ("ts",),
+        FORECAST_FIELDS,
+        updates,
+        key_constants={"building_id": building_id, "issued_at": issued_at},
+    )
     if changed:
         # forecast_latest changes only where forecast_points did (an unchanged point's winner is already
         # right): the issue's points between the first and the last changed one, as just written.
-        session.execute(
-            latest_upsert_statement(session.get_bind().dialect.name),
+        connection.execute(
+            latest_upsert_statement(connection.dialect.name),
             {"building_id": building_id, "issued_at": issued_at, "lo": min(changed), "hi": max(changed)},
         )
     return IngestResult(inserted=len(inserts), updated=len(updates), unchanged=unchanged)
+
+
+# The issue's stored points over a time range (the primary key's (building_id, ts, issued_at)).
+_ISSUE_POINTS = DriverStatement(
+    select(ForecastPoint.ts, ForecastPoint.outdoor_temp_c, ForecastPoint.solar_w_m2).where(
+        ForecastPoint.building_id == bindparam("building_id"),
+        ForecastPoint.issued_at == bindparam("issued_at"),
+        ForecastPoint.ts >= bindparam("lo"),
+        ForecastPoint.ts <= bindparam("hi"),
+    )
+)
 
 
 _LATEST_UPSERT: dict[str, Any] = {}

@@ -21,14 +21,16 @@ from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Protocol
 
-from sqlalchemy import Table, select
+from sqlalchemy import Connection, Table, bindparam, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from service.domain import buildings
 from service.domain.errors import ErrorDetail, InvalidInputError
 from service.storage import bulk
 from service.storage.base import utcnow
 from service.storage.db import begin_write
+from service.storage.driver import DriverStatement
 from service.storage.models import Reading
 
 logger = logging.getLogger(__name__)
@@ -159,13 +161,16 @@ def ingest(
     max_future: timedelta = timedelta(hours=24),
     max_past: timedelta | None = None,
     values_checked: bool = False,
+    token_hash: str | None = None,
 ) -> IngestResult:
     """Upsert a batch of readings atomically and idempotently; return the counts.
 
     A timestamp more than ``max_future`` after ``now``, or more than ``max_past`` before it
     (``None``: no lower bound, the default), rejects the batch. ``values_checked=True`` skips
     :func:`check_values` when the caller (the API schema) has already enforced finiteness and
-    the ranges.
+    the ranges. ``token_hash``: the gateway token the request was authorised by without the
+    database (a cache), checked in the write transaction (:func:`buildings.token_is_current`):
+    no longer the building's, nothing is written and ``buildings.TokenNotCurrentError`` is raised.
     """
     now = now or utcnow()
     stamps = check_timestamps(
@@ -190,9 +195,12 @@ def ingest(
     table: Table = Reading.__table__  # type: ignore[assignment]
     for attempt in range(1, _MAX_ATTEMPTS + 1):
         try:
-            result = _upsert(session, table, building_id, incoming, now)
+            result = _upsert(session, table, building_id, incoming, now, token_hash)
             session.commit()
             return result
+        except buildings.TokenNotCurrentError:
+            session.rollback()
+            raise
         except IntegrityError:
             session.rollback()
             if attempt == _MAX_ATTEMPTS:
@@ -212,9 +220,12 @@ def _upsert(
     building_id: str,
     incoming: dict[datetime, tuple[float, ...]],
     now: datetime,
+    token_hash: str | None = None,
 ) -> IngestResult:
-    begin_write(session)
-    existing = _existing_values(session, table, building_id, list(incoming))
+    connection = begin_write(session)
+    if token_hash is not None and not buildings.token_is_current(connection, building_id=building_id, token_hash=token_hash):
+        raise buildings.TokenNotCurrentError(building_id)
+    existing = _existing_values(connection, table, building_id, list(incoming))
     inserts: list[tuple[object, ...]] = []
     updates: list[tuple[object, ...]] = []
     unchanged = 0
@@ -229,14 +240,14 @@ def _upsert(
     # Driver-level bulk statements: SQLAlchemy's per-row parameter handling cost 5x the
     # database work here (see service/storage/bulk.py).
     bulk.insert_rows(
-        session,
+        connection,
         table,
         (*_KEY, *VALUE_FIELDS),
         inserts,
         constants={"building_id": building_id, "created_at": now, "updated_at": now},
     )
     bulk.update_rows(
-        session,
+        connection,
         table,
         _KEY,
         VALUE_FIELDS,
@@ -247,28 +258,33 @@ def _upsert(
     return IngestResult(inserted=len(inserts), updated=len(updates), unchanged=unchanged)
 
 
+_COLUMNS = (Reading.ts, *(getattr(Reading, name) for name in VALUE_FIELDS))
+# The stored rows of a dense batch's time range: one primary-key range scan, on the driver's cursor.
+_EXISTING_RANGE = DriverStatement(
+    select(*_COLUMNS).where(
+        Reading.building_id == bindparam("building_id"), Reading.ts >= bindparam("low"), Reading.ts <= bindparam("high")
+    )
+)
+
+
 def _existing_values(
-    session: Session, table: Table, building_id: str, stamps: list[datetime]
+    connection: Connection, table: Table, building_id: str, stamps: list[datetime]
 ) -> dict[datetime, tuple[float, ...]]:
     if not stamps:
         return {}
-    columns = [table.c.ts, *(table.c[name] for name in VALUE_FIELDS)]
-    base = select(*columns).where(table.c.building_id == building_id)
     low, high = min(stamps), max(stamps)
     if (high - low) / STEP <= 4 * len(stamps):
         # Dense batch (the usual case): one PK range scan.
-        statements = [base.where(table.c.ts >= low, table.c.ts <= high)]
+        rows = _EXISTING_RANGE.rows(connection, {"building_id": building_id, "low": low, "high": high}, typed=True)
     else:
-        statements = [
-            base.where(table.c.ts.in_(stamps[i : i + _IN_CHUNK])) for i in range(0, len(stamps), _IN_CHUNK)
+        base = select(*(table.c[c.key] for c in _COLUMNS)).where(table.c.building_id == building_id)
+        rows = [
+            tuple(row)
+            for i in range(0, len(stamps), _IN_CHUNK)
+            for row in connection.execute(base.where(table.c.ts.in_(stamps[i : i + _IN_CHUNK])))
         ]
     wanted = set(stamps)
-    existing: dict[datetime, tuple[float, ...]] = {}
-    for stmt in statements:
-        for row in session.execute(stmt):
-            if row[0] in wanted:
-                existing[row[0]] = tuple(row[1:])
-    return existing
+    return {row[0]: tuple(row[1:]) for row in rows if row[0] in wanted}
 
 
 def get_all(

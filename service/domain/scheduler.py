@@ -163,6 +163,6 @@ class Scheduler:
         for building_id in ids:
             try:
                 with self.sm() as session:
-                    training.check_data_trigger(session, building_id=building_id, settings=self.settings)
+                    training.data_trigger(session, building_id=building_id, settings=self.settings)
             except Exception:
                 logger.exception("data trigger check of building %s failed", building_id)

@@ -23,9 +23,9 @@ import logging
 import uuid
 from collections.abc import Sequence
 from datetime import datetime, timedelta
-from typing import Any
+from typing import Any, NamedTuple
 
-from sqlalchemy import func, select, update
+from sqlalchemy import bindparam, func, literal_column, select, true, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -33,6 +33,7 @@ from service.config import MODEL_KINDS, Settings
 from service.domain.errors import ConflictError, ErrorDetail, InvalidInputError, NotFoundError
 from service.storage.base import utcnow
 from service.storage.db import begin_write
+from service.storage.driver import DriverStatement
 from service.storage.models import ACTIVE_RUN_STATUSES, ModelVersion, Reading, TrainingRun
 
 logger = logging.getLogger(__name__)
@@ -131,11 +132,36 @@ def versions_of(session: Session, *, run_ids: Sequence[str]) -> dict[str, list[M
     return out
 
 
+# The building's first and latest reading: each its own min / max subquery, so each is one seek of the
+# primary key (``min(ts), max(ts)`` in one SELECT made SQLite read every reading of the building: 5.9 ms
+# for a summer's 8,832, on every readings POST).
+_BUILDING = bindparam("building_id")
+_FIRST_TS = select(func.min(Reading.ts)).where(Reading.building_id == _BUILDING).scalar_subquery()
+_LATEST_TS = select(func.max(Reading.ts)).where(Reading.building_id == _BUILDING).scalar_subquery()
+_READINGS_SPAN = select(_FIRST_TS.label("first_ts"), _LATEST_TS.label("latest_ts"))
+# What the data trigger reads, in one statement of index lookups: the building's first and latest
+# reading and its newest run (the (building_id, created_at) index), NULLs without one.
+_NEWEST_RUN = (
+    select(TrainingRun.id, TrainingRun.status, TrainingRun.data_end)
+    .where(TrainingRun.building_id == _BUILDING)
+    .order_by(TrainingRun.created_at.desc())
+    .limit(1)
+    .subquery("newest_run")
+)
+_TRIGGER_STATE = DriverStatement(
+    select(
+        _FIRST_TS.label("first_ts"),
+        _LATEST_TS.label("latest_ts"),
+        _NEWEST_RUN.c.id,
+        _NEWEST_RUN.c.status,
+        _NEWEST_RUN.c.data_end,
+    ).select_from(select(literal_column("1").label("one")).subquery("one").outerjoin(_NEWEST_RUN, true()))
+)
+
+
 def readings_span(session: Session, *, building_id: str) -> tuple[datetime | None, datetime | None]:
-    """Return the first and latest reading timestamps of the building (primary-key index only)."""
-    row = session.execute(
-        select(func.min(Reading.ts), func.max(Reading.ts)).where(Reading.building_id == building_id)
-    ).one()
+    """Return the first and latest reading timestamps of the building (two seeks of the primary key)."""
+    row = session.execute(_READINGS_SPAN, {"building_id": building_id}).one()
     return row[0], row[1]
 
 
@@ -202,26 +228,42 @@ def _conflict(building_id: str, active: TrainingRun) -> ConflictError:
     )
 
 
-def check_data_trigger(session: Session, *, building_id: str, settings: Settings) -> TrainingRun | None:
+class RunRef(NamedTuple):
+    """A training run as the readings answer names it (``training_run``: id and status)."""
+
+    id: str
+    status: str
+
+
+def data_trigger(session: Session, *, building_id: str, settings: Settings) -> RunRef | None:
     """Queue a ``data`` run if the data trigger is due; return the building's active run (or None).
 
-    Cheap enough to call after every readings commit: two indexed lookups when nothing is due.
+    Cheap enough to call after every readings commit: one statement of three index lookups when
+    nothing is due (:data:`_TRIGGER_STATE`), run on the driver's cursor.
     """
+    first, latest, run_id, status, data_end = _TRIGGER_STATE.rows(
+        session.connection(), {"building_id": building_id}, typed=True
+    )[0]
     # The newest run is the active one if there is any: no run can be queued while one is active.
-    last = get_last(session, building_id=building_id)
-    if last is not None and last.status in ACTIVE_RUN_STATUSES:
-        return last
-    first, latest = readings_span(session, building_id=building_id)
+    if run_id is not None and status in ACTIVE_RUN_STATUSES:
+        return RunRef(run_id, status)
     end = data_trigger_end(
         first_ts=first,
         latest_ts=latest,
-        last_run_end=last.data_end if last is not None else None,
+        last_run_end=data_end,
         every_days=settings.retrain_every_days,
         first_days=settings.first_training_days,
     )
     if end is None:
         return None
-    return _enqueue_quietly(session, building_id=building_id, trigger="data", settings=settings, data_end=end)
+    run = _enqueue_quietly(session, building_id=building_id, trigger="data", settings=settings, data_end=end)
+    return None if run is None else RunRef(run.id, run.status)
+
+
+def check_data_trigger(session: Session, *, building_id: str, settings: Settings) -> TrainingRun | None:
+    """:func:`data_trigger`, answering the active run as its ORM row (or None)."""
+    ref = data_trigger(session, building_id=building_id, settings=settings)
+    return None if ref is None else session.get(TrainingRun, ref.id)
 
 
 def check_schedule(session: Session, *, building_id: str, settings: Settings) -> TrainingRun | None:

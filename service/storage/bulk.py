@@ -3,14 +3,15 @@
 For a 1000-row readings batch ``session.execute(insert(table), dicts)`` spends most of its
 time building and processing per-row parameters, not in the driver. These helpers convert values with the column type's own bind processor (so stored
 values are identical to what the ORM writes and compares against) and hand the
-driver one statement:
+driver one statement, on the DBAPI cursor (``service.storage.driver.execute``: SQLAlchemy's errors
+and cursor events, without its per-statement execution context):
 
 - Postgres: one ``INSERT ... SELECT FROM unnest(<arrays>)`` / ``UPDATE ... FROM unnest(...)``,
   one round trip whatever the row count. The arrays go as array literals built with
   ``str.join`` (floats by ``repr``, which round-trips exactly; datetimes by
   ``isoformat``): psycopg's list adaptation quotes element by element in Python, as slow as
   the per-row parameters.
-- SQLite: ``executemany`` of one prepared statement (in-process, no round trips).
+- SQLite: ``executemany`` of one prepared statement (in-process, no round trips); one row, ``execute``.
 
 Columns whose value is the same for every row (the building, the batch's ``now``)
 are passed once as ``constants`` rather than repeated per row. Values must already
@@ -24,23 +25,28 @@ from datetime import datetime
 from typing import Any
 
 from sqlalchemy import Table
-from sqlalchemy.engine import Dialect
+from sqlalchemy.engine import Connection, Dialect
 from sqlalchemy.orm import Session
+
+from service.storage import driver
 
 
 def insert_rows(
-    session: Session,
+    session: Session | Connection,
     table: Table,
     columns: Sequence[str],
     rows: Sequence[Sequence[Any]],
     *,
     constants: Mapping[str, Any] | None = None,
 ) -> None:
-    """INSERT ``rows`` (tuples in ``columns`` order, plus ``constants`` for every row) in one driver call."""
+    """INSERT ``rows`` (tuples in ``columns`` order, plus ``constants`` for every row) in one driver call.
+
+    ``session``: the session (its connection) or the connection of the transaction to write in.
+    """
     if not rows:
         return
     constants = dict(constants or {})
-    conn = session.connection()
+    conn = _connection(session)
     dialect = conn.dialect
     q = dialect.identifier_preparer.quote
     target = dialect.identifier_preparer.format_table(table)
@@ -54,15 +60,15 @@ def insert_rows(
             f"FROM unnest({_pg_arrays(dialect, table, columns)}) AS v({', '.join(q(c) for c in columns)})"
         )
         # Positional parameters in text order: the constants of the select list, then the arrays.
-        conn.exec_driver_sql(sql, (*constants.values(), *_pg_literals(rows, len(columns))))
+        driver.execute(conn, sql, (*constants.values(), *_pg_literals(rows, len(columns))))
         return
     placeholders = ", ".join(_mark(dialect) for _ in (*columns, *constants))
     params = _sqlite_params(dialect, table, columns, rows, constants)
-    conn.exec_driver_sql(f"INSERT INTO {target} ({names}) VALUES ({placeholders})", params)  # type: ignore[arg-type]
+    _execute_sqlite(conn, f"INSERT INTO {target} ({names}) VALUES ({placeholders})", params)
 
 
 def update_rows(
-    session: Session,
+    session: Session | Connection,
     table: Table,
     key_columns: Sequence[str],
     value_columns: Sequence[str],
@@ -75,7 +81,7 @@ def update_rows(
     if not rows:
         return
     key_constants, value_constants = dict(key_constants or {}), dict(value_constants or {})
-    conn = session.connection()
+    conn = _connection(session)
     dialect = conn.dialect
     q = dialect.identifier_preparer.quote
     target = dialect.identifier_preparer.format_table(table)
@@ -92,7 +98,7 @@ def update_rows(
         )
         # Positional parameters in text order: SET constants, the arrays, WHERE constants.
         params = (*value_constants.values(), *_pg_literals(rows, len(columns)), *key_constants.values())
-        conn.exec_driver_sql(sql, params)
+        driver.execute(conn, sql, params)
         return
     mark = _mark(dialect)
     set_sql = ", ".join(f"{q(c)} = {mark}" for c in (*value_columns, *value_constants))
@@ -105,7 +111,19 @@ def update_rows(
     kconst = _processed_constants(dialect, table, key_constants)
     n_values = len(value_columns)
     full = [(*p[:n_values], *vconst, *p[n_values:], *kconst) for p in processed]
-    conn.exec_driver_sql(f"UPDATE {target} SET {set_sql} WHERE {where_sql}", full)  # type: ignore[arg-type]
+    _execute_sqlite(conn, f"UPDATE {target} SET {set_sql} WHERE {where_sql}", full)
+
+
+def _connection(session: Session | Connection) -> Connection:
+    return session if isinstance(session, Connection) else session.connection()
+
+
+def _execute_sqlite(conn: Connection, sql: str, params: list[tuple[Any, ...]]) -> None:
+    # One row (a gateway's reading) as a plain execute, more as executemany of the one prepared statement.
+    if len(params) == 1:
+        driver.execute(conn, sql, params[0])
+    else:
+        driver.execute(conn, sql, params, many=True)
 
 
 def _mark(dialect: Dialect) -> str:

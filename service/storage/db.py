@@ -12,7 +12,7 @@ from __future__ import annotations
 import select
 from typing import Any
 
-from sqlalchemy import Engine, create_engine, event, make_url
+from sqlalchemy import Connection, Engine, create_engine, event, make_url
 from sqlalchemy.exc import DisconnectionError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -97,18 +97,19 @@ def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:
     return sessionmaker(bind=engine, expire_on_commit=False)
 
 
-def begin_write(session: Session) -> None:
-    """Start the session's transaction as a write transaction (``BEGIN IMMEDIATE`` on SQLite).
+def begin_write(session: Session) -> Connection:
+    """Start the session's transaction as a write transaction (``BEGIN IMMEDIATE`` on SQLite); return
+    its connection.
 
     Call it first in a unit of work that reads and then writes. On SQLite a read-only
     transaction already in progress (say, the request's auth lookup) is committed
-    first: loaded objects stay usable (``expire_on_commit=False``). On Postgres it does
-    nothing.
+    first: loaded objects stay usable (``expire_on_commit=False``). On Postgres it only
+    returns the session's connection.
     """
     if session.get_bind().dialect.name != "sqlite":
-        return  # Postgres row locks and unique indexes do the job; no transaction mode to pick
+        return session.connection()  # Postgres row locks and unique indexes do the job; no transaction mode to pick
     if session.in_transaction():
         if session.new or session.dirty or session.deleted:
             raise RuntimeError("begin_write() called with unflushed changes in the session")
         session.commit()
-    session.connection(execution_options={_IMMEDIATE: True})
+    return session.connection(execution_options={_IMMEDIATE: True})

@@ -9,7 +9,9 @@ SQLAlchemy for the connection's dialect (bind casts, paramstyle, the types' bind
 a driver error is raised as SQLAlchemy's ``DBAPIError`` (a lost connection invalidated first), so
 the API's error mapping (503 for an unavailable database) and the pool's recovery are unchanged;
 the engine's ``before_cursor_execute`` / ``after_cursor_execute`` listeners run as for any statement
-(with no execution context).
+(with no execution context). The ingestion paths' reads (``rows(typed=True)``: values converted as
+SQLAlchemy's execution converts them) and bulk writes (:func:`execute`, service.storage.bulk) run
+the same way.
 
 :func:`epoch_seconds` selects a timestamp column as epoch seconds (a float), so a read that feeds
 arrays parses no timestamps in Python.
@@ -52,7 +54,7 @@ def _epoch_postgresql(element: epoch_seconds, compiler: SQLCompiler, **kw: Any) 
 
 
 class _Compiled:
-    __slots__ = ("literals", "names", "positional", "processors", "sql")
+    __slots__ = ("converters", "literals", "names", "positional", "processors", "sql", "types")
 
     def __init__(self, statement: ColumnElement[Any] | Any, dialect: Dialect) -> None:
         compiled = statement.compile(dialect=dialect)
@@ -65,6 +67,19 @@ class _Compiled:
             name: proc for name, bp in binds.items() if (proc := bp.type.dialect_impl(dialect).bind_processor(dialect)) is not None
         }
         self.names: list[str] = list(compiled.positiontup or ()) if self.positional else list(binds)
+        self.types = [column.type for column in statement.selected_columns]
+        # (position, processor) of the result columns SQLAlchemy's own execution would convert (a UTCDateTime
+        # column's aware datetimes), for ``rows(typed=True)``; found at the first such execution, with the
+        # driver's type codes (what the column processors are chosen by).
+        self.converters: list[tuple[int, Any]] | None = None
+
+    def converters_for(self, dialect: Dialect, description: Any) -> list[tuple[int, Any]]:
+        if self.converters is None:
+            self.converters = [
+                (i, proc) for i, (type_, column) in enumerate(zip(self.types, description, strict=True))
+                if (proc := type_._cached_result_processor(dialect, column[1])) is not None
+            ]
+        return self.converters
 
 
 class DriverStatement:
@@ -81,33 +96,76 @@ class DriverStatement:
             entry = self._compiled[key] = _Compiled(self.statement, dialect)
         return entry
 
-    def rows(self, connection: Connection, params: dict[str, Any]) -> list[tuple[Any, ...]]:
-        """Execute with ``params`` (by bind name; the statement's literals need none) and fetch all."""
+    def rows(self, connection: Connection, params: dict[str, Any], *, typed: bool = False) -> list[tuple[Any, ...]]:
+        """Execute with ``params`` (by bind name; the statement's literals need none) and fetch all.
+
+        ``typed``: each value converted by its column type's result processor, as a Core execution gives
+        it (a UTCDateTime column as an aware UTC datetime on SQLite too); else as the driver gives it.
+        """
         dialect = connection.dialect
         c = self.compiled(dialect)
         values = {**c.literals, **params}
         for name, proc in c.processors.items():
             values[name] = proc(values[name])
         args: Any = tuple(values[name] for name in c.names) if c.positional else values
-        fairy = connection.connection  # the pool's connection, in the session's transaction
-        cursor = fairy.cursor()
-        sql = c.sql
-        dispatch = connection.dispatch
-        try:
-            # The engine's cursor events still see the statement (logging, tracing, tests that count
-            # statements); with no execution context (None), as for a driver-level call.
-            for before in dispatch.before_cursor_execute:
-                sql, args = before(connection, cursor, sql, args, None, False)
-            cursor.execute(sql, args)
-            for after in dispatch.after_cursor_execute:
-                after(connection, cursor, sql, args, None, False)
-            return cursor.fetchall()
-        except dialect.loaded_dbapi.Error as exc:
-            lost = dialect.is_disconnect(exc, fairy, cursor)
-            if lost:
-                connection.invalidate(exc)
-            raise DBAPIError.instance(
-                c.sql, args, exc, dialect.loaded_dbapi.Error, connection_invalidated=lost, dialect=dialect
-            ) from exc
-        finally:
-            cursor.close()
+        _, description, rows = _run(connection, c.sql, args, fetch=True)
+        converters = c.converters_for(dialect, description) if typed and rows else None
+        if converters:
+            out = []
+            for row in rows:
+                values_ = list(row)
+                for i, proc in converters:
+                    if values_[i] is not None:
+                        values_[i] = proc(values_[i])
+                out.append(tuple(values_))
+            rows = out
+        return rows
+
+
+def execute(connection: Connection, sql: str, parameters: Any, *, many: bool = False) -> int:
+    """Run ``sql`` (in the driver's paramstyle) on the connection's DBAPI cursor, in its transaction:
+    ``parameters`` one set, or with ``many`` a sequence of sets (``executemany``); return the rowcount.
+
+    The bulk writes' execution (service.storage.bulk): what ``exec_driver_sql`` does, the engine's cursor
+    events and SQLAlchemy's errors included, without its execution context (~0.1 ms a statement).
+    """
+    rowcount, _, _ = _run(connection, sql, parameters, many=many)
+    return rowcount
+
+
+def _run(
+    connection: Connection, sql: str, args: Any, *, many: bool = False, fetch: bool = False
+) -> tuple[int, Any, list[Any]]:
+    """Execute on a new cursor of the connection's DBAPI connection: (rowcount, description, the rows if
+    ``fetch``).
+
+    The engine's cursor events see the statement (logging, tracing, tests that count statements), with no
+    execution context (None), as for a driver-level call; a driver error is raised as SQLAlchemy's
+    ``DBAPIError`` (its subclass: IntegrityError, OperationalError, ...), a lost connection invalidated
+    first, so the API's error mapping (503 for an unavailable database) and the pool's recovery hold.
+    """
+    dialect = connection.dialect
+    fairy = connection.connection  # the pool's connection, in the session's transaction
+    cursor = fairy.cursor()
+    statement = sql
+    dispatch = connection.dispatch
+    try:
+        for before in dispatch.before_cursor_execute:
+            statement, args = before(connection, cursor, statement, args, None, many)
+        if many:
+            cursor.executemany(statement, args)
+        else:
+            cursor.execute(statement, args)
+        for after in dispatch.after_cursor_execute:
+            after(connection, cursor, statement, args, None, many)
+        rows = cursor.fetchall() if fetch else []
+        return int(cursor.rowcount), cursor.description, rows
+    except dialect.loaded_dbapi.Error as exc:
+        lost = dialect.is_disconnect(exc, fairy, cursor)
+        if lost:
+            connection.invalidate(exc)
+        raise DBAPIError.instance(
+            sql, args, exc, dialect.loaded_dbapi.Error, connection_invalidated=lost, dialect=dialect
+        ) from exc
+    finally:
+        cursor.close()

@@ -61,7 +61,7 @@ def post_readings(
     # After the commit: queue a data-triggered run if this batch completed the span, and report the
     # building's active run (the bridge pauses the simulation while it is queued or running).
     try:
-        run = training.check_data_trigger(session, building_id=building.id, settings=settings)
+        run = training.data_trigger(session, building_id=building.id, settings=settings)
     except SQLAlchemyError:
         logger.exception("data trigger check of building %s failed; the readings are stored", building.id)
         session.rollback()
