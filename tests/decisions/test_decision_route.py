@@ -17,6 +17,7 @@ import anyio.to_thread
 import numpy as np
 import pytest
 
+import service.api.routes.decisions as routes
 from service.api.routes.decisions import decision_json
 from service.api.schemas.decisions import DecisionPublic, PlanStepPublic
 from service.domain import decisions
@@ -132,9 +133,18 @@ def test_a_decision_costs_one_thread_pool_call(client, make_building, monkeypatc
         return await real(func, *args, **kwargs)
 
     monkeypatch.setattr(anyio.to_thread, "run_sync", counting)
+    deciders = routes._deciders()
+
+    class Counting(concurrent.futures.Executor):
+        def submit(self, fn, /, *args, **kwargs):
+            calls.append(getattr(getattr(fn, "func", fn), "__name__", repr(fn)))
+            return deciders.submit(fn, *args, **kwargs)
+
+    monkeypatch.setattr(routes, "_deciders", Counting)
     r = _decide(client, b.id, b.headers)
     assert r.status_code == 200
-    # authorisation and the decision (the old route made six, then two); the record on its own thread
+    # authorisation and the decision in one call on the decisions' own threads (the old route made six,
+    # then two), none in anyio's pool; the record on its own thread
     assert calls == ["serve_decision"], calls
 
 

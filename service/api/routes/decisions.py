@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import datetime as dt
+import functools
 import logging
 import threading
 from collections.abc import Callable, Sequence
@@ -16,7 +18,6 @@ from fastapi.security import HTTPAuthorizationCredentials
 from pydantic import TypeAdapter, ValidationError
 from pydantic_core import to_json
 from sqlalchemy.orm import Session
-from starlette.concurrency import run_in_threadpool
 from starlette.routing import Match, Route
 from starlette.types import Scope
 
@@ -125,7 +126,7 @@ async def answer_decision(request: Request, *, building_id: str, token: str, at:
     state = request.app.state
     settings: Settings = state.settings
     race = decisions.DecisionRace()
-    task = asyncio.ensure_future(run_in_threadpool(
+    task = asyncio.get_running_loop().run_in_executor(_deciders(), functools.partial(
         serve_decision, state.sessionmaker, token=token, building_id=building_id, at=at,
         champions=state.champions, typical_days=state.typical_days, settings=settings, metrics=state.metrics,
         race=race, deciding=state.deciding, gateways=state.gateways, recorder=state.recorder,
@@ -138,6 +139,22 @@ async def answer_decision(request: Request, *, building_id: str, token: str, at:
             return Response(decision_json(fallback), media_type="application/json")
     # Answered in time, or still before the model (reading the database has no budget: a 503 if it fails).
     return Response(await task, media_type="application/json")
+
+
+_DECIDERS: concurrent.futures.ThreadPoolExecutor | None = None
+_DECIDERS_LOCK = threading.Lock()
+
+
+def _deciders() -> concurrent.futures.ThreadPoolExecutor:
+    """The decisions' own threads: a hand-over through asyncio's executor costs ~0.1 ms less than
+    anyio's thread pool (its capacity limiter and cancel scopes), and decisions do not queue behind
+    the other routes' work. As many threads as anyio's default pool; MODNN_DECISION_CONCURRENCY bounds
+    how many decide at once (serve_decision)."""
+    global _DECIDERS
+    with _DECIDERS_LOCK:
+        if _DECIDERS is None:
+            _DECIDERS = concurrent.futures.ThreadPoolExecutor(max_workers=40, thread_name_prefix="modnn-decide")
+        return _DECIDERS
 
 
 def _log_late_failure(task: asyncio.Future[bytes]) -> None:
