@@ -29,7 +29,7 @@ from collections.abc import Sequence
 from datetime import UTC, datetime, timedelta
 from typing import Any, Protocol
 
-from sqlalchemy import Table, and_, bindparam, delete, func, select
+from sqlalchemy import Connection, Table, and_, bindparam, delete, func, select
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.dialects.postgresql import distinct_on as postgresql_distinct_on
 from sqlalchemy.exc import DBAPIError, IntegrityError
@@ -165,14 +165,7 @@ def _upsert(
     connection = begin_write(session)
     if token_hash is not None and not buildings.token_is_current(connection, building_id=building_id, token_hash=token_hash):
         raise buildings.TokenNotCurrentError(building_id)
-    existing: dict[datetime, tuple[float, ...]] = {}
-    if incoming:
-        rows = _ISSUE_POINTS.rows(
-            connection,
-            {"building_id": building_id, "issued_at": issued_at, "lo": min(incoming), "hi": max(incoming)},
-            typed=True,
-        )
-        existing = {row[0]: tuple(row[1:]) for row in rows}
+    existing = _stored_points(connection, building_id, issued_at, incoming) if incoming else {}
     now = utcnow()
     inserts: list[tuple[object, ...]] = []
     updates: list[tuple[object, ...]] = []
@@ -214,15 +207,59 @@ def _upsert(
     return IngestResult(inserted=len(inserts), updated=len(updates), unchanged=unchanged)
 
 
-# The issue's stored points over a time range (the primary key's (building_id, ts, issued_at)).
-_ISSUE_POINTS = DriverStatement(
-    select(ForecastPoint.ts, ForecastPoint.outdoor_temp_c, ForecastPoint.solar_w_m2).where(
-        ForecastPoint.building_id == bindparam("building_id"),
-        ForecastPoint.issued_at == bindparam("issued_at"),
-        ForecastPoint.ts >= bindparam("lo"),
-        ForecastPoint.ts <= bindparam("hi"),
+# The winners of a time range won by this issue or a later one (forecast_latest's primary-key range):
+# (ts, whether this issue is the winner, the winner's values).
+_ISSUE_OR_LATER = bindparam("issued_at")
+_WINNING_FROM = DriverStatement(
+    select(
+        ForecastLatest.ts,
+        (ForecastLatest.issued_at == _ISSUE_OR_LATER).label("this_issue"),
+        ForecastLatest.outdoor_temp_c,
+        ForecastLatest.solar_w_m2,
+    ).where(
+        ForecastLatest.building_id == bindparam("building_id"),
+        ForecastLatest.ts >= bindparam("lo"),
+        ForecastLatest.ts <= bindparam("hi"),
+        ForecastLatest.issued_at >= _ISSUE_OR_LATER,
     )
 )
+_IN_CHUNK = 500
+
+
+def _stored_points(
+    connection: Connection, building_id: str, issued_at: datetime, incoming: dict[datetime, tuple[float, float]]
+) -> dict[datetime, tuple[float, ...]]:
+    """The issue's stored values at the incoming timestamps, by timestamp.
+
+    Found through the winners: a stored point of the issue at ``ts`` means a winner of that issue or a
+    later one there (a winner is only replaced by a later issue, and the retention deletes both tables'
+    rows below the same cutoff). So only timestamps won by this issue or a later one are looked at: a
+    winner of this issue holds its values; where a later issue wins (this one posted late)
+    forecast_points is read, one seek a timestamp. A new hourly issue finds none: one range of 96
+    winners, no row back. (Reading forecast_points' range read every overlapping issue's points,
+    ~2,300 for hourly day-ahead issues.)
+    """
+    rows = _WINNING_FROM.rows(
+        connection, {"building_id": building_id, "issued_at": issued_at, "lo": min(incoming), "hi": max(incoming)},
+        typed=True,
+    )
+    existing: dict[datetime, tuple[float, ...]] = {}
+    later: list[datetime] = []
+    for ts, this_issue, outdoor, solar in rows:
+        if ts not in incoming:
+            continue
+        if this_issue:
+            existing[ts] = (outdoor, solar)
+        else:
+            later.append(ts)
+    points: Table = ForecastPoint.__table__  # type: ignore[assignment]
+    base = select(points.c.ts, points.c.outdoor_temp_c, points.c.solar_w_m2).where(
+        points.c.building_id == building_id, points.c.issued_at == issued_at
+    )
+    for i in range(0, len(later), _IN_CHUNK):
+        for row in connection.execute(base.where(points.c.ts.in_(later[i : i + _IN_CHUNK]))):
+            existing[row[0]] = (row[1], row[2])
+    return existing
 
 
 _LATEST_UPSERT: dict[str, Any] = {}

@@ -127,3 +127,38 @@ def test_read_recent_matches_the_stored_rows(client, make_building, session) -> 
 
     mv_id = _add_version(session, b.id, 4, "champion", None)
     assert decisions.read_recent(session, building_id=b.id, at=at).champion == (mv_id, 4) == decisions.champion_ref(session, b.id)
+
+
+def test_typed_rows_are_the_core_executions(client, make_building, session) -> None:
+    """``rows(typed=True)``: the values SQLAlchemy's execution gives (aware UTC datetimes on SQLite too,
+    NULLs kept), as the ingestion reads and the data trigger use them."""
+    from sqlalchemy import func
+
+    b = make_building()
+    _post(client, b, readings_series(5, start=T0 + timedelta(minutes=15)))
+    stmt = select(
+        select(func.min(Reading.ts)).where(Reading.building_id == bindparam("b")).scalar_subquery().label("first"),
+        select(func.max(Reading.ts)).where(Reading.building_id == bindparam("none")).scalar_subquery().label("none"),
+        literal("x").label("text"),
+    )
+    params = {"b": b.id, "none": "no-such-building"}
+    assert DriverStatement(stmt).rows(session.connection(), params, typed=True) == [tuple(session.execute(stmt, params).one())]
+    rows = select(Reading.ts, Reading.zone_temp_c).where(Reading.building_id == bindparam("b")).order_by(Reading.ts)
+    got = DriverStatement(rows).rows(session.connection(), {"b": b.id}, typed=True)
+    assert got == [tuple(r) for r in session.execute(rows, {"b": b.id})]
+    assert got[0][0] == T0 + timedelta(minutes=15) and got[0][0].tzinfo is not None
+
+
+def test_driver_execute_raises_sqlalchemys_errors(client, make_building, session) -> None:
+    from sqlalchemy.exc import IntegrityError
+
+    from service.storage import driver
+
+    b = make_building()
+    _post(client, b, readings_series(1))
+    mark = "?" if session.get_bind().dialect.paramstyle == "qmark" else "%s"
+    sql = f"INSERT INTO readings (building_id, ts) VALUES ({mark}, {mark})"
+    ts = session.execute(select(Reading.ts)).scalar_one()
+    with pytest.raises(IntegrityError):  # the primary key (and the NOT NULL values): what the ingestion retries on
+        driver.execute(session.connection(), sql, (b.id, Reading.__table__.c.ts.type.process_bind_param(ts, session.get_bind().dialect)))
+    session.rollback()
