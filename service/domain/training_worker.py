@@ -49,8 +49,9 @@ from service.storage.models import Building, ModelVersion, Reading, TrainingRun
 logger = logging.getLogger(__name__)
 
 PROGRESS_MIN_INTERVAL_S = 0.5  # at most two progress writes a second (a stage change always writes)
-# Test windows of the control law's optimality gap: its median ratio on 32 windows stayed within 2 % of
-# the one on 96 (docs/benchmarks.md, "Where a demo's time goes").
+# Test windows of the control law's optimality gap: on the versions of two summers its median ratio on 32
+# windows was within 6 % of the one on 96 (1.6 % on average) for a third of the LPs (docs/benchmarks.md,
+# "Where a demo's time goes").
 OPTIMALITY_GAP_WINDOWS = 32
 STARTUP_CPU_S: float | None = None  # the child's CPU seconds when main() began (set there)
 
