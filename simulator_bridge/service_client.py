@@ -34,6 +34,7 @@ the same building sends first and `modnn-bridge replay` delivers on its own.
 
 from __future__ import annotations
 
+import http.client
 import json
 import logging
 import math
@@ -43,7 +44,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from datetime import datetime, timedelta
 from typing import Any
-from urllib.parse import quote
+from urllib.parse import quote, urlsplit
 
 import httpx
 
@@ -77,14 +78,62 @@ class ServiceError(Exception):
         self.status = status
 
 
-class ServiceClient:
-    """Keep-alive httpx connection pool for one building's gateway endpoints.
+class _KeepAlive:
+    """One keep-alive HTTP/1.1 connection (the standard library's http.client), opened on first use.
 
-    Requests go straight to an `httpx.HTTPTransport` (the pool `httpx.Client` uses) with
-    prebuilt URLs and headers: the client layer's URL merging and cookie handling cost
-    about 0.25 ms per request here, which is two thirds of a loopback round trip and
-    adds up to seconds per simulated summer. Timeouts ride on the request as httpx
-    transports expect (`extensions["timeout"]`).
+    A request on a reused connection that the server has closed meanwhile (an idle keep-alive
+    timeout, a restart) is sent once more on a new connection: every request of the client is
+    idempotent (readings and forecasts are upserts, the rest are reads). Any other failure closes the
+    connection and is raised; the next request opens a new one.
+    """
+
+    def __init__(self, base_url: str, timeout_s: float) -> None:
+        parts = urlsplit(base_url)
+        # A URL that cannot work fails every request as a connection failure (as httpx's did), so the
+        # bridge's local baseline and spool take over and the run's summary names the URL.
+        self._invalid = None if parts.scheme in ("http", "https") and parts.hostname else (
+            f"service URL must be http(s)://host[:port][/path], got {base_url!r}")
+        self._cls = http.client.HTTPSConnection if parts.scheme == "https" else http.client.HTTPConnection
+        self._host, self._port, self._timeout = parts.hostname, parts.port, timeout_s
+        self.prefix = parts.path.rstrip("/")
+        self._conn: http.client.HTTPConnection | None = None
+
+    def request(self, method: str, target: str, headers: dict[str, str], body: bytes | None) -> tuple[int, bytes]:
+        if self._invalid:
+            raise ConnectionError(self._invalid)
+        for _ in range(2):
+            fresh = self._conn is None
+            if self._conn is None:
+                self._conn = self._cls(self._host, self._port, timeout=self._timeout)
+            try:
+                self._conn.request(method, target, body=body, headers=headers)
+                response = self._conn.getresponse()
+                data = response.read()
+                if response.will_close:
+                    self.close()
+                return response.status, data
+            except (http.client.RemoteDisconnected, BrokenPipeError, ConnectionResetError):
+                self.close()
+                if fresh:
+                    raise
+            except BaseException:
+                self.close()
+                raise
+        raise AssertionError("unreachable")
+
+    def close(self) -> None:
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+
+
+class ServiceClient:
+    """One building's gateway endpoints over one keep-alive connection.
+
+    By default the requests go through the standard library's http.client (``_KeepAlive``) with
+    prebuilt targets and headers: httpx's client, URL parsing and h11 cost the bridge about 3 ms
+    of CPU a closed-loop step (three requests), against well under 1 ms this way. With a
+    ``transport`` (the tests' ``httpx.MockTransport``) requests go to it as httpx requests instead.
     """
 
     def __init__(
@@ -98,26 +147,29 @@ class ServiceClient:
     ) -> None:
         self.building_id = str(building_id)
         self._base = f"{base_url.rstrip('/')}/v1/buildings/{quote(str(building_id), safe='')}"
-        self._transport = transport or httpx.HTTPTransport()  # keep-alive pool, no retries
+        self._transport = transport  # None: the http.client connection below
+        self._conn = None if transport is not None else _KeepAlive(base_url, timeout_s)
+        self._target = "" if self._conn is None else f"{self._conn.prefix}/v1/buildings/{quote(str(building_id), safe='')}"
         self._auth = f"Bearer {token}"
         self._timeout = httpx.Timeout(timeout_s).as_dict()
-        self._urls = {p: httpx.URL(self._base + p) for p in ("/readings", "/forecasts")}
 
-    def _request(
-        self, method: str, path: str, body: Any = None, url: httpx.URL | None = None
-    ) -> dict[str, Any]:
-        headers = {"Authorization": self._auth, "Accept": "application/json"}
-        content = b""
-        if body is not None:
-            headers["Content-Type"] = "application/json"
-            content = json.dumps(body, separators=(",", ":"), allow_nan=False).encode()
-        request = httpx.Request(
-            method,
-            url or self._urls.get(path) or httpx.URL(self._base + path),
-            headers=headers,
-            content=content,
-            extensions={"timeout": self._timeout},
-        )
+    def _send(self, method: str, path: str, content: bytes | None, headers: dict[str, str]) -> tuple[int, bytes]:
+        """(status, body) of one request, or ServiceError("timeout" | "connect" | "bad_response")."""
+        what = f"{method} {path.partition('?')[0]}"
+        if self._conn is not None:
+            try:
+                return self._conn.request(method, self._target + path, headers, content)
+            except TimeoutError as exc:
+                raise ServiceError("timeout", f"{what}: timed out ({type(exc).__name__})") from exc
+            except http.client.RemoteDisconnected as exc:  # before HTTPException: it is both
+                raise ServiceError("connect", f"{what}: {type(exc).__name__}: {exc}") from exc
+            except http.client.HTTPException as exc:  # a malformed answer: still the service's fault
+                raise ServiceError("bad_response", f"{what}: {type(exc).__name__}: {exc}") from exc
+            except OSError as exc:
+                raise ServiceError("connect", f"{what}: {type(exc).__name__}: {exc}") from exc
+        assert self._transport is not None
+        request = httpx.Request(method, httpx.URL(self._base + path), headers=headers, content=content or b"",
+                                extensions={"timeout": self._timeout})
         try:
             response = self._transport.handle_request(request)
             try:
@@ -125,23 +177,30 @@ class ServiceClient:
             finally:
                 response.close()
         except httpx.TimeoutException as exc:
-            raise ServiceError("timeout", f"{method} {path}: timed out ({type(exc).__name__})") from exc
+            raise ServiceError("timeout", f"{what}: timed out ({type(exc).__name__})") from exc
         except httpx.TransportError as exc:
-            raise ServiceError("connect", f"{method} {path}: {type(exc).__name__}: {exc}") from exc
+            raise ServiceError("connect", f"{what}: {type(exc).__name__}: {exc}") from exc
         except httpx.HTTPError as exc:  # e.g. a body that cannot be decoded: still the service's fault
-            raise ServiceError("bad_response", f"{method} {path}: {type(exc).__name__}: {exc}") from exc
-        if response.status_code >= 400:
-            raise ServiceError(
-                f"http_{response.status_code}",
-                f"{method} {path}: HTTP {response.status_code}: {response.text[:300]}",
-                status=response.status_code,
-            )
+            raise ServiceError("bad_response", f"{what}: {type(exc).__name__}: {exc}") from exc
+        return response.status_code, response.content
+
+    def _request(self, method: str, path: str, body: Any = None) -> dict[str, Any]:
+        headers = {"Authorization": self._auth, "Accept": "application/json"}
+        content = None
+        if body is not None:
+            headers["Content-Type"] = "application/json"
+            content = json.dumps(body, separators=(",", ":"), allow_nan=False).encode()
+        status, data = self._send(method, path, content, headers)
+        what = f"{method} {path.partition('?')[0]}"
+        if status >= 400:
+            text = data[:300].decode("utf-8", errors="replace")
+            raise ServiceError(f"http_{status}", f"{what}: HTTP {status}: {text}", status=status)
         try:
-            parsed = json.loads(response.content)
+            parsed = json.loads(data)
         except ValueError as exc:
-            raise ServiceError("bad_response", f"{method} {path}: response is not JSON") from exc
+            raise ServiceError("bad_response", f"{what}: response is not JSON") from exc
         if not isinstance(parsed, dict):
-            raise ServiceError("bad_response", f"{method} {path}: response is not a JSON object")
+            raise ServiceError("bad_response", f"{what}: response is not a JSON object")
         return parsed
 
     def post_readings(self, readings: list[dict[str, Any]]) -> dict[str, Any]:
@@ -154,16 +213,18 @@ class ServiceClient:
 
     def get_decision(self, at: datetime) -> dict[str, Any]:
         """GET the decision for the interval starting at `at` (ISO 8601 with offset, URL-encoded)."""
-        url = httpx.URL(f"{self._base}/decision?at={quote(at.isoformat(), safe='')}")
-        return self._request("GET", "/decision", url=url)
+        return self._request("GET", f"/decision?at={quote(at.isoformat(), safe='')}")
 
     def get_training_run(self, run_id: Any) -> dict[str, Any]:
         """GET one training run (for the training wait hook)."""
         return self._request("GET", f"/training-runs/{quote(str(run_id), safe='')}")
 
     def close(self) -> None:
-        """Close the connection pool."""
-        self._transport.close()
+        """Close the connection."""
+        if self._conn is not None:
+            self._conn.close()
+        if self._transport is not None:
+            self._transport.close()
 
 
 def _number(body: dict[str, Any], key: str) -> float:
