@@ -49,10 +49,6 @@ from service.storage.models import Building, ModelVersion, Reading, TrainingRun
 logger = logging.getLogger(__name__)
 
 PROGRESS_MIN_INTERVAL_S = 0.5  # at most two progress writes a second (a stage change always writes)
-# Test windows of the control law's optimality gap: on the versions of two summers its median ratio on 32
-# windows was within 6 % of the one on 96 (1.6 % on average) for a third of the LPs (docs/benchmarks.md,
-# "Where a demo's time goes").
-OPTIMALITY_GAP_WINDOWS = 32
 STARTUP_CPU_S: float | None = None  # the child's CPU seconds when main() began (set there)
 
 
@@ -312,7 +308,7 @@ def policy_optimality_gap(tp: Any, frame: ReadingsFrame, building: Building) -> 
     weights = MpcWeights(comfort_weight=c.comfort_weight, demand_weight=c.demand_weight,
                          comfort_margin_c=c.comfort_margin_c, cop=tp.config.cop)
     try:
-        return optimality_gap(tp, frame, weights, max_windows=OPTIMALITY_GAP_WINDOWS)
+        return optimality_gap(tp, frame, weights)
     except Exception as exc:  # an evaluation, not a gate
         logger.exception("optimality gap of the control law failed")
         return {"windows": 0, "note": f"{type(exc).__name__}: {exc}"}
