@@ -97,6 +97,9 @@ class Settings(BaseSettings):
     # the gate is expected to reject.
     training_kinds: Annotated[list[str], NoDecode] = Field(default_factory=lambda: list(MODEL_KINDS))
     training_timeout_s: float = Field(default=1800.0, gt=0)  # a run's child process is killed after this
+    # Keep the next run's child process started (its imports done, ~3-6 s of CPU) while the worker
+    # waits: a run then starts at once, for an idle process's memory. For many runs in a row (the demo).
+    training_prestart: bool = False
     training_max_epochs: int | None = Field(default=None, gt=0)  # TrainConfig.max_epochs; None = its default
     training_max_seconds: float | None = Field(default=None, gt=0)  # TrainConfig.max_train_seconds per kind
     # Further TrainConfig fields as JSON, e.g. {"train_stride": 4, "model": {"hidden_size": 8}}.

@@ -246,6 +246,8 @@ def run(args: argparse.Namespace) -> int:
             # The report rebuilds the FIRST champion's views (jacobian, consistency) after the summer's
             # two dozen versions: keep every artifact (retention would empty v1's past 10 promotions).
             "MODNN_MODEL_KEEP_ARTIFACTS": "0",
+            # A dozen runs in a row, the simulation waiting for each: start each run's child ahead.
+            "MODNN_TRAINING_PRESTART": "true",
         }
     )
     if not args.fresh_retrains:

@@ -534,19 +534,38 @@ def _jsonable(value: Any) -> Any:
 # --- entry point -------------------------------------------------------------------------------------------------
 
 
+def _preload() -> None:
+    """Import what a run imports lazily (the control law, the probes, the MPC), for a spare child."""
+    from service.ml import mpc_planner, policy, probes  # noqa: F401
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m service.domain.training_worker", description=__doc__.splitlines()[0])
-    parser.add_argument("run_id")
-    parser.add_argument("--owner", required=True, help="lease owner that claimed the run")
+    parser.add_argument("run_id", nargs="?", help="the claimed run (omitted with --spare)")
+    parser.add_argument("--owner", help="lease owner that claimed the run (omitted with --spare)")
     parser.add_argument("--parent-pid", type=int, default=None, help="abandon the run if this process goes away")
+    parser.add_argument("--spare", action="store_true",
+                        help="start up, then wait for the job on stdin: {run_id, owner, settings} (worker.Spare)")
     args = parser.parse_args(argv)
+    if args.spare == (args.run_id is not None) or args.spare == (args.owner is not None):
+        parser.error("give run_id and --owner, or --spare")
     global STARTUP_CPU_S
-    STARTUP_CPU_S = time.process_time()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    settings = Settings(_env_file=None, **json.loads(sys.stdin.read()))  # type: ignore[call-arg]
+    if args.spare:
+        _preload()
+        text = sys.stdin.read()
+        if not text.strip():
+            return 0  # the worker stopped (or replaced) its spare before giving it a run
+        STARTUP_CPU_S = 0.0  # started up before the run was given: none of the run's time
+        job = json.loads(text)
+        run_id, owner, settings_data = job["run_id"], job["owner"], job["settings"]
+    else:
+        STARTUP_CPU_S = time.process_time()
+        run_id, owner, settings_data = args.run_id, args.owner, json.loads(sys.stdin.read())
+    settings = Settings(_env_file=None, **settings_data)  # type: ignore[call-arg]
     engine = make_engine(settings.database_url)
     try:
-        status = execute(make_sessionmaker(engine), run_id=args.run_id, owner=args.owner, settings=settings,
+        status = execute(make_sessionmaker(engine), run_id=run_id, owner=owner, settings=settings,
                          parent_pid=args.parent_pid)
     finally:
         engine.dispose()

@@ -67,6 +67,45 @@ def child_command(run_id: str, owner: str) -> list[str]:
             "--parent-pid", str(os.getpid())]
 
 
+def spare_command() -> list[str]:
+    """Return the command line of a spare child: it starts up, then waits for its run on stdin."""
+    return [sys.executable, "-m", "service.domain.training_worker", "--spare", "--parent-pid", str(os.getpid())]
+
+
+def child_env() -> dict[str, str]:
+    """The child's environment: this process's, with the package importable."""
+    env = dict(os.environ)
+    package_root = str(Path(service.__file__).resolve().parents[1])
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH", "")) if p)
+    return env
+
+
+class Spare:
+    """A training child started ahead of its run (``MODNN_TRAINING_PRESTART``): its imports are done
+    when the worker claims the next run, which it then gets on stdin with the settings."""
+
+    def __init__(self) -> None:
+        self.stderr = tempfile.TemporaryFile(mode="w+b")
+        self.proc = subprocess.Popen(spare_command(), stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                                     stderr=self.stderr, env=child_env())
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def close(self) -> None:
+        """Stop a spare that got no run (EOF on stdin ends it), and drop its stderr."""
+        try:
+            if self.proc.stdin is not None:
+                self.proc.stdin.close()
+        except OSError:
+            pass
+        try:
+            self.proc.wait(timeout=KILL_GRACE_S)
+        except subprocess.TimeoutExpired:
+            _kill(self.proc)
+        self.stderr.close()
+
+
 class TrainingWorker:
     """Claims and executes queued runs, one at a time; ``run_forever`` until ``stop`` is set."""
 
@@ -85,21 +124,38 @@ class TrainingWorker:
         self.command = list(command) if command is not None else None
         self.stop_event = threading.Event()
         self.executed: list[str] = []  # run ids this worker executed, in order
+        self._spare: Spare | None = None  # the next run's child, started ahead (settings.training_prestart)
 
     # --- the loop ------------------------------------------------------------------------------------
 
     def run_forever(self) -> None:
         """Poll for work until ``stop_event`` is set; one bad iteration never ends the loop."""
         logger.info("training worker %s started (poll %.1f s)", self.owner, self.settings.worker_poll_s)
-        while not self.stop_event.is_set():
-            try:
-                worked = self.run_once()
-            except Exception:
-                logger.exception("training worker %s: iteration failed; continuing", self.owner)
-                worked = False
-            if not worked:
-                self.stop_event.wait(self.settings.worker_poll_s)
+        try:
+            while not self.stop_event.is_set():
+                try:
+                    self._keep_spare()
+                    worked = self.run_once()
+                except Exception:
+                    logger.exception("training worker %s: iteration failed; continuing", self.owner)
+                    worked = False
+                if not worked:
+                    self.stop_event.wait(self.settings.worker_poll_s)
+        finally:
+            if self._spare is not None:
+                self._spare.close()
+                self._spare = None
         logger.info("training worker %s stopped", self.owner)
+
+    def _keep_spare(self) -> None:
+        """With ``training_prestart`` (and the real child), have a live spare child ready."""
+        if not self.settings.training_prestart or self.command is not None:
+            return
+        if self._spare is not None and not self._spare.alive():
+            self._spare.close()  # it died while waiting (its stderr says why): start another
+            self._spare = None
+        if self._spare is None:
+            self._spare = Spare()
 
     def run_once(self) -> bool:
         """Reap expired leases, claim one queued run and execute it; return whether a run was executed."""
@@ -119,16 +175,24 @@ class TrainingWorker:
     def supervise(self, run: TrainingRun) -> str:
         """Run the child for a claimed run to its end; return what happened (for logs and tests)."""
         s = self.settings
-        command = self.command or child_command(run.id, self.owner)
-        env = dict(os.environ)
-        package_root = str(Path(service.__file__).resolve().parents[1])
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH", "")) if p)
-        with tempfile.TemporaryFile(mode="w+b") as err:
+        spare, self._spare = self._spare, None
+        if spare is not None and not spare.alive():
+            spare.close()
+            spare = None
+        if spare is not None:
+            proc, err = spare.proc, spare.stderr
+            job = json.dumps({"run_id": run.id, "owner": self.owner, "settings": json.loads(settings_to_json(s))})
+        else:
+            command = self.command or child_command(run.id, self.owner)
+            err = tempfile.TemporaryFile(mode="w+b")
+            proc = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=err,
+                                    env=child_env())
+            job = settings_to_json(s)
+        with err:
             started = time.monotonic()
-            proc = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=err, env=env)
             try:
                 assert proc.stdin is not None
-                proc.stdin.write(settings_to_json(s).encode())
+                proc.stdin.write(job.encode())
                 proc.stdin.close()
             except BrokenPipeError:
                 pass  # the child died at once; its exit code tells

@@ -182,3 +182,41 @@ def test_a_lost_lease_kills_the_child_and_records_nothing(session: Session, engi
     assert result == ["lease_lost"]
     run = finished(engine, run_id)
     assert (run.status, run.lease_owner) == ("running", "someone-else")
+
+
+def test_a_prestarted_child_executes_the_next_run_and_is_replaced(session: Session, engine: Engine, rc_records,
+                                                                   tiny_settings: Callable[..., Settings]) -> None:
+    # MODNN_TRAINING_PRESTART: the worker keeps a spare child started (its imports done); a claimed run
+    # goes to it on stdin, and the loop starts another for the next run. Two runs in a row, both by spares.
+    b = new_building(session)
+    ingest(session, b.id, rc_records)
+    worker = TrainingWorker(tiny_settings(training_prestart=True, worker_poll_s=0.1, **LOOSE_GATE),
+                            make_sessionmaker(engine))
+    spares: list[int] = []
+    real_keep = worker._keep_spare
+
+    def keep() -> None:
+        real_keep()
+        assert worker._spare is not None and worker._spare.alive()
+        if not spares or spares[-1] != worker._spare.proc.pid:
+            spares.append(worker._spare.proc.pid)
+
+    worker._keep_spare = keep  # type: ignore[method-assign]
+    thread = threading.Thread(target=worker.run_forever, daemon=True)
+    thread.start()
+    try:
+        for _ in range(2):
+            time.sleep(0.5)  # the spare starts before the run is queued
+            run_id = queue(session, b.id)
+            deadline = time.monotonic() + 240
+            while finished(engine, run_id).status not in ("succeeded", "failed") and time.monotonic() < deadline:
+                time.sleep(0.2)
+            run = finished(engine, run_id)
+            assert run.status == "succeeded", run.error
+            assert run.result["stage_seconds"]["startup_cpu"] == 0.0  # started up before the run came
+    finally:
+        worker.stop_event.set()
+        thread.join(30)
+    assert not thread.is_alive()
+    assert len(spares) >= 2  # one per run (and the next one's, started ahead, unless the stop came first)
+    assert worker._spare is None  # the waiting spare was stopped with the worker
