@@ -35,6 +35,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import State
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import Request
 from starlette.responses import Response
 from starlette.routing import Match, Route
@@ -97,7 +98,12 @@ class _FastPostApp:
             and _is_json(request.headers.get("content-type"))
             and not is_admin_token(token, state.settings.admin_tokens)
         ):
-            body = await request.body()
+            try:
+                body = await request.body()
+            except StarletteHTTPException:
+                raise  # the body limit's 413, as the documented route re-raises it
+            except Exception as exc:  # a client gone mid-body: the documented route's answer
+                raise StarletteHTTPException(400, "There was an error parsing the body") from exc
             answer = await run_in_threadpool(self.route.serve, state, token, scope["path_params"]["building_id"], body)
             if answer is not None:
                 await Response(answer, media_type="application/json")(scope, receive, send)

@@ -287,3 +287,13 @@ def test_forecast_counts_are_what_was_stored_before(session, seed: int) -> None:
     rows = session.execute(select(ForecastPoint.issued_at, ForecastPoint.ts, ForecastPoint.outdoor_temp_c,
                                   ForecastPoint.solar_w_m2).where(ForecastPoint.building_id == building.id)).all()
     assert {(i, t): (o, s) for i, t, o, s in rows} == stored
+
+
+def test_other_methods_are_answered_as_before(twin) -> None:
+    fast, slow = twin()
+    for method in ("PUT", "DELETE", "PATCH", "HEAD", "OPTIONS"):
+        for suffix in ("/readings", "/forecasts"):
+            answers = [c.request(method, f"/v1/buildings/x{suffix}") for c in (fast, slow)]
+            assert [(r.status_code, r.headers.get("allow"), r.content) for r in answers][0] == (
+                answers[1].status_code, answers[1].headers.get("allow"), answers[1].content), (method, suffix)
+            assert answers[0].status_code == 405
