@@ -181,10 +181,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--max-epochs", type=int, default=None, help="cap training epochs (default: the service's)")
     # Training budgets are epochs and steps (a fresh model up to TrainConfig.max_epochs; a retrain
-    # fine-tunes the champion for TrainConfig.fine_tune_steps / PolicyConfig.fine_tune_steps optimiser
-    # steps unless --fresh-retrains), so the runs do not depend on the machine's load nor, for a retrain,
-    # on the days so far; the wall-time options are only safety bounds (docs/benchmarks.md, "Where a
-    # demo's time goes").
+    # fine-tunes the champion for TrainConfig.fine_tune_epochs and PolicyConfig.fine_tune_steps optimiser
+    # steps unless --fresh-retrains), so the runs do not depend on the machine's load; the wall-time
+    # options are only safety bounds (docs/benchmarks.md, "Where a demo's time goes").
     parser.add_argument("--max-train-seconds", type=float, default=None,
                         help="training wall-time safety bound per model, s (default: the service's)")
     parser.add_argument("--policy-max-seconds", type=float, default=None,

@@ -81,12 +81,12 @@ class TrainConfig:
     warm_start: bool = False
     # The fine-tune's budget in optimiser steps (batches of batch_size windows drawn over all the
     # training days), so a retrain costs the same whatever the days so far; validation every
-    # fine_tune_eval_steps steps, the best kept (the champion's weights included). None: fine_tune_epochs
-    # passes over all the training windows instead (a cost that grows with the data). 120: about the
-    # mean of the former 10 epochs over a demo's retrains (50-210 steps); as accurate as them on Denver
-    # (so was 60) and on Chicago to 56 days, behind them after (60 was further behind): docs/benchmarks.md,
-    # "A retrain's cost by steps".
-    fine_tune_steps: int | None = 120
+    # fine_tune_eval_steps steps, the best kept (the champion's weights included). None (the default):
+    # fine_tune_epochs passes over all the training windows instead, 50-210 steps over a summer's
+    # retrains. A fixed 120 was as accurate on Denver but behind the epochs on Chicago's late versions
+    # and, early in a summer, more steps than the epochs (a demo's retrains took longer); 60 fell
+    # further behind: docs/benchmarks.md, "A retrain's cost by steps".
+    fine_tune_steps: int | None = None
     fine_tune_eval_steps: int = 10
     # Share of each fine-tune batch drawn from the windows of the newest fine_tune_recent_days training
     # days (the rest uniformly from all); 0 = uniform over all the training windows.
