@@ -15,6 +15,7 @@ against such a champion neither crashes nor promotes blindly.
 from __future__ import annotations
 
 import io
+import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -181,14 +182,26 @@ def test_corrupt_champion_artifact_is_detected_on_load_and_decisions_fall_back(
     at = session.scalar(select(func.max(Reading.ts)).where(Reading.building_id == building.id))
     assert at is not None  # decide the interval after the last reading: the champion is asked for
     with TestClient(app) as client:
-        for _ in range(2):
+
+        def decide() -> dict[str, Any]:
             response = client.get(f"/v1/buildings/{building.id}/decision", params={"at": at.isoformat()},
                                   headers={"Authorization": f"Bearer {token}"})
             assert response.status_code == 200, response.text
             body = response.json()
-            assert body["source"] == "fallback"
+            assert body["source"] == "fallback" and 0.0 <= body["supply_airflow_m3s"] <= 0.16, body
+            return body
+
+        # While the load runs (in the background; the first decision waits for it 30 ms at most, and the
+        # start-up warm-up may still hold the CPU) decisions answer model_loading; then the failed load's
+        # reason, remembered, for every decision.
+        deadline = time.monotonic() + 30.0
+        body = decide()
+        while body["reason"].startswith("model_loading") and time.monotonic() < deadline:
+            time.sleep(0.05)
+            body = decide()
+        for _ in range(2):
             assert body["reason"].startswith("model_unavailable: champion v1 could not be loaded"), body["reason"]
-            assert 0.0 <= body["supply_airflow_m3s"] <= 0.16
+            body = decide()
 
 
 def test_a_training_run_against_a_corrupt_champion_neither_crashes_nor_promotes(
