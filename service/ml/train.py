@@ -343,9 +343,6 @@ def fit(model: nn.Module, train_w: Windows, val_w: Windows, cfg: TrainConfig, te
     windows, or with ``sample_weight`` (per training window) are drawn by those weights (without
     replacement within a batch).
     """
-    if max_steps is not None:
-        return _fit_steps(model, train_w, val_w, cfg, temp_scale_c, progress, learning_rate, keep_initial,
-                          max_steps, eval_steps, sample_weight)
     gen = torch.Generator().manual_seed(cfg.seed)
     tr = _batch_tensors(train_w)
     tr_y = torch.as_tensor(train_w.target, dtype=torch.float32)
@@ -363,12 +360,17 @@ def fit(model: nn.Module, train_w: Windows, val_w: Windows, cfg: TrainConfig, te
     history: list[dict] = []
     t_start = time.monotonic()
     n = tr_y.shape[0]
-    for epoch in range(1, (max_epochs or cfg.max_epochs) + 1):
+    # A round ends with a validation: an epoch (one shuffled pass), or eval_steps steps of the budget.
+    batches = _batches(n, cfg.batch_size, gen, sample_weight if max_steps is not None else None)
+    per_epoch = -(-n // cfg.batch_size)
+    eval_steps = max(1, eval_steps)
+    rounds = max_epochs or cfg.max_epochs if max_steps is None else -(-max_steps // eval_steps)
+    steps = 0
+    for epoch in range(1, rounds + 1):
         model.train()
-        perm = torch.randperm(n, generator=gen)
-        tot = 0.0
-        for i in range(0, n, cfg.batch_size):
-            idx = perm[i : i + cfg.batch_size]
+        tot, seen = 0.0, 0
+        for _ in range(per_epoch if max_steps is None else min(eval_steps, max_steps - steps)):
+            idx = next(batches)
             pred = model(**{k: v[idx] for k, v in tr.items()})
             err2 = (pred - tr_y[idx]) ** 2  # (B, F)
             loss = err2.mean()
@@ -379,17 +381,20 @@ def fit(model: nn.Module, train_w: Windows, val_w: Windows, cfg: TrainConfig, te
             nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             opt.step()
             tot += float(loss.detach()) * len(idx)
+            seen += len(idx)
+            steps += 1
         model.eval()
         with torch.no_grad():
             val = float(torch.mean((model(**va) - va_y) ** 2))
-        train_loss, val_loss = tot / n * to_c2, val * to_c2
+        train_loss, val_loss = tot / seen * to_c2, val * to_c2
         elapsed = time.monotonic() - t_start
-        history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "seconds": elapsed})
+        entry = {"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "seconds": elapsed}
+        history.append(entry if max_steps is None else {**entry, "steps": steps})
         if progress is not None:
             progress(epoch, train_loss, val_loss)
-        log.debug("epoch %d train %.4f val %.4f (%.1fs)", epoch, train_loss, val_loss, elapsed)
+        log.debug("round %d (%d steps) train %.4f val %.4f (%.1fs)", epoch, steps, train_loss, val_loss, elapsed)
         if not math.isfinite(val_loss):
-            log.warning("validation loss is not finite at epoch %d; stopping", epoch)
+            log.warning("validation loss is not finite after round %d; stopping", epoch)
             break
         sched.step(val_loss)
         if val_loss < best * (1 - cfg.min_delta):
@@ -400,7 +405,7 @@ def fit(model: nn.Module, train_w: Windows, val_w: Windows, cfg: TrainConfig, te
             if bad >= cfg.patience:
                 break
         if elapsed > cfg.max_train_seconds:
-            log.info("wall-time budget %.0fs reached after epoch %d", cfg.max_train_seconds, epoch)
+            log.info("wall-time budget %.0fs reached after round %d", cfg.max_train_seconds, epoch)
             break
     if best_state is not None:
         model.load_state_dict(best_state)
@@ -419,76 +424,6 @@ def _batches(n: int, batch_size: int, gen: torch.Generator, weight: np.ndarray |
         perm = torch.randperm(n, generator=gen)
         for i in range(0, n, batch_size):
             yield perm[i : i + batch_size]
-
-
-def _fit_steps(model: nn.Module, train_w: Windows, val_w: Windows, cfg: TrainConfig, temp_scale_c: float,
-               progress: ProgressFn | None, learning_rate: float, keep_initial: bool, max_steps: int,
-               eval_steps: int, sample_weight: np.ndarray | None) -> list[dict]:
-    """:func:`fit` with a budget of ``max_steps`` optimiser steps (its docstring)."""
-    gen = torch.Generator().manual_seed(cfg.seed)
-    tr = _batch_tensors(train_w)
-    tr_y = torch.as_tensor(train_w.target, dtype=torch.float32)
-    va = _batch_tensors(val_w)
-    va_y = torch.as_tensor(val_w.target, dtype=torch.float32)
-    opt = torch.optim.Adam(model.parameters(), lr=learning_rate, weight_decay=cfg.weight_decay)
-    to_c2 = temp_scale_c**2
-    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=cfg.lr_decay_patience)
-    best, best_state, bad = math.inf, None, 0
-    if keep_initial:
-        model.eval()
-        with torch.no_grad():
-            best = float(torch.mean((model(**va) - va_y) ** 2)) * to_c2
-        best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-    history: list[dict] = []
-    t_start = time.monotonic()
-    batches = _batches(tr_y.shape[0], cfg.batch_size, gen, sample_weight)
-    eval_steps = max(1, eval_steps)
-    steps, epoch = 0, 0
-    while steps < max_steps:
-        epoch += 1
-        model.train()
-        tot, seen = 0.0, 0
-        for _ in range(min(eval_steps, max_steps - steps)):
-            idx = next(batches)
-            pred = model(**{k: v[idx] for k, v in tr.items()})
-            err2 = (pred - tr_y[idx]) ** 2
-            loss = err2.mean()
-            if cfg.short_horizon_weight:
-                loss = loss + cfg.short_horizon_weight * err2[:, : cfg.short_horizon_steps].mean()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            opt.step()
-            tot += float(loss.detach()) * len(idx)
-            seen += len(idx)
-            steps += 1
-        model.eval()
-        with torch.no_grad():
-            val = float(torch.mean((model(**va) - va_y) ** 2))
-        train_loss, val_loss = tot / seen * to_c2, val * to_c2
-        elapsed = time.monotonic() - t_start
-        history.append({"epoch": epoch, "steps": steps, "train_loss": train_loss, "val_loss": val_loss,
-                        "seconds": elapsed})
-        if progress is not None:
-            progress(epoch, train_loss, val_loss)
-        if not math.isfinite(val_loss):
-            log.warning("validation loss is not finite after step %d; stopping", steps)
-            break
-        sched.step(val_loss)
-        if val_loss < best * (1 - cfg.min_delta):
-            best, bad = val_loss, 0
-            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-        else:
-            bad += 1
-            if bad >= cfg.patience:
-                break
-        if elapsed > cfg.max_train_seconds:
-            log.info("wall-time budget %.0fs reached after step %d", cfg.max_train_seconds, steps)
-            break
-    if best_state is not None:
-        model.load_state_dict(best_state)
-    model.eval()
-    return history
 
 
 def recent_weights(t0: np.ndarray, frame: ReadingsFrame, end_row: int, days: float, share: float) -> np.ndarray | None:
