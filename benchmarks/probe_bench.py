@@ -8,7 +8,10 @@ Usage::
 
 For each climate it simulates the EnergyPlus summer (June 1 - Aug 31, the bridge's baseline on-off,
 occupancy seed 0), or reads ``--readings`` CSVs instead, keeps the first ``--days`` days, trains each
-kind with the default TrainConfig (one torch thread) and then runs the two checks ``--repeats`` times
+kind with the default TrainConfig (one torch thread; u searched up to the air system's cooling at full
+airflow, as the training worker sets it from a building: ``--airflow-max``, ``--supply-temp``,
+``--unoccupied-upper``, a new building's defaults; ``--recorded-bounds`` for the recorded cooling
+only) and then runs the two checks ``--repeats`` times
 on the trained model (asserting the same values each time: they are seeded). Prints a markdown table:
 the epoch loop's wall seconds and the checks' median wall seconds and share of it; the CPU seconds of
 the whole training (train_and_evaluate, one thread: its share is the one a loaded machine does not
@@ -20,6 +23,7 @@ the whole gate (with MMD and MAE).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import subprocess
@@ -35,7 +39,7 @@ from service.ml import metrics as M
 from service.ml import probes as P
 from service.ml.data import ReadingsFrame, load_readings_csv, make_windows
 from service.ml.gate import evaluate_gate
-from service.ml.train import TrainConfig, TrainedModel, prepare, train_and_evaluate
+from service.ml.train import TrainConfig, TrainedModel, actuator_cooling_w, prepare, train_and_evaluate
 
 PHYSICS = ("trv_plus_ch", "trv_minus_ch", "jacobian_min", "trv_probe_ch")
 
@@ -65,7 +69,8 @@ def time_checks(tm: TrainedModel, frame: ReadingsFrame, repeats: int) -> tuple[f
     seconds, cpu, values = [], [], None
     for _ in range(repeats):
         t0, c0 = time.monotonic(), time.process_time()
-        bounds = P.ProbeBounds.fit(prep.features, slice(0, prep.split.val_start), prep.scalers)
+        bounds = P.ProbeBounds.fit(prep.features, slice(0, prep.split.val_start), prep.scalers,
+                                   cfg.actuator_max_cooling_w)
         v = P.jacobian_search(tm.model, w, bounds, prep.scalers, cfg.seed, windows=cfg.jacobian_windows,
                               steps=cfg.jacobian_steps)
         v.update(P.trv_probe(m64, w, bounds, prep.scalers, cfg.seed, windows=cfg.probe_windows))
@@ -75,6 +80,11 @@ def time_checks(tm: TrainedModel, frame: ReadingsFrame, repeats: int) -> tuple[f
         values = v
     assert values is not None
     return statistics.median(seconds), statistics.median(cpu), values
+
+
+def prep_cooling_w(tm: TrainedModel) -> float:
+    """The largest cooling (W) the checks searched: the actuator's, or the recorded if more."""
+    return max(tm.scalers.max_cooling_w, tm.config.actuator_max_cooling_w or 0.0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -87,6 +97,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--save", help="write each trained model's checkpoint into this directory")
     ap.add_argument("--repeats", type=int, default=5, help="runs of the checks per trained model (median)")
     ap.add_argument("--json", help="write the rows as JSON here")
+    ap.add_argument("--airflow-max", type=float, default=0.16,
+                    help="the air system's largest airflow, m3/s (a new building's default; the bridge's house)")
+    ap.add_argument("--supply-temp", type=float, default=13.0, help="supply air temperature, degC")
+    ap.add_argument("--unoccupied-upper", type=float, default=32.0, help="the comfort band's unoccupied bound, degC")
+    ap.add_argument("--recorded-bounds", action="store_true",
+                    help="search u only within the recorded cooling (the checks before the actuator's bound)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
@@ -99,7 +115,12 @@ def main(argv: list[str] | None = None) -> int:
             frame = first_days(load_readings_csv(path), args.days)
             for kind, seed in ((k, s) for k in args.kinds for s in args.seeds):
                 c0 = time.process_time()
-                tm = train_and_evaluate(frame, kind, TrainConfig(seed=seed))
+                cfg = TrainConfig(seed=seed)
+                if not args.recorded_bounds:  # as the training worker sets it from the building
+                    cfg = dataclasses.replace(cfg, actuator_max_cooling_w=actuator_cooling_w(
+                        frame, cfg, airflow_max_m3s=args.airflow_max, supply_temp_c=args.supply_temp,
+                        upper_c=args.unoccupied_upper))
+                tm = train_and_evaluate(frame, kind, cfg)
                 train_cpu = time.process_time() - c0
                 if args.save:
                     Path(args.save).mkdir(parents=True, exist_ok=True)
@@ -121,6 +142,7 @@ def main(argv: list[str] | None = None) -> int:
                        "mae_c": round(m["mae_c"], 3),
                        "physics": "rejected" if any(f in PHYSICS for f in failed) else "passed",
                        "gate": "passed" if gate.passed else "rejected (" + ", ".join(failed) + ")"}
+                row["u_bound_w"] = round(prep_cooling_w(tm), 0)
                 rows.append(row)
                 print(json.dumps(row), file=sys.stderr, flush=True)
     cols = list(rows[0]) if rows else []

@@ -73,6 +73,16 @@ def airflow_for_power_m3s(
     )[0])
 
 
+def full_airflow_cooling_w(zone_temp_c, *, heat_capacity_j_m3k: float, airflow_max_m3s: float,
+                           supply_temp_c: float, upper_c: float) -> float:
+    """The air system's largest cooling power (W, >= 0): full airflow into a zone at ``upper_c`` or at
+    the warmest of ``zone_temp_c``, whichever is warmer. It bounds what a controller may command (the
+    control law's and the MPC's u_max) and where the gate's checks beyond the data may move u."""
+    t = np.asarray(zone_temp_c, dtype=float)
+    warmest = max(upper_c, float(np.nanmax(t))) if np.isfinite(t).any() else upper_c
+    return heat_capacity_j_m3k * airflow_max_m3s * max(warmest - supply_temp_c, 0.0)
+
+
 def estimate_air_heat_capacity(zone_temp_c, supply_airflow_m3s, hvac_power_w, *, supply_temp_c: float,
                                min_delta_c: float = 2.0) -> float | None:
     """Estimate rho * cp of the supply air (J/(m3 K)) from consecutive readings, or None if too few.

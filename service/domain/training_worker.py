@@ -42,6 +42,7 @@ from service.ml.data import NUMERIC_COLUMNS, DataError, ReadingsFrame, time_spli
 from service.ml.gate import GateThresholds, evaluate_gate
 from service.ml.metrics import CheckRecord, accuracy
 from service.ml.train import TrainConfig, TrainedModel, load_checkpoint, train_and_evaluate
+from service.ml.train import actuator_cooling_w as ml_actuator_cooling_w
 from service.storage.base import utcnow
 from service.storage.db import make_engine, make_sessionmaker
 from service.storage.models import Building, ModelVersion, Reading, TrainingRun
@@ -67,6 +68,14 @@ def train_config(settings: Settings) -> TrainConfig:
     if settings.training_max_seconds is not None:
         values["max_train_seconds"] = settings.training_max_seconds
     return TrainConfig.from_dict(values)
+
+
+def actuator_cooling_w(building: Building, frame: ReadingsFrame, cfg: TrainConfig) -> float:
+    """The building's air system at full airflow (train.actuator_cooling_w): where the gate's checks beyond
+    the data may move u, so a model is checked wherever a controller may command."""
+    return ml_actuator_cooling_w(frame, cfg, airflow_max_m3s=building.hvac_airflow_max_m3s,
+                                 supply_temp_c=building.hvac_supply_air_temp_c,
+                                 upper_c=building.comfort_unoccupied_upper_c)
 
 
 def policy_config(building: Building, settings: Settings) -> Any:
@@ -357,6 +366,8 @@ def _execute(sm: sessionmaker[Session], *, run_id: str, owner: str, settings: Se
     digest = data_digest(rows)
     data_start, data_end = rows[0].ts, rows[-1].ts
     cfg = train_config(settings)
+    if cfg.actuator_max_cooling_w is None:
+        cfg = dataclasses.replace(cfg, actuator_max_cooling_w=actuator_cooling_w(building, frame, cfg))
     champion: tuple[int, TrainedModel] | None = None
     champion_error: str | None = None
     if champion_bytes is not None:

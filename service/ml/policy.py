@@ -450,8 +450,9 @@ def fit_actuator(cfg: PolicyConfig, tm: TrainedModel, frame: ReadingsFrame) -> P
         k = k if k is not None else rules.DEFAULT_AIR_HEAT_CAPACITY_J_M3K
     u_max = cfg.u_max_w
     if u_max is None:
-        warmest = max(cfg.unoccupied_upper_c, float(np.nanmax(frame.zone_temp_c)) if len(frame) else 0.0)
-        u_max = max(tm.scalers.max_cooling_w, k * cfg.airflow_max_m3s * max(warmest - cfg.supply_temp_c, 0.0))
+        u_max = max(tm.scalers.max_cooling_w, rules.full_airflow_cooling_w(
+            frame.zone_temp_c, heat_capacity_j_m3k=k, airflow_max_m3s=cfg.airflow_max_m3s,
+            supply_temp_c=cfg.supply_temp_c, upper_c=cfg.unoccupied_upper_c))
     return dataclasses.replace(cfg, air_heat_capacity_j_m3k=float(k), u_max_w=float(u_max))
 
 

@@ -6,9 +6,12 @@ and wrong elsewhere inside the actuator's range (the unconstrained LSTM can be).
 These two checks look there, seeded, so a version's verdict is reproducible.
 
 Bounds (``ProbeBounds.fit``, from the training rows): u in
-[-max_cooling_w, max(0, largest training heating)] (scaled by the Scalers'
-constant); outdoor temperature, solar and occupancy each within their
-training minimum and maximum. The clock features and the measured history
+[-max cooling, max(0, largest training heating)] (scaled by the Scalers'
+constant), max cooling being the actuator's (full airflow into a zone at the
+comfort band's unoccupied bound, ``TrainConfig.actuator_max_cooling_w``) or
+the largest training cooling if that is more, so the search reaches powers
+the data never recorded but a controller may command; outdoor temperature,
+solar and occupancy each within their training minimum and maximum. The clock features and the measured history
 stay as recorded.
 
 ``jacobian_min`` (degC per kW): the most negative causal entry
@@ -89,12 +92,14 @@ class ProbeBounds:
     occ_hi: float
 
     @classmethod
-    def fit(cls, features: Features, rows: slice, sc: Scalers) -> ProbeBounds:
-        """Bounds from the training rows ``rows`` of ``features`` and the maximum cooling of ``sc``."""
+    def fit(cls, features: Features, rows: slice, sc: Scalers, actuator_max_cooling_w: float | None = None) -> ProbeBounds:
+        """Bounds from the training rows ``rows`` of ``features``; u down to the larger of the maximum
+        cooling of ``sc`` and the actuator's (W, when given)."""
         u = features.u[rows]
         ext = features.ext[rows, :2]
         occ = features.int_[rows, 0]
-        return cls(u_lo=-sc.u(sc.max_cooling_w), u_hi=max(0.0, float(np.max(u))) if u.size else 0.0,
+        cooling = max(sc.max_cooling_w, actuator_max_cooling_w or 0.0)
+        return cls(u_lo=-sc.u(cooling), u_hi=max(0.0, float(np.max(u))) if u.size else 0.0,
                    ext_lo=ext.min(axis=0), ext_hi=ext.max(axis=0), occ_lo=float(occ.min()), occ_hi=float(occ.max()))
 
 

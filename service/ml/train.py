@@ -40,6 +40,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from service.control import rules
 from service.ml import metrics as M
 from service.ml import probes as P
 from service.ml.data import (
@@ -114,6 +115,10 @@ class TrainConfig:
     test_fraction: float = 0.2  # last share of the days held out as test
     val_fraction: float = 0.15  # last share of the remaining days used for early stopping
     max_cooling_w: float | None = None  # |u| of maximum cooling for TRV; None = largest training cooling
+    # The air system's largest cooling power, W (rules.full_airflow_cooling_w; the training worker sets it
+    # from the building): the checks beyond the data move u up to it, or to the largest training cooling
+    # if that is more. None = the largest training cooling only.
+    actuator_max_cooling_w: float | None = None
     mmd_max_points: int = M.MMD_MAX_POINTS  # subsample size of P and Q
     # Checks beyond the recorded data (service.ml.probes): windows and steps of the dT/du search,
     # windows of the TRV probe. Sized to cost at most ~10 % of a default training (docs/benchmarks.md).
@@ -459,7 +464,7 @@ def evaluate(model: nn.Module, frame: ReadingsFrame, prep: Prepared, cfg: TrainC
     out["mmd"], _, _ = M.standardised_mmd(p, q, rng, cfg.mmd_max_points)
     out["n_test_windows"] = float(len(w))
     t0 = time.monotonic()
-    bounds = P.ProbeBounds.fit(prep.features, slice(0, prep.split.val_start), sc)
+    bounds = P.ProbeBounds.fit(prep.features, slice(0, prep.split.val_start), sc, cfg.actuator_max_cooling_w)
     out.update(P.jacobian_search(model, w, bounds, sc, cfg.seed, windows=cfg.jacobian_windows,
                                  steps=cfg.jacobian_steps))
     out.update(P.trv_probe(m64, w, bounds, sc, cfg.seed, windows=cfg.probe_windows))
@@ -483,6 +488,20 @@ def _data_window(frame: ReadingsFrame, split: Split, prep: Prepared) -> dict:
         "split_rows": split.to_dict(),
         "n_windows": {"train": len(prep.train_t0), "validation": len(prep.val_t0), "test": len(prep.test_t0)},
     }
+
+
+def actuator_cooling_w(frame: ReadingsFrame, cfg: TrainConfig, *, airflow_max_m3s: float, supply_temp_c: float,
+                       upper_c: float) -> float:
+    """An air system's largest cooling power, W (rules.full_airflow_cooling_w), rho * cp estimated from the
+    readings before the test days as the control law does (policy.fit_actuator): the value of
+    ``TrainConfig.actuator_max_cooling_w`` for a building with that air system and comfort bound."""
+    split = time_split(frame, cfg.test_fraction, cfg.val_fraction)
+    rows = slice(0, split.test_start)
+    k = rules.estimate_air_heat_capacity(frame.zone_temp_c[rows], frame.supply_airflow_m3s[rows],
+                                         frame.hvac_power_w[rows], supply_temp_c=supply_temp_c)
+    return rules.full_airflow_cooling_w(
+        frame.zone_temp_c, heat_capacity_j_m3k=k if k is not None else rules.DEFAULT_AIR_HEAT_CAPACITY_J_M3K,
+        airflow_max_m3s=airflow_max_m3s, supply_temp_c=supply_temp_c, upper_c=upper_c)
 
 
 def warm_start_from(init: TrainedModel | None, kind: str, cfg: TrainConfig) -> TrainedModel | None:

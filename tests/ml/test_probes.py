@@ -2,10 +2,13 @@
 
 ModNN (random weights, bounds far beyond the data) never shows a negative entry or a probe
 violation; an unconstrained LSTM and a hand-built model that is consistent wherever the data
-has samples and inverted in between are caught, while TRV on the recorded windows passes it.
+has samples and inverted in between, or beyond the recorded cooling within the actuator's, are
+caught, while TRV on the recorded windows passes them.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -117,6 +120,42 @@ def test_model_wrong_only_between_the_recorded_values_is_rejected(rc_frame):
     report = evaluate_gate(metrics, GateThresholds(mmd_max=10.0, mae_max_c=100.0))
     failed = [c.name for c in report.checks if not c.passed]
     assert not report.passed and failed == ["jacobian_min", "trv_probe_ch"]
+
+
+class InvertedBeyond(nn.Module):
+    """A hand-built model with the models' interface: as :class:`InvertedBetween` without the gap, but
+    phi(u) = u only down to ``-limit`` (the recorded range) and -2 limit - u beyond it, where more cooling
+    than the data ever saw warms the zone."""
+
+    def __init__(self, limit: float):
+        super().__init__()
+        self.limit = limit
+
+    def forward(self, hist_ext, hist_int, hist_temp, hist_u, fut_ext, fut_int, fut_u):
+        phi = torch.where(fut_u < -self.limit, -2 * self.limit - fut_u, fut_u)
+        t0 = hist_temp[:, -1:]
+        return t0 + torch.cumsum(0.01 * (fut_ext[..., 0] - t0) + 0.05 * phi, dim=1)
+
+
+def test_model_wrong_only_beyond_the_recorded_cooling_is_rejected_within_the_actuators_range(rc_frame):
+    cfg = small_cfg()
+    prep = prepare(rc_frame, cfg)
+    recorded_w = prep.scalers.max_cooling_w
+    model = InvertedBeyond(prep.scalers.u(recorded_w))
+    th = GateThresholds(mmd_max=10.0, mae_max_c=100.0)
+    # Bounded by the recorded cooling, nothing is wrong: the checks pass it ...
+    within = evaluate(model, rc_frame, prep, cfg)
+    assert within["trv_plus_ch"] == within["trv_minus_ch"] == 0.0
+    assert within["jacobian_min"] >= 0 and within["trv_probe_ch"] == 0.0 and evaluate_gate(within, th).passed
+    # ... up to an actuator that can cool 60 % more than the data recorded, both checks reject it.
+    actuator = evaluate(model, rc_frame, prep, dataclasses.replace(cfg, actuator_max_cooling_w=1.6 * recorded_w))
+    assert actuator["trv_plus_ch"] == actuator["trv_minus_ch"] == 0.0
+    assert actuator["jacobian_min"] < 0 and actuator["trv_probe_ch"] > 0
+    failed = [c.name for c in evaluate_gate(actuator, th).checks if not c.passed]
+    assert failed == ["jacobian_min", "trv_probe_ch"]
+    # An actuator weaker than the data's largest cooling does not narrow the search.
+    weaker = evaluate(model, rc_frame, prep, dataclasses.replace(cfg, actuator_max_cooling_w=0.5 * recorded_w))
+    assert weaker == {**within, "probe_seconds": weaker["probe_seconds"]}
 
 
 def test_trained_models_carry_the_checks(trained_modnn, trained_lstm):

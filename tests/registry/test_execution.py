@@ -17,9 +17,9 @@ from sqlalchemy.orm import Session
 
 from service.config import Settings
 from service.domain import registry, training
-from service.domain.training_worker import data_digest, execute, load_readings
+from service.domain.training_worker import actuator_cooling_w, data_digest, execute, frame_of, load_readings
 from service.ml.policy import load_policy
-from service.ml.train import load_checkpoint
+from service.ml.train import TrainConfig, load_checkpoint
 from service.storage.db import make_sessionmaker
 from service.storage.models import Building, ModelVersion, TrainingRun
 from tests.registry.conftest import ingest, new_building
@@ -84,6 +84,13 @@ def test_first_run_promotes_modnn_with_its_control_law_and_rejects_the_lstm(
     assert modnn.data_digest == data_digest(rows) == lstm.data_digest and len(modnn.data_digest) == 64
     assert (modnn.data_start, modnn.data_end) == (rows[0].ts, rows[-1].ts)
     assert modnn.config["max_epochs"] == 2 and modnn.config["model"]["hidden_size"] == 8
+    # The checks beyond the data searched up to the building's air system at full airflow.
+    frame = frame_of(rows, building.timezone)
+    actuator_w = actuator_cooling_w(building, frame, TrainConfig.from_dict(modnn.config))  # type: ignore[arg-type]
+    assert modnn.config["actuator_max_cooling_w"] == lstm.config["actuator_max_cooling_w"] == actuator_w
+    assert actuator_w == pytest.approx(1206 * building.hvac_airflow_max_m3s  # type: ignore[union-attr]
+                                       * (max(building.comfort_unoccupied_upper_c, frame.zone_temp_c.max())  # type: ignore[union-attr]
+                                          - building.hvac_supply_air_temp_c), rel=0.25)  # type: ignore[union-attr]
     assert len(modnn.history) == 2 and {"train_loss", "val_loss"} <= set(modnn.history[0])
 
     # The champion's row rebuilds its model and its control law; the cheap lookup agrees.
