@@ -35,7 +35,7 @@ import httpx
 
 from benchmarks.decision_bench import ADMIN, SERVER_ENV, _setup
 from benchmarks.ingest_bench import Server
-from simulator_bridge.service_client import ServiceClient
+from gateway.client import ServiceClient
 from simulator_bridge.weather import read_epw, resolve_weather
 
 ROUTES = {"readings": ("POST", "/v1/buildings/{building_id}/readings"),

@@ -15,18 +15,29 @@ import ipaddress
 import logging
 import math
 import socket
+import struct
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
-
-from simulator_bridge.bacnet_device import real_value
 
 from .config import BINARY_TYPES, Device, Point
 
 logger = logging.getLogger(__name__)
 
 DEFAULT_PORT = 47808
+
+
+def real_value(x: float) -> float:
+    """The shortest decimal a BACnet REAL (float32) came from (0.16 written as REAL applies as 0.16)."""
+    if not math.isfinite(x):
+        return x
+    packed = struct.pack("<f", x)
+    for digits in range(6, 10):
+        candidate = float(f"{x:.{digits}g}")
+        if struct.pack("<f", candidate) == packed:
+            return candidate
+    return x
 
 
 class PointError(Exception):

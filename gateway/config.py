@@ -298,11 +298,11 @@ def load(path: str | Path, environ: Mapping[str, str] | None = None) -> GatewayC
     if credentials_file is not None:
         if building_id is not None:
             raise ConfigError(f"{path}: service: give credentials or building_id, not both")
-        from simulator_bridge.provision import ProvisionError, load_credentials
+        from .credentials import CredentialsError, load_credentials
 
         try:
             creds = load_credentials(rel(credentials_file))
-        except ProvisionError as exc:
+        except CredentialsError as exc:
             raise ConfigError(f"{path}: service.credentials: {exc}") from None
         building_id, token = creds.building_id, creds.gateway_token
         url = url or creds.service_url

@@ -9,7 +9,7 @@ clock):
    point and the reason and not posted (the service takes whole readings only, and the gateway
    never makes a value up);
 2. the reading goes to the service; while the service is away it waits in the on-disk spool
-   (simulator_bridge.spool) and the backlog is sent oldest first, before the newer reading,
+   (gateway.spool) and the backlog is sent oldest first, before the newer reading,
    once the service answers (400/422: refused for good, logged and dropped);
 3. GET the decision for [t, t + 15 min) and write its commands at the configured priority.
    The decision's ``valid_until`` is a lease: when it has passed without a new decision, or the
@@ -36,11 +36,10 @@ from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
-from simulator_bridge.service_client import ServiceClient, ServiceError
-from simulator_bridge.spool import Spool
-
 from .bacnet import BacnetClient, PointError, Sample
+from .client import ServiceClient, ServiceError
 from .config import COMMAND_FIELDS, GatewayConfig, Point
+from .spool import Spool
 
 logger = logging.getLogger(__name__)
 

@@ -32,8 +32,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import math
-import struct
 import threading
 import time
 from collections import Counter
@@ -41,6 +39,8 @@ from collections.abc import Callable, Iterable
 from dataclasses import replace
 from datetime import datetime
 from typing import Any
+
+from gateway.bacnet import real_value
 
 from .building import MAX_AIRFLOW_M3S
 from .controllers import (
@@ -69,18 +69,6 @@ SETPOINT_OBJECT = ("analog-value", 1)
 CLOCK_OBJECT = ("characterstring-value", 1)
 ACK_OBJECT = ("characterstring-value", 2)
 HOLD_OBJECT = ("binary-value", 1)
-
-
-def real_value(x: float) -> float:
-    """The shortest decimal a BACnet REAL (float32) came from (0.16 written as REAL applies as 0.16)."""
-    if not math.isfinite(x):
-        return x
-    packed = struct.pack("<f", x)
-    for digits in range(6, 10):
-        candidate = float(f"{x:.{digits}g}")
-        if struct.pack("<f", candidate) == packed:
-            return candidate
-    return x
 
 
 def _prop_name(obj: Any, attr: Any) -> str:

@@ -402,7 +402,7 @@ def _replay_command(args: argparse.Namespace, spool: str) -> str:
 
 def _apply_credentials(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     """Fill --building-id/--token (and a missing --service-url) from the credentials file."""
-    from .provision import ProvisionError, load_credentials
+    from gateway.credentials import CredentialsError, load_credentials
 
     if getattr(args, "controller", "service") != "service":
         parser.error("--credentials goes with --controller service")
@@ -410,7 +410,7 @@ def _apply_credentials(parser: argparse.ArgumentParser, args: argparse.Namespace
         parser.error("--credentials replaces --building-id and --token: give one or the other")
     try:
         credentials = load_credentials(args.credentials)
-    except ProvisionError as exc:
+    except CredentialsError as exc:
         parser.error(str(exc))
     args.building_id, args.token = credentials.building_id, credentials.gateway_token
     args.service_url = args.service_url or credentials.service_url or None
@@ -420,7 +420,9 @@ def _provision(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int
     """`modnn-bridge provision`: create the building once, write (or reuse) the credentials file."""
     import os
 
-    from .provision import ProvisionError, etc_zone, provision
+    from gateway.credentials import CredentialsError
+
+    from .provision import etc_zone, provision
     from .weather import read_epw, resolve_weather
 
     admin_token = os.environ.get(args.admin_token_env, "")
@@ -449,7 +451,7 @@ def _provision(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int
             timeout_s=args.timeout,
             progress=say,
         )
-    except ProvisionError as exc:
+    except CredentialsError as exc:  # ProvisionError, or an existing file that is unusable
         say(str(exc))
         return 1
     creds = result.credentials
@@ -472,8 +474,10 @@ def _provision(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int
 
 def _replay(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     """`modnn-bridge replay`: deliver a spool's readings of one building; keep the rest."""
-    from .service_client import Backoff, ServiceClient, replay
-    from .spool import Spool
+    from gateway.client import Backoff, ServiceClient
+    from gateway.spool import Spool
+
+    from .service_client import replay
 
     if args.credentials is not None:
         _apply_credentials(parser, args)

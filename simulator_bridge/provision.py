@@ -18,13 +18,10 @@ first one stays, there is no delete endpoint). Only HTTP: the bridge never impor
 
 from __future__ import annotations
 
-import json
 import logging
-import os
-import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -32,68 +29,19 @@ from urllib.parse import quote
 
 import httpx
 
+from gateway.credentials import (  # noqa: F401  (re-exported: the file's format lives with the gateway)
+    CREDENTIALS_VERSION,
+    Credentials,
+    CredentialsError,
+    load_credentials,
+    save_credentials,
+)
+
 logger = logging.getLogger(__name__)
 
-CREDENTIALS_VERSION = 1
 
-
-class ProvisionError(Exception):
-    """Provisioning failed; the message says what to do."""
-
-
-@dataclass(frozen=True)
-class Credentials:
-    """What a gateway needs to talk to the service for one building (the file's content)."""
-
-    building_id: str
-    gateway_token: str
-    name: str = ""
-    timezone: str = ""
-    service_url: str = ""  # the URL provisioning used (a default for `run --credentials`)
-    created_at: str = ""  # ISO 8601, UTC, when the building was created
-    version: int = CREDENTIALS_VERSION
-
-
-def load_credentials(path: str | Path) -> Credentials:
-    """Read a credentials file; raise ProvisionError if it is missing or unusable."""
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ProvisionError(
-            f"credentials file {path} does not exist; run 'modnn-bridge provision' first"
-        ) from None
-    except (OSError, ValueError) as exc:
-        raise ProvisionError(
-            f"credentials file {path} is unreadable ({exc}); delete it to provision again"
-        ) from exc
-    if not isinstance(data, dict):
-        raise ProvisionError(f"credentials file {path} is not a JSON object; delete it to provision again")
-    missing = [k for k in ("building_id", "gateway_token") if not isinstance(data.get(k), str) or not data[k]]
-    if missing:
-        raise ProvisionError(
-            f"credentials file {path} lacks {', '.join(missing)}; delete it to provision again"
-        )
-    known = Credentials.__dataclass_fields__
-    return Credentials(**{k: v for k, v in data.items() if k in known})
-
-
-def save_credentials(path: str | Path, credentials: Credentials) -> None:
-    """Write the credentials atomically, readable by the owner only (0600)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".credentials-", dir=path.parent)
-    try:
-        os.fchmod(fd, 0o600)
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(asdict(credentials), f, indent=2)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+class ProvisionError(CredentialsError):
+    """Provisioning failed; the message says what to do (a CredentialsError: an existing file may be unusable)."""
 
 
 @dataclass(frozen=True)

@@ -99,7 +99,7 @@ class SimulationConfig:
 
     def resolved_spool_path(self) -> Path | None:
         """Return the file for unsent readings: `spool_path`, else `out_dir/unsent_readings.jsonl`, else None."""
-        from .spool import SPOOL_NAME
+        from gateway.spool import SPOOL_NAME
 
         if self.spool_path is not None:
             return Path(self.spool_path)

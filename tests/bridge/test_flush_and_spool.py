@@ -15,9 +15,9 @@ from pathlib import Path
 import httpx
 import pytest
 
+from gateway.spool import Spool, encode
 from simulator_bridge.controllers import BaselineController
 from simulator_bridge.service_client import Backoff, ServiceClient, ServiceController, replay
-from simulator_bridge.spool import Spool, encode
 
 TZ = timezone(timedelta(hours=-7))
 T0 = datetime(2017, 7, 1, 0, 15, tzinfo=TZ)

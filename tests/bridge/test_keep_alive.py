@@ -1,4 +1,4 @@
-"""The bridge's HTTP connection (service_client._KeepAlive) on a real socket: one connection reused,
+"""The bridge's HTTP connection (gateway.client._KeepAlive) on a real socket: one connection reused,
 a connection the server closed replaced without losing the request, and failures by kind."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from datetime import UTC, datetime
 
 import pytest
 
-from simulator_bridge.service_client import ServiceClient, ServiceError
+from gateway.client import ServiceClient, ServiceError
 from tests.bridge.fake_service import FakeService
 
 AT = datetime(2017, 7, 1, 12, 0, tzinfo=UTC)

@@ -21,7 +21,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from simulator_bridge.spool import Spool
+from gateway.spool import Spool
 from tests.conftest import ADMIN_TOKEN
 from tests.procs import REPO, ServeProcess, free_port, service_env
 

@@ -21,6 +21,7 @@ import pytest
 from simulator_bridge import cli
 from simulator_bridge.provision import (
     Credentials,
+    CredentialsError,
     ProvisionError,
     etc_zone,
     load_credentials,
@@ -148,7 +149,7 @@ def test_a_lost_file_creates_a_second_building_and_warns(tmp_path: Path) -> None
 def test_unusable_files_say_delete_it(tmp_path: Path, content: str, message: str) -> None:
     path = tmp_path / "c.json"
     path.write_text(content)
-    with pytest.raises(ProvisionError, match=f"{message}.*delete it to provision again"):
+    with pytest.raises(CredentialsError, match=f"{message}.*delete it to provision again"):
         load_credentials(path)
 
 

@@ -121,6 +121,12 @@ def test_the_gateway_never_imports_the_service() -> None:
             assert not [t for t in targets if t.startswith("service")], module  # HTTP only, like the bridge
 
 
+def test_the_gateway_never_imports_the_bridge() -> None:
+    for module, targets in _module_graph().items():
+        if module.startswith("gateway"):  # the bridge uses the gateway's client, never the reverse
+            assert not [t for t in targets if t.startswith("simulator_bridge")], module
+
+
 def test_every_path_of_the_layout_exists() -> None:
     text = DOC.read_text(encoding="utf-8")
     layout = text.split("## Layout", 1)[1].split("```", 2)[1]

@@ -2,7 +2,7 @@
 
 - two simulated days of the Denver house through BACnet store the same 192 readings as an HTTP
   bridge run (`--controller service`) driven by the same commands (no champion: the service's
-  fallback, which this gateway writes with on_fallback = "write"), applied at priority 10;
+  fallback, which this gateway writes with on_fallback = "write"): airflow and setpoint at priority 10;
 - the service stopped for 2 simulated hours (the device holds its simulation while the test
   stops and restarts `modnn serve`): the gateway relinquishes at the lease's end, the device's
   baseline controls, the spooled readings arrive in order afterwards, none lost;
@@ -14,6 +14,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import signal
 import sqlite3
 import subprocess
@@ -192,6 +193,13 @@ def test_two_days_through_bacnet_store_the_readings_of_the_http_bridge(tmp_path:
     assert [float(r["supply_airflow_command_m3s"]) for r in bacnet_steps] == [
         float(r["supply_airflow_command_m3s"]) for r in http_steps]
     assert any(float(r["supply_airflow_command_m3s"]) > 0 for r in bacnet_steps)  # it did cool
+    # The cooling setpoint too: the fallback's, written at the same priority (the device says which slot holds it).
+    setpoints = [re.fullmatch(rf"bacnet priority {PRIORITY}; setpoint (\S+) C at priority (\d+)", r["reason"])
+                 for r in bacnet_steps]
+    assert all(setpoints), [r["reason"] for r, m in zip(bacnet_steps, setpoints, strict=True) if not m][:3]
+    assert {int(m.group(2)) for m in setpoints if m} == {PRIORITY}
+    assert [float(r["setpoint_c"]) for r in bacnet_steps] == [float(r["setpoint_c"]) for r in http_steps]
+    assert [float(m.group(1)) for m in setpoints if m] == [float(r["setpoint_c"]) for r in http_steps]
     kpis = json.loads((tmp_path / "bacnet" / "out" / "kpis.json").read_text())
     assert kpis["bacnet"]["airflow_priority_counts"] == {f"priority-{PRIORITY}": 192}
     assert kpis["bacnet"]["step_timeouts"] == 0 and kpis["bacnet"]["acknowledged"] == 193

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
+from gateway.spool import Spool
 from simulator_bridge.bacnet_device import BacnetDevice
-from simulator_bridge.spool import Spool
 from tests.bridge.fake_service import Behaviour, FakeService, airflow_for
 
 from .harness import STEP, T0, GatewayThread, House, config, intervals, reading_for
@@ -179,7 +179,7 @@ class _StubLink:
         return 0
 
     def step(self, reading, at):
-        from simulator_bridge.service_client import ServiceError
+        from gateway.client import ServiceError
 
         body = self.bodies.get(at.isoformat())
         return "posted", body if body is not None else ServiceError("connect", "refused")

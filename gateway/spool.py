@@ -1,4 +1,4 @@
-"""The spool: readings the bridge could not deliver, kept on disk until a later run or a replay sends them.
+"""The spool: readings the gateway (or the bridge) could not deliver, kept on disk until a later run or a replay sends them.
 
 One JSON object a line, oldest first, each naming its building (the readings body of
 POST /v1/buildings/{id}/readings, one row a line):
