@@ -20,9 +20,8 @@ interval after the last reading is asked ``--requests`` times per client over
 keep-alive connections, and ``GET /healthz`` of the same server the same way:
 the ratio says what the decision costs beyond the HTTP stack. Latency is
 measured with the standard library's http.client on keep-alive connections
-(~0.1 ms of its own per request, /healthz 0.4-0.6 ms in all); the same
-requests through httpx follow (``httpx_*``: ~1 ms more per request, the
-client's own Python). Each decision
+(little of its own per request); the same requests through httpx follow
+(``httpx_*``: more per request, the client's own Python). Each decision
 is a real one: reads, champion lookup, policy inference, the stored record.
 Other processes share the machine: the 1-minute load average is recorded
 before each measurement (``load_avg_1m``), and the decisions answered by the
@@ -155,8 +154,8 @@ def _latencies(
 ) -> list[float]:
     """Latencies (ms) of ``requests`` GETs per client; the decisions' ``source`` go to ``sources`` if given.
 
-    ``client``: "lean", the standard library's http.client on a keep-alive connection (~0.1 ms of its
-    own per request: what the server's latency is measured with), or "httpx" (~1 ms of its own).
+    ``client``: "lean", the standard library's http.client on a keep-alive connection (little of its
+    own per request: what the server's latency is measured with), or "httpx" (more of its own).
     """
     host, port = base.removeprefix("http://").rsplit(":", 1)
     target = f"{path}?{urllib.parse.urlencode(params)}" if params else path

@@ -71,9 +71,9 @@ class Settings(BaseSettings):
     rate_limit_per_s: float = Field(default=500.0, ge=0)
     rate_limit_burst: int = Field(default=1000, gt=0)
 
-    # --- gate (used by the training/promotion issue) --------------------------------------
+    # --- gate (training and promotion) --------------------------------------------------
     # MMD (Gaussian kernel) upper bound: 0.12, service.ml.gate's calibration (docs/models.md, "The models
-    # and their metrics"); 0.1 rejected ModNN on 16 testbed days before its linear prior (0.118).
+    # and their metrics").
     gate_mmd_max: float = Field(default=0.12, gt=0)
     gate_mae_max_c: float = Field(default=1.0, gt=0)  # test MAE upper bound, degC
     gate_champion_margin_c: float = Field(default=0.1, ge=0)  # may be worse than the champion by this, degC
@@ -97,7 +97,7 @@ class Settings(BaseSettings):
     # the gate is expected to reject.
     training_kinds: Annotated[list[str], NoDecode] = Field(default_factory=lambda: list(MODEL_KINDS))
     training_timeout_s: float = Field(default=1800.0, gt=0)  # a run's child process is killed after this
-    # Keep the next run's child process started (its imports done, ~3-6 s of CPU) while the worker
+    # Keep the next run's child process started (its imports done, seconds of CPU) while the worker
     # waits: a run then starts at once, for an idle process's memory. For many runs in a row (the demo).
     training_prestart: bool = False
     training_max_epochs: int | None = Field(default=None, gt=0)  # TrainConfig.max_epochs; None = its default

@@ -230,8 +230,8 @@ def get_all(session: Session, *, limit: int = 100, offset: int = 0) -> Sequence[
     return session.scalars(stmt).all()
 
 
-# Built once with a bound parameter: every gateway request runs it (building the statement per
-# request was ~0.05 ms of SQLAlchemy construction).
+# Built once with a bound parameter: every gateway request runs it, and building the statement per
+# request is SQLAlchemy construction on the hot path.
 _BY_TOKEN_HASH = select(Building).where(Building.gateway_token_hash == bindparam("token_hash"))
 _ROW_BY_TOKEN_HASH = select(*Building.__table__.c).where(Building.gateway_token_hash == bindparam("token_hash"))
 
@@ -242,7 +242,7 @@ def get_by_gateway_token(session: Session, *, token: str, plain: bool = False) -
     No cache here: a token whose building row changed or went away is refused on the next request,
     not after a TTL (the decision keeps the rows it found, but checks each use in its one read:
     decisions.GatewayBuildings). ``plain``: the building's row (every column, read-only, attribute access
-    like a Building) through Core instead of an ORM object, four times cheaper, for the decision's hot
+    like a Building) through Core instead of an ORM object, several times cheaper, for the decision's hot
     path, which only reads it.
     """
     token_hash = hash_token(token)

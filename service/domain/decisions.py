@@ -874,7 +874,7 @@ _UPSERTS: dict[str, Any] = {}
 
 def _upsert_statement(dialect: str) -> Any:
     """The decision upsert with bound parameters, built once per dialect (building it per request with
-    ``.values(...)`` and ``excluded`` cost ~0.1 ms of SQLAlchemy construction per decision)."""
+    ``.values(...)`` and ``excluded`` is SQLAlchemy construction in every decision)."""
     stmt = _UPSERTS.get(dialect)
     if stmt is None:
         table = Decision.__table__

@@ -236,8 +236,8 @@ def _stored_points(
     rows below the same cutoff). So only timestamps won by this issue or a later one are looked at: a
     winner of this issue holds its values; where a later issue wins (this one posted late)
     forecast_points is read, one seek a timestamp. A new hourly issue finds none: one range of 96
-    winners, no row back. (Reading forecast_points' range read every overlapping issue's points,
-    ~2,300 for hourly day-ahead issues.)
+    winners, no row back. (forecast_points' range holds every overlapping issue's points, ~2,300
+    for hourly day-ahead issues.)
     """
     rows = _WINNING_FROM.rows(
         connection, {"building_id": building_id, "issued_at": issued_at, "lo": min(incoming), "hi": max(incoming)},
@@ -340,7 +340,7 @@ def get_forecast(
 
 # The winners of a range, with bound parameters ``building_id``, ``start`` (inclusive), ``end``
 # (exclusive): the one statement of it, here and in the decision's combined read
-# (service.domain.decisions). Built once (statement construction costs ~0.1 ms per request).
+# (service.domain.decisions). Built once (statement construction would run on every request).
 LATEST_WEATHER_WHERE = (
     ForecastLatest.building_id == bindparam("building_id"),
     ForecastLatest.ts >= bindparam("start"),

@@ -237,8 +237,8 @@ def _upsert(
             unchanged += 1
         else:
             updates.append((ts, *values))
-    # Driver-level bulk statements: SQLAlchemy's per-row parameter handling cost 5x the
-    # database work here (see service/storage/bulk.py).
+    # Driver-level bulk statements: SQLAlchemy's per-row parameter handling costs more than
+    # the database work here (see service/storage/bulk.py).
     bulk.insert_rows(
         connection,
         table,

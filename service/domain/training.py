@@ -133,8 +133,8 @@ def versions_of(session: Session, *, run_ids: Sequence[str]) -> dict[str, list[M
 
 
 # The building's first and latest reading: each its own min / max subquery, so each is one seek of the
-# primary key (``min(ts), max(ts)`` in one SELECT made SQLite read every reading of the building: 5.9 ms
-# for a summer's 8,832, on every readings POST).
+# primary key (``min(ts), max(ts)`` in one SELECT makes SQLite read every reading of the building, on
+# every readings POST).
 _BUILDING = bindparam("building_id")
 _FIRST_TS = select(func.min(Reading.ts)).where(Reading.building_id == _BUILDING).scalar_subquery()
 _LATEST_TS = select(func.max(Reading.ts)).where(Reading.building_id == _BUILDING).scalar_subquery()

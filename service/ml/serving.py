@@ -201,8 +201,8 @@ def _gru_steps(x, h0, w_ih_t, b_ih, w_hh_t):
     (outputs (B, T, h), last hidden (B, h)). The input projection of all steps first, then one
     ``_gru_step`` per step: the same equations as the numpy loop, with the r and z pre-activations already
     halved (a): ``sigmoid(2 a) = 1 / (1 + exp(-2 a))``, and ``tanh(y) = sign(y) (1 - e) / (1 + e)`` with
-    ``e = exp(-2 |y|)`` (never overflows): one libm exp (~8 ns) per gate instead of a libm tanh (~23 ns;
-    numba calls the scalar one, numpy a SIMD one). Differs from the numpy loop by summation order and
+    ``e = exp(-2 |y|)`` (never overflows): one libm exp per gate instead of a dearer libm tanh
+    (numba calls the scalar one, numpy a SIMD one). Differs from the numpy loop by summation order and
     libm rounding only: ~1e-15 (tests/decisions/test_serving.py: 1e-12).
     """
     bsz, steps, n_in = x.shape
@@ -351,7 +351,7 @@ class NumpyGRU:
         """``__call__`` as a numpy loop (the fallback without numba, and the kernel's oracle in the tests)."""
         b, steps, _ = x.shape
         hh, h2 = self.h, 2 * self.h
-        if b == 1:  # a decision: 1-D rows are ~15 % cheaper per step than (1, n) ones
+        if b == 1:  # a decision: 1-D rows are cheaper per step than (1, n) ones
             gi = x[0] @ self.w_ih_t + self.b_ih  # (T, 3h)
             hb = np.ones(hh + 1)
             hb[:hh] = 0.0 if h0 is None else h0[0]
@@ -781,7 +781,7 @@ class ServingPlanner:
         self.net_dtype = next(net.parameters()).dtype  # the reference runs the net in its own dtype (float32)
         self.net = _frozen(net, self.net_dtype)
         # The network as float64 numpy from its weights (NumpyMLP) when it is the plain MLP PolicyNet is:
-        # three products and three ufuncs against ~0.4 ms of torch module calls at batch 1.
+        # three products and three ufuncs instead of torch module calls, whose dispatch dominates at batch 1.
         self.fraction = NumpyMLP.of(self.net) or torch_fraction(self.net)
         self.model: FastModNN | _Reference
         self.fast = isinstance(tm.model, ModNN)

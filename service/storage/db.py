@@ -45,7 +45,7 @@ def _configure_postgres(engine: Engine) -> None:
     # A replica survives a Postgres restart (or pg_terminate_backend) without serving one error per
     # pooled connection: a connection the server has closed is replaced at checkout. The server says
     # so on the socket (a FATAL message, then EOF), so the checkout looks there first, without a round
-    # trip (a ~1 us poll), and pings only a connection with something unread (SQLAlchemy's
+    # trip (a non-blocking poll), and pings only a connection with something unread (SQLAlchemy's
     # pool_pre_ping pings every checkout: a round trip on every decision's session; MySQL's Go
     # driver checks connections the same way).
     @event.listens_for(engine, "checkout")

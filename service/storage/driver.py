@@ -127,7 +127,7 @@ def execute(connection: Connection, sql: str, parameters: Any, *, many: bool = F
     ``parameters`` one set, or with ``many`` a sequence of sets (``executemany``); return the rowcount.
 
     The bulk writes' execution (service.storage.bulk): what ``exec_driver_sql`` does, the engine's cursor
-    events and SQLAlchemy's errors included, without its execution context (~0.1 ms a statement).
+    events and SQLAlchemy's errors included, without its execution context (Python on every statement).
     """
     rowcount, _, _ = _run(connection, sql, parameters, many=many)
     return rowcount

@@ -146,8 +146,8 @@ _DECIDERS_LOCK = threading.Lock()
 
 
 def _deciders() -> concurrent.futures.ThreadPoolExecutor:
-    """The decisions' own threads: a hand-over through asyncio's executor costs ~0.1 ms less than
-    anyio's thread pool (its capacity limiter and cancel scopes), and decisions do not queue behind
+    """The decisions' own threads: a hand-over through asyncio's executor is cheaper than
+    anyio's thread pool (no capacity limiter or cancel scopes), and decisions do not queue behind
     the other routes' work. As many threads as anyio's default pool; MODNN_DECISION_CONCURRENCY bounds
     how many decide at once (serve_decision)."""
     global _DECIDERS
@@ -262,8 +262,8 @@ def decision_json(result: decisions.DecisionResult) -> bytes:
     """The ``DecisionPublic`` JSON of a decision, without building and validating the pydantic model.
 
     The same bytes as ``DecisionPublic(...).model_dump_json()`` (pydantic's serializer: datetimes as
-    ``...Z``, a non-finite float as null; tests/decisions/test_decision_api.py compares them): the
-    model build, validation and FastAPI's response serialisation cost ~1 ms of a decision.
+    ``...Z``, a non-finite float as null; tests/decisions/test_decision_api.py compares them): built
+    without the model build, validation and FastAPI's response serialisation, a share of a decision's time.
     """
     return to_json(
         {
