@@ -80,8 +80,8 @@ class ServiceClient:
     """One building's gateway endpoints over one keep-alive connection.
 
     By default the requests go through the standard library's http.client (``_KeepAlive``) with
-    prebuilt targets and headers: httpx's client, URL parsing and h11 cost the bridge about 3 ms
-    of CPU a closed-loop step (three requests), against well under 1 ms this way. With a
+    prebuilt targets and headers, a fraction of the CPU of httpx's client, URL parsing and h11 on
+    every request of an interval (docs/benchmarks.md). With a
     ``transport`` (the tests' ``httpx.MockTransport``) requests go to it as httpx requests instead.
     """
 

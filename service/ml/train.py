@@ -83,10 +83,8 @@ class TrainConfig:
     # The fine-tune's budget in optimiser steps (batches of batch_size windows drawn over all the
     # training days), so a retrain costs the same whatever the days so far; validation every
     # fine_tune_eval_steps steps, the best kept (the champion's weights included). None (the default):
-    # fine_tune_epochs passes over all the training windows instead, 50-210 steps over a summer's
-    # retrains. A fixed 120 was as accurate on Denver but behind the epochs on Chicago's late versions
-    # and, early in a summer, more steps than the epochs (a demo's retrains took longer); 60 fell
-    # further behind: docs/benchmarks.md, "A retrain's cost by steps".
+    # fine_tune_epochs passes over all the training windows instead (why: docs/benchmarks.md, "A
+    # retrain's cost by steps").
     fine_tune_steps: int | None = None
     fine_tune_eval_steps: int = 10
     # Share of each fine-tune batch drawn from the windows of the newest fine_tune_recent_days training
