@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import datetime as dt
+import gc
 import logging
 import math
 import threading
@@ -424,6 +425,19 @@ def warm_up_serving() -> None:
         serving.warm_up()
     except Exception:  # the load itself will say what is wrong, per champion
         logger.warning("serving warm-up failed", exc_info=True)
+    # Once per process: the ~300k objects of torch, numba and the app, alive as long as it is, out of the
+    # collector's reach, so a full collection scans only what came after (8 ms instead of 100-400 ms on
+    # a loaded 2-core machine, a pause of whichever thread triggers it; a champion's load triggers one).
+    global _FROZEN
+    with _FREEZE_LOCK:
+        if not _FROZEN:
+            gc.collect()
+            gc.freeze()
+            _FROZEN = True
+
+
+_FREEZE_LOCK = threading.Lock()
+_FROZEN = False
 
 
 class ChampionRefresher:
@@ -992,11 +1006,13 @@ def make_controller(policy: Any, *, version: int, planner: Any = None) -> Contro
 def make_champion_cache(sessionmaker: Callable[[], Session], *, max_entries: int = 64) -> ChampionCache:
     """Create the process's champion cache backed by the registry's tables (loads use their own session).
 
-    ``max_entries``: loaded champions kept (MODNN_CHAMPION_CACHE_SIZE).
+    ``max_entries``: loaded champions kept (MODNN_CHAMPION_CACHE_SIZE). The decision that starts a load
+    does not wait for it: a real load (the planner and its checks against the reference) takes 0.1-0.5 s,
+    so a wait would only delay that decision's ``model_loading`` fallback.
     """
 
     def loader(model_version_id: int) -> Controller:
         with sessionmaker() as session:
             return load_controller(session, model_version_id)
 
-    return ChampionCache(lookup=champion_ref, loader=loader, max_entries=max_entries)
+    return ChampionCache(lookup=champion_ref, loader=loader, max_entries=max_entries, first_wait_s=0.0)

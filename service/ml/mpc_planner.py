@@ -65,7 +65,12 @@ class MpcPlanner:
         self.gain_c_per_w = np.maximum(gains[0], 0.0)
         self.recurrence = mpc.recurrence(self.gain_c_per_w)
         self.horizon_steps = f
-        self._solvers = threading.local()  # one LpSolver per decision thread (HiGHS is not thread-safe)
+        # Idle LP solvers, the last used on top: a decision takes one (HiGHS is not thread-safe) and gives
+        # it back, so the next one, in whichever thread, starts from the previous optimal basis. One per
+        # thread instead made every decision thread's first solve cold (20-40 ms against 3 ms warm on a
+        # loaded 2-core machine), the first few decisions after a champion's load among them.
+        self._idle: list[mpc.LpSolver] = []
+        self._idle_lock = threading.Lock()
 
     def free_response(self, history: ReadingsFrame, *, outdoor_temp_c, solar_w_m2, occupancy) -> np.ndarray:
         """(K,) predicted zone temperature (degC) with the HVAC off after the last row of ``history``."""
@@ -95,10 +100,14 @@ class MpcPlanner:
 
     def plan(self, history: ReadingsFrame, *, weights: mpc.MpcWeights, **problem_kw) -> mpc.MpcPlan:
         """Solve the decision's LP (:meth:`problem`'s arguments) with the operator's ``weights``."""
-        solver = getattr(self._solvers, "lp", None)
-        if solver is None:
-            solver = self._solvers.lp = mpc.LpSolver()
-        return solver.solve(self.problem(history, **problem_kw), weights)
+        problem = self.problem(history, **problem_kw)
+        with self._idle_lock:
+            solver = self._idle.pop() if self._idle else mpc.LpSolver()
+        try:
+            return solver.solve(problem, weights)
+        finally:
+            with self._idle_lock:
+                self._idle.append(solver)
 
 
 def optimality_gap(tp: TrainedPolicy, frame: ReadingsFrame, weights: mpc.MpcWeights, *, stride: int = 8,

@@ -18,6 +18,7 @@ def test_the_champion_cache_keeps_modnn_champion_cache_size_controllers(settings
         return Controller(version=1, history_steps=48, horizon_steps=96, plan=lambda _i: None)
 
     cache._loader = loader
+    cache._first_wait_s = 1.0  # the app's cache does not wait for a load; this instant one is waited for
     for b in ("b1", "b2", "b1", "b3", "b1", "b2"):  # b2 is the least recently used when b3 arrives
         controller, why = cache.champion(None, b)
         assert controller is not None, why

@@ -11,8 +11,9 @@ Three runs, all on SQLite (the handlers are the same on Postgres, and the backen
    (POST /v1/buildings -> the building's operations, training runs -> their versions, GET .../models ->
    each version's operations; service/api/openapi.py) from one call to the next; every operation must
    be reached through them.
-3. ``schemathesis run`` (the CLI) with 4 workers against a real ``modnn serve``: examples, fuzzing and
-   stateful phases; no failure, and no warning that the schema mis-states what validation accepts.
+3. ``schemathesis run`` (the CLI) with 4 workers against a real ``modnn serve``, as the admin and as a
+   gateway (every operation: the admin's answer the gateway 403): examples, fuzzing and stateful
+   phases; no failure, and no warning that the schema mis-states what validation accepts.
 
 Every response, in every run: no 5xx, a status the schema documents, the declared content type, and a
 body that matches the documented schema. The real building has the RC fake's ten days of readings and
@@ -336,7 +337,10 @@ def served(tmp_path: Path, trained: Trained, rc_records: list[dict[str, Any]]) -
 AST_RACE = "AST constructor recursion depth mismatch"
 
 
-def test_schemathesis_cli_with_four_workers_finds_nothing(served: dict[str, Any], tmp_path: Path) -> None:
+@pytest.mark.parametrize("caller", ["admin", "gateway"])
+def test_schemathesis_cli_with_four_workers_finds_nothing(caller: str, served: dict[str, Any], tmp_path: Path) -> None:
+    # As the gateway, every operation too: the admin's answer it 403 (documented), its own ones run for real.
+    authorization = f"Bearer {ADMIN_TOKEN}" if caller == "admin" else served["gateway"]["Authorization"]
     config = tmp_path / "schemathesis.toml"
     # The seeded building and its run for every operation that takes them (a model version stays generated,
     # or comes from a link), and the document's links only (as above).
@@ -348,7 +352,7 @@ def test_schemathesis_cli_with_four_workers_finds_nothing(served: dict[str, Any]
         "run", f"{served['base']}/openapi.json", "--workers", "4", "--phases", "examples,fuzzing,stateful",
         "--max-examples", str(CLI_EXAMPLES), "--seed", "20", "--suppress-health-check", "all",
         "--checks", ",".join(check.__name__ for check in CHECKS), "--request-timeout", "30",
-        "--generation-database", "none", "-H", f"Authorization: Bearer {ADMIN_TOKEN}",
+        "--generation-database", "none", "-H", f"Authorization: {authorization}",
         "--report", "json", "--report-json-path", str(report),
     ]
     env = {**os.environ, "PYTHONPATH": str(REPO), "SCHEMATHESIS_HOOKS": "tests.reliability.fuzz_hooks"}
@@ -358,11 +362,14 @@ def test_schemathesis_cli_with_four_workers_finds_nothing(served: dict[str, Any]
     outcome = json.loads(report.read_text())
     warnings = {kind: names for kind, names in outcome["warnings"].items() if names}
     block = re.search(r"=+ WARNINGS =+\n(.*?)\n=+ ", output, re.DOTALL)
-    print(f"schemathesis: {outcome['test_cases']}, operations {outcome['operations']}, warnings {warnings}\n"
+    print(f"schemathesis as {caller}: {outcome['test_cases']}, operations {outcome['operations']}, warnings {warnings}\n"
           f"{block.group(1) if block else ''}")  # shown with -s, or on failure
     assert outcome["failures"] == [], output[-6000:]
     errors = sum(e["count"] for e in outcome["errors"])
     assert errors <= output.count(AST_RACE), output[-6000:]  # no error but the race above
     assert outcome["complete"] and outcome["test_cases"]["generated"] > 0
     assert "validation_mismatch" not in warnings, output[-6000:]
+    # Only 401/403 answers: never one of the caller's own operations (the admin has none of those).
+    own = {f"{m} {p}" for m, p in OPERATIONS} if caller == "admin" else {f"{m} {p}" for m, p in GATEWAY_OPERATIONS}
+    assert not set(warnings.get("missing_auth", [])) & own, warnings
     assert "internal_error" not in served["log"](), served["log"]()[-4000:]

@@ -191,9 +191,9 @@ def test_corrupt_champion_artifact_is_detected_on_load_and_decisions_fall_back(
             assert body["source"] == "fallback" and 0.0 <= body["supply_airflow_m3s"] <= 0.16, body
             return body
 
-        # While the load runs (in the background; the first decision waits for it 30 ms at most, and the
-        # start-up warm-up may still hold the CPU) decisions answer model_loading; then the failed load's
-        # reason, remembered, for every decision.
+        # While the load runs (in the background, which no decision waits for; the start-up warm-up may
+        # still hold the CPU) decisions answer model_loading; then the failed load's reason, remembered,
+        # for every decision.
         deadline = time.monotonic() + 30.0
         body = decide()
         while body["reason"].startswith("model_loading") and time.monotonic() < deadline:
