@@ -1,22 +1,32 @@
 """Eight clients against one real ``modnn serve`` (its in-process scheduler and training worker), on
-each backend, for ``MODNN_CONCURRENCY_S`` seconds (default 60).
+each backend, for ``MODNN_CONCURRENCY_S`` seconds (default 60), longer (at most 2.5 times) until
+two training runs have committed under the load.
 
 The clients mix what a deployment sees at once: gateways posting readings (new intervals, and
 re-posts of batches already sent) and forecasts and asking for decisions, an admin rotating a
 gateway token, queueing training runs, promoting and rolling back versions, and reading the
-registry. Training runs commit their versions in the middle of it (tiny training, an open gate).
+registry. Training runs commit their versions in the middle of it: tiny training, an open gate,
+and the data trigger on (first training after the house's 10 days, then every day of new
+readings; the clients post weeks of them), so a run is queued again as soon as the previous one
+finishes. The first run (v1) finishes before the clients start, so there is a champion to switch
+from once the next run commits. A sampler thread reads the champions and active runs every 0.25 s.
 
 Expected (docs/reliability.md, "Concurrency"):
 
 - no 5xx at all (409 for a second active run, a promotion of the champion, a rollback with nothing
   to roll back to are answers, not failures);
 - every reading a 200 accepted is stored exactly once;
-- the registry's invariants: at most one champion and one active run per building; every version a
-  run created is in the registry, and the audit log holds every promotion and rollback answered 200.
+- the registry's invariants: at most one champion and one active run per building (at the end and
+  in every sample); every version a run created is in the registry, and the audit log holds every
+  promotion and rollback answered 200;
+- the load did what it claims: at least one run succeeded inside the load window (its
+  ``finished_at`` between the clients' start and stop), and at least ``MIN_SWITCHES`` promotions
+  and ``MIN_SWITCHES`` rollbacks answered 200.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import random
 import threading
@@ -40,6 +50,12 @@ from tests.scale.test_replicas import _create_building, _records, deployment_env
 ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
 DURATION_S = float(os.environ.get("MODNN_CONCURRENCY_S", "60"))
 CLIENTS = 8
+# Measured on 2 cores (docs/reliability.md, "Concurrency"): well above this on both backends.
+MIN_SWITCHES = 3
+# Past DURATION_S the clients go on (up to MAX_DURATION_S) until WANT_RUNS runs committed under
+# them: a run takes ~40 s under this load on 2 busy cores, and a slower machine still gets its runs.
+WANT_RUNS = 2
+MAX_DURATION_S = 2.5 * DURATION_S
 
 
 class Load:
@@ -57,6 +73,40 @@ class Load:
         if r.status_code >= 500:
             self.server_errors.append(f"{op} {r.status_code} {r.text[:300]}")
         return r
+
+
+class RegistrySampler(threading.Thread):
+    """Counts every building's champions and active runs every 0.25 s (keeps the samples above one),
+    and the runs that succeeded since ``since`` (naive UTC)."""
+
+    def __init__(self, url: str, since: datetime) -> None:
+        super().__init__(daemon=True)
+        self.engine = create_engine(url)
+        self.since = since
+        self.stop_event = threading.Event()
+        self.samples = 0
+        self.committed = 0
+        self.violations: list[tuple[str, str, int]] = []
+
+    def run(self) -> None:
+        with self.engine.connect() as conn:
+            while not self.stop_event.is_set():
+                champions = conn.execute(select(ModelVersion.building_id, func.count()).where(
+                    ModelVersion.status == "champion").group_by(ModelVersion.building_id)).all()
+                active = conn.execute(select(TrainingRun.building_id, func.count()).where(
+                    TrainingRun.status.in_(["queued", "running"])).group_by(TrainingRun.building_id)).all()
+                finished = conn.execute(select(TrainingRun.finished_at).where(TrainingRun.status == "succeeded")).all()
+                conn.rollback()  # a fresh snapshot next time
+                self.committed = sum(_utc(f) >= self.since for (f,) in finished)
+                self.violations += [("champions", b, n) for b, n in champions if n > 1]
+                self.violations += [("active runs", b, n) for b, n in active if n > 1]
+                self.samples += 1
+                self.stop_event.wait(0.25)
+
+    def stop(self) -> None:
+        self.stop_event.set()
+        self.join(10)
+        self.engine.dispose()
 
 
 def _client_loop(base: str, k: int, house: dict[str, Any], spare: dict[str, Any], load: Load, stop: threading.Event) -> None:
@@ -128,35 +178,77 @@ def database(request: Any, tmp_path: Path, _postgres_checked: Callable[[], None]
             remove(url)
 
 
+def _create_house(http: httpx.Client, records: list[dict[str, Any]]) -> dict[str, Any]:
+    """The loaded building: its 10 days of readings fire the data trigger (the first run)."""
+    r = http.post("/v1/buildings", json={"name": "concurrency house", "timezone": "Etc/GMT+7"}, headers=ADMIN)
+    assert r.status_code == 201, r.text
+    b = r.json()
+    gw = {"Authorization": f"Bearer {b['gateway_token']}"}
+    posted = http.post(f"/v1/buildings/{b['id']}/readings", json={"readings": records}, headers=gw)
+    assert posted.status_code == 200, posted.text
+    run = posted.json()["training_run"]
+    assert run is not None, posted.json()  # data-triggered
+    return {"id": b["id"], "headers": gw, "at": records[-1]["timestamp"], "first_run": run["id"]}
+
+
+def _wait_run(http: httpx.Client, run_id: str, timeout_s: float = 120.0) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        run = http.get(f"/v1/training-runs/{run_id}", headers=ADMIN).json()
+        if run["status"] in ("succeeded", "failed"):
+            return dict(run)
+        time.sleep(0.2)
+    raise AssertionError(f"run {run_id} not finished in {timeout_s} s: {run}")
+
+
 def test_eight_clients_and_training_get_no_5xx_and_lose_nothing(database: str, tmp_path: Path) -> None:
     url = database
     backend = url.split(":", 1)[0]
     env = deployment_env(url)
     env["MODNN_SCHEDULER_IN_PROCESS"] = "true"  # the embedded default: the worker commits inside serve
     env["MODNN_DECISION_BUDGET_MS"] = "500"
+    # The data trigger on: a first run at the house's 10 days, then one per day of new readings,
+    # i.e. back to back while the clients post.
+    env["MODNN_FIRST_TRAINING_DAYS"] = "10"
+    env["MODNN_RETRAIN_EVERY_DAYS"] = "1"
+    env["MODNN_MODEL_KEEP_ARTIFACTS"] = "0"  # every version stays promotable
+    # Tinier than TINY_TRAINING (1 epoch, sparser windows, fewer probe windows), and the next run's
+    # child started ahead (its imports done): runs of seconds, several during the load on 2 cores.
+    training = {"train_stride": 8, "val_stride": 16, "test_stride": 8, "test_fraction": 0.1, "mmd_max_points": 300,
+                "jacobian_windows": 2, "jacobian_steps": 4, "probe_windows": 8,
+                "model": {"hidden_size": 8, "latent_size": 4, "lstm_hidden_size": 8}}
+    env.update(MODNN_TRAINING_PRESTART="true", MODNN_TRAINING_MAX_EPOCHS="1", MODNN_TRAINING_MAX_SECONDS="3",
+               MODNN_TRAINING_CONFIG=json.dumps(training), MODNN_POLICY_MAX_EPOCHS="1",
+               MODNN_POLICY_MAX_SECONDS="2", MODNN_POLICY_CONFIG=json.dumps({"hidden_size": 16, "n_augment": 0,
+                                                                             "stride": 16, "eval_days": 1}))
     load, stop = Load(), threading.Event()
-    with ServeProcess(env, tmp_path / "serve.log", extra_args=["--no-migrate"], ready_path="/readyz") as api:
+    with ServeProcess(env, tmp_path / "serve.log", extra_args=["--no-migrate"], ready_path="/readyz",
+                      log_level="info") as api:
         with httpx.Client(base_url=api.base, timeout=60.0) as http:
-            house = _create_building(http, "concurrency house", _records(seed=7))
-            spare = _create_building(http, "spare house", _records(seed=8)[:96])
-            first = http.post(f"/v1/buildings/{house['id']}/training-runs", json={"kinds": ["modnn"]}, headers=ADMIN)
-            assert first.status_code == 202, first.text  # commits its versions while the clients run
+            spare = _create_building(http, "spare house", _records(seed=8)[:96])  # 1 day: no trigger
+            house = _create_house(http, _records(seed=7))
+            first = _wait_run(http, house["first_run"])  # v1 before the load: a champion to switch from
+            assert first["status"] == "succeeded", first
+        time.sleep(5.0)  # the next run's prestarted child through its imports (~3 s idle)
         threads = [threading.Thread(target=_client_loop, args=(api.base, k, house, spare, load, stop), daemon=True)
                    for k in range(CLIENTS)]
+        load_start = datetime.now(UTC).replace(tzinfo=None)
+        sampler = RegistrySampler(url, since=load_start)
         started = time.monotonic()
+        sampler.start()
         for t in threads:
             t.start()
-        time.sleep(DURATION_S)
+        while (time.monotonic() - started < DURATION_S
+               or (sampler.committed < WANT_RUNS and time.monotonic() - started < MAX_DURATION_S)):
+            time.sleep(0.25)
         stop.set()
         for t in threads:
             t.join(120)
         elapsed = time.monotonic() - started
+        load_end = datetime.now(UTC).replace(tzinfo=None)
+        sampler.stop()
         log = api.log()
     summary = {f"{op} {status}": n for (op, status), n in sorted(load.statuses.items())}
-    print(f"\n{backend}: {sum(load.statuses.values())} requests in {elapsed:.0f} s: {summary}")
-    assert not load.server_errors, (load.server_errors[:10], log[-3000:])
-    assert "Traceback" not in log, log[-5000:]
-    assert load.statuses[("readings", 200)] > 0 and load.statuses[("decision", 200)] > 0, summary
 
     engine = create_engine(url)
     try:
@@ -167,17 +259,31 @@ def test_eight_clients_and_training_get_no_5xx_and_lose_nothing(database: str, t
             active = conn.execute(select(TrainingRun.building_id, func.count()).where(
                 TrainingRun.status.in_(["queued", "running"])).group_by(TrainingRun.building_id)).all()
             versions = {v for (v,) in conn.execute(select(ModelVersion.version).where(ModelVersion.building_id == house["id"]))}
-            made = {v for (r,) in conn.execute(select(TrainingRun.result).where(
-                TrainingRun.building_id == house["id"], TrainingRun.status == "succeeded")) for v in (r or {}).get("versions", [])}
+            runs = conn.execute(select(TrainingRun.status, TrainingRun.trigger, TrainingRun.finished_at,
+                                       TrainingRun.result).where(TrainingRun.building_id == house["id"])).all()
             audit = Counter(a for (a,) in conn.execute(select(ModelAuditEntry.action).where(
                 ModelAuditEntry.building_id == house["id"])))
     finally:
         engine.dispose()
+    succeeded = [r for r in runs if r.status == "succeeded"]
+    made = {v for r in succeeded for v in (r.result or {}).get("versions", [])}
+    in_window = [r for r in succeeded if r.finished_at is not None and load_start <= _utc(r.finished_at) <= load_end]
+    print(f"\n{backend}: {sum(load.statuses.values())} requests in {elapsed:.0f} s: {summary}; "
+          f"runs {Counter((r.trigger, r.status) for r in runs)}, {len(in_window)} succeeded during the load; "
+          f"versions {len(versions)}; promotions/rollbacks 200: {load.promoted}/{load.rolled_back}; "
+          f"{sampler.samples} samples")
+    assert not load.server_errors, (load.server_errors[:10], log[-3000:])
+    assert "Traceback" not in log, log[-5000:]
+    assert load.statuses[("readings", 200)] > 0 and load.statuses[("decision", 200)] > 0, summary
+
     accepted = {_utc(datetime.fromisoformat(t)) for t in load.accepted}
     assert max(stored.values()) == 1  # once each
     missing = [t for t in accepted if t not in stored]
     assert not missing, missing[:5]
     assert all(n == 1 for _, n in champions), champions
     assert all(n == 1 for _, n in active), active
+    assert sampler.samples > 0 and not sampler.violations, sampler.violations[:10]
     assert made and made <= versions, (made, versions)
+    assert in_window, (runs, load_start, load_end, log[-3000:])
+    assert load.promoted >= MIN_SWITCHES and load.rolled_back >= MIN_SWITCHES, (load.promoted, load.rolled_back, summary)
     assert audit["promote"] >= load.promoted and audit["rollback"] >= load.rolled_back, (audit, load.promoted)
