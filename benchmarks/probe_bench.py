@@ -101,6 +101,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="the air system's largest airflow, m3/s (a new building's default; the bridge's house)")
     ap.add_argument("--supply-temp", type=float, default=13.0, help="supply air temperature, degC")
     ap.add_argument("--unoccupied-upper", type=float, default=32.0, help="the comfort band's unoccupied bound, degC")
+    ap.add_argument("--max-epochs", type=int, help="TrainConfig.max_epochs (default: the TrainConfig's)")
     ap.add_argument("--recorded-bounds", action="store_true",
                     help="search u only within the recorded cooling (the checks before the actuator's bound)")
     args = ap.parse_args(argv)
@@ -116,6 +117,8 @@ def main(argv: list[str] | None = None) -> int:
             for kind, seed in ((k, s) for k in args.kinds for s in args.seeds):
                 c0 = time.process_time()
                 cfg = TrainConfig(seed=seed)
+                if args.max_epochs:
+                    cfg = dataclasses.replace(cfg, max_epochs=args.max_epochs)
                 if not args.recorded_bounds:  # as the training worker sets it from the building
                     cfg = dataclasses.replace(cfg, actuator_max_cooling_w=actuator_cooling_w(
                         frame, cfg, airflow_max_m3s=args.airflow_max, supply_temp_c=args.supply_temp,
