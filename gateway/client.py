@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import http.client
 import json
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
@@ -174,6 +175,28 @@ class ServiceClient:
             self._conn.close()
         if self._transport is not None:
             self._transport.close()
+
+
+# After a training run the simulation waited for (wait_for_training): how often and how long a
+# decision answering model_loading is asked again (a load takes well under a second; past the bound
+# the fallback applies).
+CHAMPION_POLL_S = 0.05
+CHAMPION_WAIT_MAX_S = 60.0
+
+
+def decision_once_loaded(client: ServiceClient, at: datetime, body: dict[str, Any], *,
+                         sleep: Callable[[float], None] = time.sleep,
+                         clock: Callable[[], float] = time.monotonic) -> tuple[dict[str, Any], int]:
+    """``body``, the decision for ``at``, or while it answers ``model_loading`` (the service loads a
+    promoted version in the background) the decision asked again, for at most CHAMPION_WAIT_MAX_S;
+    and how many times it was asked again. A simulated building that paused for a training run
+    resumes on the run's champion, so its result does not depend on how fast a model loads."""
+    t0, again = clock(), 0
+    while str(body.get("reason") or "").startswith("model_loading") and clock() - t0 < CHAMPION_WAIT_MAX_S:
+        again += 1
+        sleep(CHAMPION_POLL_S)
+        body = client.get_decision(at)
+    return body, again
 
 
 @dataclass(frozen=True)

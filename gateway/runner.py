@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from .bacnet import BacnetClient, PointError, Sample
-from .client import ServiceClient, ServiceError
+from .client import ServiceClient, ServiceError, decision_once_loaded
 from .config import COMMAND_FIELDS, GatewayConfig, Point
 from .spool import Spool
 
@@ -197,12 +197,20 @@ class ServiceLink:
     def step(self, reading: dict[str, Any] | None, at: datetime) -> tuple[str, dict[str, Any] | ServiceError]:
         """One interval's HTTP work: deliver, (wait for training,) then decide (the decision sees the reading)."""
         delivered = self.deliver(reading, at.isoformat())
-        if self.cfg.wait_for_training and self.training_run is not None:
-            self.wait_for_training()
-        return delivered, self.decide(at)
+        waited = self.cfg.wait_for_training and self.training_run is not None
+        if waited:
+            waited = self.wait_for_training() == "succeeded"
+        decision = self.decide(at)
+        if waited and isinstance(decision, dict):  # the pause lasts until the run's champion serves
+            try:
+                decision, _ = decision_once_loaded(self.client, at, decision)
+            except ServiceError as exc:
+                return delivered, exc
+        return delivered, decision
 
-    def wait_for_training(self, poll_s: float = 0.5) -> None:
-        """Hold (the simulated clock waits for our acknowledgement) while the reported training run is active."""
+    def wait_for_training(self, poll_s: float = 0.5) -> str:
+        """Hold (the simulated clock waits for our acknowledgement) while the reported training run is
+        active; return its last status."""
         run, self.training_run = self.training_run, None
         assert run is not None
         if self.stats is not None:
@@ -214,13 +222,14 @@ class ServiceLink:
             if time.monotonic() - t0 > self.cfg.training_wait_max_s:
                 logger.warning("training run %s still %s after %.0f s: going on", run_id, status,
                                self.cfg.training_wait_max_s)
-                return
+                return status
             time.sleep(poll_s)
             try:
                 status = self.client.get_training_run(run_id).get("status", status)
             except ServiceError as exc:
                 logger.warning("polling training run %s: %s", run_id, exc)
         logger.warning("training run %s %s after %.1f s: the simulation goes on", run_id, status, time.monotonic() - t0)
+        return status
 
     def close(self) -> None:
         """Close the connection pool."""

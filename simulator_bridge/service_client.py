@@ -43,7 +43,7 @@ from dataclasses import dataclass, replace
 from datetime import datetime, timedelta
 from typing import Any
 
-from gateway.client import Backoff, ServiceClient, ServiceError
+from gateway.client import Backoff, ServiceClient, ServiceError, decision_once_loaded
 from gateway.spool import Spool
 
 from .controllers import (
@@ -122,6 +122,8 @@ class ServiceController:
         self.training_waits = 0
         self._next_forecast_at: datetime | None = None
         self._healthy = True  # False after a failed step: the next flush starts with a probe
+        self._champion_pending = False  # a waited-for run succeeded: its champion may still be loading
+        self.champion_waits = 0  # decisions asked again because the new champion was loading
 
     # -- Controller protocol -------------------------------------------------------------
     def on_reading(self, reading: dict[str, Any]) -> None:
@@ -135,7 +137,10 @@ class ServiceController:
             self._flush()
             if self._next_forecast_at is None or ctx.interval_start >= self._next_forecast_at:
                 self._post_forecast(ctx.interval_start)
-            decision = self._decision(ctx, self.client.get_decision(ctx.interval_start))
+            body = self.client.get_decision(ctx.interval_start)
+            if self._champion_pending:
+                body = self._wait_for_the_champion(ctx, body)
+            decision = self._decision(ctx, body)
         except ServiceError as exc:
             self._healthy = False
             self.errors[exc.kind] += 1
@@ -224,6 +229,7 @@ class ServiceController:
             "readings_rejected": self.readings_rejected,
             "forecasts_sent": self.forecasts_sent,
             "training_waits": self.training_waits,
+            "champion_waits": self.champion_waits,
             "failed_steps_by_kind": dict(sorted(self.errors.items())),
         }
 
@@ -320,6 +326,14 @@ class ServiceController:
         self.progress(
             f"training run {run_id}: {status} after {time.monotonic() - t0:.1f} s; simulation resumed"
         )
+        self._champion_pending = status == "succeeded"
+
+    def _wait_for_the_champion(self, ctx: StepContext, body: dict[str, Any]) -> dict[str, Any]:
+        """The pause for a run lasts until its champion serves (gateway.client.decision_once_loaded)."""
+        body, again = decision_once_loaded(self.client, ctx.interval_start, body, sleep=self._sleep, clock=self._clock)
+        self.champion_waits += again
+        self._champion_pending = False
+        return body
 
 
 @dataclass(frozen=True)

@@ -198,3 +198,54 @@ def test_training_run_is_ignored_without_the_wait_option() -> None:
     ctl.on_reading(reading(T0))
     assert ctl.decide(ctx()).source == "service-policy"
     assert ctl.training_waits == 0
+
+
+def waiting_controller(decisions: list[dict]) -> tuple[ServiceController, list[httpx.Request]]:
+    """A controller that waits for training, a run 3 (the first POST's) that has just succeeded, and
+    ``decisions`` in turn."""
+    seen: list[httpx.Request] = []
+    answers = iter(decisions)
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen.append(request)
+        if request.url.path.endswith("/readings"):
+            first = sum(r.url.path.endswith("/readings") for r in seen) == 1  # the run is the first POST's
+            return httpx.Response(200, json={"inserted": 1, "training_run": {"id": 3, "status": "running"} if first
+                                             else None})
+        if "training-runs" in request.url.path:
+            return httpx.Response(200, json={"id": 3, "status": "succeeded"})
+        if request.url.path.endswith("/decision"):
+            return httpx.Response(200, json=decision(request.url.params["at"], **next(answers)))
+        return httpx.Response(200, json={"inserted": 1, "updated": 0, "unchanged": 0})
+
+    client = ServiceClient("http://svc", "b1", "tok", transport=httpx.MockTransport(handler))
+    ctl = ServiceController(client, weather=read_epw(resolve_weather("usa_co_denver")), baseline=BaselineController(),
+                            wait_for_training=True, training_poll_s=0.0, sleep=lambda s: None)
+    return ctl, seen
+
+
+LOADING = {"source": "fallback", "reason": "model_loading: champion v1 is being loaded"}
+
+
+def test_after_a_waited_for_run_a_loading_champion_is_asked_again_until_it_serves() -> None:
+    ctl, seen = waiting_controller([LOADING, LOADING, {}, LOADING])
+    ctl.on_reading(reading(T0))
+    d = ctl.decide(ctx())
+    assert (d.source, d.reason) == ("service-policy", "champion v1")
+    assert ctl.training_waits == 1 and ctl.champion_waits == 2
+    assert sum(r.url.path.endswith("/decision") for r in seen) == 3
+    # Only the decisions right after the run wait: a later model_loading is applied as it comes.
+    ctl.on_reading(reading(T0 + timedelta(minutes=15)))
+    later = ctl.decide(StepContext(T0 + timedelta(minutes=15), 25.0, 24.0, True, 0.0))
+    assert later.source == "service-fallback" and later.reason.startswith("model_loading")
+    assert ctl.champion_waits == 2
+
+
+def test_the_wait_for_a_loading_champion_is_bounded() -> None:
+    ctl, _ = waiting_controller([LOADING] * 1000)
+    clock = iter(range(0, 10**6, 5))  # 5 s per reading of the clock
+    ctl._clock = lambda: float(next(clock))
+    ctl.on_reading(reading(T0))
+    d = ctl.decide(ctx())
+    assert d.source == "service-fallback" and d.reason.startswith("model_loading")
+    assert 0 < ctl.champion_waits <= 13  # 60 s at 5 s a look
