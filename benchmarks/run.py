@@ -33,8 +33,9 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
-# The demo's own record of a closed-loop run (the newest one first); its wall_seconds is the whole run.
-DEMO_KPIS = (REPO / "out" / "demo" / "kpis.json", REPO / "docs" / "demo" / "kpis.json")
+# The demo's committed record of a closed-loop run (out/demo/ holds a local run until it is copied there,
+# so the page always renders from what the repository holds); its wall_seconds is the whole run.
+DEMO_KPIS = (REPO / "docs" / "demo" / "kpis.json",)
 SUMMER = ("2017-06-01", "2017-08-31")
 
 

@@ -8,7 +8,7 @@ Without ``--readings`` it uses the RC fake building of the tests. Each run
 trains with the default TrainConfig on the first N days (time split inside
 them) and reports wall seconds (training + evaluation), epochs and the
 test metrics; ``--policy`` also trains the control law on the frozen ModNN.
-Prints a markdown table. Target (issue 2): 60 days under 90 s on 2 cores.
+Prints a markdown table. Target: 60 days under 90 s on 2 cores.
 
 ``--summer`` trains the versions of a summer instead (as the data trigger does: the first after
 ``--days[0]`` days, then every ``--every`` days, the last ``--fixed-test-days`` days held out of all

@@ -1,4 +1,4 @@
-"""`modnn demo`: the closed-loop virtual testbed, the product's proof (issue 7).
+"""`modnn demo`: the closed-loop virtual testbed, the product's proof.
 
 One command runs a summer of an EnergyPlus house controlled by the service:
 
@@ -66,7 +66,7 @@ PAPER = {
 
 
 FULL_AIRFLOW_M3S = 0.16  # the reference run's airflow: the testbed house's largest (DESIGN.md)
-PI_SETPOINTS_C = (23.5, 23.75, 23.9)  # the reference PI loops (issue 17)
+PI_SETPOINTS_C = (23.5, 23.75, 23.9)  # the reference PI loops
 THERMOSTAT_SETPOINTS_C = (23.0, 23.5, 24.0)  # the reference on-off thermostats
 LOCAL_RUNS_PARALLEL = 2  # local EnergyPlus runs at a time (a 2-core machine also runs the service loop)
 MODNN_LABEL = "ModNN service"  # whatever the service serves: the control-law network or an MPC
@@ -915,7 +915,7 @@ def _control_section(r: dict[str, Any], figs: dict[str, str] | None = None) -> l
         t_v, t_e, t_p = (targets[k] for k in ("occupied_violation_ch_per_day", "cooling_energy_kwh",
                                               "mean_daily_peak_15_18_w"))
         lines += [
-            "Targets (issue 17): occupied violation at most "
+            "The product's targets: occupied violation at most "
             f"{_fmt(t_v['max'])} degC*h per day ({_fmt(t_v['value'])}: {'reached' if t_v['reached'] else 'not reached'}); "
             f"cooling energy at most {refs[t_e['of']]['label']}'s {_fmt(t_e['max'], 0)} kWh ({_fmt(t_e['value'], 0)}: "
             f"{'reached' if t_e['reached'] else 'not reached'}); mean daily 15:00-18:00 peak at most "

@@ -2,7 +2,7 @@
 
 Revision ID: 0001
 Revises:
-Create Date: issue 4
+Create Date: 2026-12-13
 """
 
 from __future__ import annotations

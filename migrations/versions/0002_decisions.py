@@ -2,7 +2,7 @@
 
 Revision ID: 0002
 Revises: 0001
-Create Date: issue 6
+Create Date: 2026-12-13
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ exactly one champion per building.
 
 Revision ID: 0003
 Revises: 0002
-Create Date: issue 5
+Create Date: 2026-12-13
 """
 
 from __future__ import annotations

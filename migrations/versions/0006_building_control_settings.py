@@ -10,7 +10,7 @@ from and to, in the new nullable ``details`` column (NULL for the existing entri
 
 Revision ID: 0006
 Revises: 0005
-Create Date: issue 17, operator's trade-off
+Create Date: 2026-12-16 (the operator's trade-off)
 """
 
 from __future__ import annotations

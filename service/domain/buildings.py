@@ -59,7 +59,7 @@ class PeakWindow:
     end: time = time(18, 0)
 
 
-# --- control settings (issue 17, "Operator's trade-off") -------------------------------------------
+# --- control settings (the operator's trade-off) ---------------------------------------------------
 
 CONTROL_MODES = ("policy", "mpc")  # the control-law network, or the exact MPC on the champion model
 

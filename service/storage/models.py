@@ -138,7 +138,7 @@ class Decision(Base):
     reason: Mapped[str] = mapped_column(String(500))
 
 
-# --- model registry and training runs (issue 5) ---------------------------------------------
+# --- model registry and training runs ---------------------------------------------------------
 
 # Statuses of a training run; a building has at most one run in ACTIVE_RUN_STATUSES at a time
 # (partial unique index below), which is what makes "one run per building" hold across processes.

@@ -1,4 +1,4 @@
-"""The reference controllers (issue 17): the on-off thermostat and the PI loop at a constant setpoint.
+"""The reference controllers: the on-off thermostat and the PI loop at a constant setpoint.
 
 Pure logic first (the band, the PI on a first-order plant simulated here, anti-windup), then real
 EnergyPlus runs of a few days with each.

@@ -1,4 +1,4 @@
-"""A short closed loop through a real `modnn serve` process and real EnergyPlus (issue 7).
+"""A short closed loop through a real `modnn serve` process and real EnergyPlus.
 
 Ten simulated days, training after five, tiny epochs. The gate thresholds are
 opened for this test only (MODNN_GATE_*): it checks the loop's structure and

@@ -1,5 +1,5 @@
 """The demo's controller comparison without a service: dominance, the report's control table, the figure,
-and the runner of the local EnergyPlus runs (issue 17)."""
+and the runner of the local EnergyPlus runs."""
 
 from __future__ import annotations
 
@@ -61,7 +61,7 @@ def test_compare_with_references_names_the_nearest_front_reference_and_who_beats
     assert (by["pi_23.75"]["violation"], by["pi_23.75"]["energy"], by["pi_23.75"]["peak"]) == (
         "worse", "better", "better")
     assert by["dominated"]["candidate_better_on_both"] is True
-    # Today's law (issue 17): 1.41 degC*h/day, 2328 kWh: both PI loops and the thermostat at 23 beat it.
+    # The control law's result once: 1.41 degC*h/day, 2328 kWh: both PI loops and the thermostat at 23 beat it.
     today = compare_with_references(P("modnn", 1.41, 2328, 1488), refs)
     assert today["references_better_on_both"] == ["pi_23.75", "pi_23.9", "th_23"]
     assert today["candidate_on_front"] is False
@@ -152,7 +152,7 @@ def test_report_shows_every_controller_in_one_table_with_the_verdict() -> None:
     assert "| PI 23.9 C all day | 1.20 | 86 | 1800 | 1800 | better / better / better |" in md
     assert "Best reference controller: **" in md
     assert "No reference controller is better than the ModNN service on both" in md
-    assert "Targets (issue 17)" in md and "## Training runs" in md and "## Models" in md
+    assert "The product's targets" in md and "## Training runs" in md and "## Models" in md
 
 
 def test_report_names_the_references_that_beat_the_service_on_both() -> None:

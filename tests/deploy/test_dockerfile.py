@@ -1,4 +1,4 @@
-"""The Dockerfile and .dockerignore, checked without Docker: hadolint, the issue's rules, and the
+"""The Dockerfile and .dockerignore, checked without Docker: hadolint, the project's rules, and the
 parts of the build that can run here (the dependency list it extracts, the wheel it installs).
 """
 

@@ -1,4 +1,4 @@
-"""Two API replicas and two training workers on one Postgres database (issue 10).
+"""Two API replicas and two training workers on one Postgres database.
 
 One deployment for the module: two ``modnn serve`` processes (API 1 and API 2, no scheduler
 inside) and two ``modnn scheduler`` processes (the workers), all real processes on one fresh,
