@@ -54,6 +54,10 @@ def reading_for(end: datetime, **overrides: float) -> dict[str, Any]:
     return values
 
 
+# Present values of the house's analog inputs 1-5 for the check tests (zone, outdoor, solar, power, airflow).
+CHECK_VALUES = {1: 24.5, 2: 31.25, 3: 640.0, 4: -1500.0, 5: 0.16}
+
+
 class House:
     """The device of `--controller bacnet` driven by hand: one ``step`` per interval, no EnergyPlus."""
 
@@ -78,6 +82,19 @@ class House:
         self.previous_airflow = decision.supply_airflow_m3s
         self.decisions[t.isoformat()] = decision
         return decision
+
+    def set_points(self) -> None:
+        """Give every measured point of the device a fault-free value (what ``check`` then reads)."""
+
+        def values() -> None:
+            from bacpypes3.basetypes import Reliability
+
+            for inst, v in CHECK_VALUES.items():
+                obj = self.device.obj(("analog-input", inst))
+                obj.presentValue, obj.reliability = v, Reliability("noFaultDetected")
+            self.device.obj(("binary-input", 1)).reliability = Reliability("noFaultDetected")
+
+        self.device.call(values)
 
     def close(self) -> None:
         self.controller.pending = None  # no final publication

@@ -161,16 +161,7 @@ def test_the_wall_clock_averages_the_intervals_samples(tmp_path: Path) -> None:
 
 def test_check_reads_every_point_once(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     house = House()
-
-    def values() -> None:
-        from bacpypes3.basetypes import Reliability
-
-        for inst, v in ((1, 24.5), (2, 31.25), (3, 640.0), (4, -1500.0), (5, 0.16)):
-            obj = house.device.obj(("analog-input", inst))
-            obj.presentValue, obj.reliability = v, Reliability("noFaultDetected")
-        house.device.obj(("binary-input", 1)).reliability = Reliability("noFaultDetected")
-
-    house.device.call(values)
+    house.set_points()
     try:
         path = _toml(tmp_path, simulated_house_toml(
             device_address=house.address, gateway_address=f"127.0.0.2:{free_udp_port('127.0.0.2')}",

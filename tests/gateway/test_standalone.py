@@ -90,16 +90,7 @@ def test_help_of_modnn_gateway_and_of_check() -> None:
 
 def test_check_reads_the_simulated_house_through_a_credentials_file(tmp_path: Path) -> None:
     house = House()
-
-    def values() -> None:
-        from bacpypes3.basetypes import Reliability
-
-        for inst, v in ((1, 24.5), (2, 31.25), (3, 640.0), (4, -1500.0), (5, 0.16)):
-            obj = house.device.obj(("analog-input", inst))
-            obj.presentValue, obj.reliability = v, Reliability("noFaultDetected")
-        house.device.obj(("binary-input", 1)).reliability = Reliability("noFaultDetected")
-
-    house.device.call(values)
+    house.set_points()
     try:
         (tmp_path / "creds.json").write_text(json.dumps(
             {"building_id": "b1", "gateway_token": "t", "service_url": "http://127.0.0.1:9"}))
