@@ -46,6 +46,30 @@ from torch import nn
 from service.ml.layout import ENCODER_EXTRAS, ENVELOPE_RATES, EXT_OUTDOOR, INIT_ENVELOPE_RATES, N_EXT, N_INT
 
 _POS_FLOOR = 1e-6  # added to exp(raw) so positivity is strict even if exp underflows
+
+
+def _pair_weights(a: nn.GRU, b: nn.GRU) -> list[torch.Tensor]:
+    """The flat weights of one GRU that is ``a`` on the first inputs and ``b`` on the rest, with the
+    hidden state [h_a, h_b]: per gate (r, z, n) block-diagonal, exact zeros elsewhere, built from (and
+    differentiable in) a's and b's own weights, so the parameters and checkpoints stay the two GRUs'."""
+    h = a.hidden_size
+
+    def gates(wa: torch.Tensor, wb: torch.Tensor) -> torch.Tensor:
+        return torch.cat([torch.block_diag(wa[k * h:(k + 1) * h], wb[k * h:(k + 1) * h]) for k in range(3)])
+
+    def bias(ba: torch.Tensor, bb: torch.Tensor) -> torch.Tensor:
+        return torch.cat([torch.cat([ba[k * h:(k + 1) * h], bb[k * h:(k + 1) * h]]) for k in range(3)])
+
+    return [gates(a.weight_ih_l0, b.weight_ih_l0), gates(a.weight_hh_l0, b.weight_hh_l0),
+            bias(a.bias_ih_l0, b.bias_ih_l0), bias(a.bias_hh_l0, b.bias_hh_l0)]
+
+
+def gru_pair(a: nn.GRU, b: nn.GRU, x: torch.Tensor, h0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Run GRUs ``a`` and ``b`` (batch first, one layer) as one: ``x`` = [a's inputs, b's inputs] on the
+    last axis, ``h0`` = (1, B, 2h) [a's, b's]; returns (outputs (B, T, 2h), last state (1, B, 2h)), each
+    half exactly its own GRU's (up to the summation order of the products). One recurrence instead of
+    two halves the per-step work of the training's backward and forward passes on a CPU."""
+    return torch._VF.gru(x, h0, _pair_weights(a, b), True, 1, 0.0, a.training, False, True)
 _INIT_RATES = INIT_ENVELOPE_RATES  # initial a_out, a_am, a_ma, a_mo per step (layout.ENVELOPE_RATES)
 
 
@@ -170,12 +194,14 @@ class ModNN(nn.Module):
     def forward(self, hist_ext, hist_int, hist_temp, hist_u, fut_ext, fut_int, fut_u):
         hx = torch.cat([hist_ext, hist_temp[..., None], hist_u[..., None]], dim=-1)  # (B, H, 6)
         hi = torch.cat([hist_int, hist_temp[..., None], hist_u[..., None]], dim=-1)  # (B, H, 5)
-        _, he = self.enc_ext(hx[:, :-1])  # (1, B, h)
-        _, hn = self.enc_int(hi[:, :-1])
-        he = self.cur_ext(hx[:, -1], he[0])  # (B, h)
-        hn = self.cur_int(hi[:, -1], hn[0])
-        oe, _ = self.dec_ext(fut_ext, he[None])  # (B, F, h)
-        on, _ = self.dec_int(fut_int, hn[None])
+        h = self.cfg.hidden_size
+        zero = torch.zeros(1, hx.shape[0], 2 * h, dtype=hx.dtype)
+        _, henc = gru_pair(self.enc_ext, self.enc_int, torch.cat([hx[:, :-1], hi[:, :-1]], dim=-1), zero)
+        he = self.cur_ext(hx[:, -1], henc[0, :, :h])  # (B, h)
+        hn = self.cur_int(hi[:, -1], henc[0, :, h:])
+        o, _ = gru_pair(self.dec_ext, self.dec_int, torch.cat([fut_ext, fut_int], dim=-1),
+                        torch.cat([he, hn], dim=-1)[None])  # (B, F, 2h)
+        oe, on = o[..., :h], o[..., h:]
         q_ext, q_int = self.head_ext(oe), self.head_int(on)  # (B, F, L) latent heat fluxes
         if self.cfg.nonnegative_gains:
             q_ext, q_int = nn.functional.softplus(q_ext), nn.functional.softplus(q_int)
