@@ -96,8 +96,10 @@ def test_the_registry_champion_is_read_with_the_readings(client, make_building, 
     others = [st for st in statements if st is not reads[0]]
     assert not any("model_versions" in st or "forecast_latest" in st or "forecast_points" in st for st in others), others
     with Session(engine) as s:  # a promotion (by another replica, say): the next decision serves v2
+        from service.storage.db import begin_write
         from service.storage.models import ModelVersion
 
+        begin_write(s)  # it reads, then writes: take the lock first (the decision recorder writes meanwhile)
         s.get(ModelVersion, v1).status = "retired"
         s.commit()
         _add_version(s, b.id, 2, "champion", artifact)
