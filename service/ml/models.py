@@ -46,6 +46,7 @@ from torch import nn
 from service.ml.layout import ENCODER_EXTRAS, ENVELOPE_RATES, EXT_OUTDOOR, INIT_ENVELOPE_RATES, N_EXT, N_INT
 
 _POS_FLOOR = 1e-6  # added to exp(raw) so positivity is strict even if exp underflows
+_INIT_RATES = INIT_ENVELOPE_RATES  # initial a_out, a_am, a_ma, a_mo per step (layout.ENVELOPE_RATES)
 
 
 def _pair_weights(a: nn.GRU, b: nn.GRU) -> list[torch.Tensor]:
@@ -70,7 +71,6 @@ def gru_pair(a: nn.GRU, b: nn.GRU, x: torch.Tensor, h0: torch.Tensor) -> tuple[t
     half exactly its own GRU's (up to the summation order of the products). One recurrence instead of
     two halves the per-step work of the training's backward and forward passes on a CPU."""
     return torch._VF.gru(x, h0, _pair_weights(a, b), True, 1, 0.0, a.training, False, True)
-_INIT_RATES = INIT_ENVELOPE_RATES  # initial a_out, a_am, a_ma, a_mo per step (layout.ENVELOPE_RATES)
 
 
 @dataclass

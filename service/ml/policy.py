@@ -79,7 +79,7 @@ from service.ml.data import (
     window_starts,
 )
 from service.ml.layout import EXT_COS, EXT_OUTDOOR, EXT_SIN, EXT_SOLAR, INT_OCCUPANCY, policy_input_size
-from service.ml.train import TrainedModel, load_checkpoint
+from service.ml.train import TrainedModel, air_heat_capacity, load_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -443,11 +443,7 @@ def fit_actuator(cfg: PolicyConfig, tm: TrainedModel, frame: ReadingsFrame) -> P
     delivery at full airflow into a zone at the band's unoccupied bound (or the warmest reading)."""
     k = cfg.air_heat_capacity_j_m3k
     if k is None:
-        split = time_split(frame, tm.config.test_fraction, tm.config.val_fraction)
-        rows = slice(0, split.test_start)
-        k = rules.estimate_air_heat_capacity(frame.zone_temp_c[rows], frame.supply_airflow_m3s[rows],
-                                             frame.hvac_power_w[rows], supply_temp_c=cfg.supply_temp_c)
-        k = k if k is not None else rules.DEFAULT_AIR_HEAT_CAPACITY_J_M3K
+        k = air_heat_capacity(frame, tm.config, cfg.supply_temp_c)
     u_max = cfg.u_max_w
     if u_max is None:
         u_max = max(tm.scalers.max_cooling_w, rules.full_airflow_cooling_w(

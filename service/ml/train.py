@@ -488,17 +488,23 @@ def _data_window(frame: ReadingsFrame, split: Split, prep: Prepared) -> dict:
     }
 
 
-def actuator_cooling_w(frame: ReadingsFrame, cfg: TrainConfig, *, airflow_max_m3s: float, supply_temp_c: float,
-                       upper_c: float) -> float:
-    """An air system's largest cooling power, W (rules.full_airflow_cooling_w), rho * cp estimated from the
-    readings before the test days as the control law does (policy.fit_actuator): the value of
-    ``TrainConfig.actuator_max_cooling_w`` for a building with that air system and comfort bound."""
+def air_heat_capacity(frame: ReadingsFrame, cfg: TrainConfig, supply_temp_c: float) -> float:
+    """rho * cp of the supply air (J/(m3 K)) from the readings before the test days of ``cfg``'s split
+    (rules.estimate_air_heat_capacity), or the default conversion if they are too few."""
     split = time_split(frame, cfg.test_fraction, cfg.val_fraction)
     rows = slice(0, split.test_start)
     k = rules.estimate_air_heat_capacity(frame.zone_temp_c[rows], frame.supply_airflow_m3s[rows],
                                          frame.hvac_power_w[rows], supply_temp_c=supply_temp_c)
+    return k if k is not None else rules.DEFAULT_AIR_HEAT_CAPACITY_J_M3K
+
+
+def actuator_cooling_w(frame: ReadingsFrame, cfg: TrainConfig, *, airflow_max_m3s: float, supply_temp_c: float,
+                       upper_c: float) -> float:
+    """An air system's largest cooling power, W (rules.full_airflow_cooling_w, rho * cp by
+    :func:`air_heat_capacity`, as the control law's bound: policy.fit_actuator): the value of
+    ``TrainConfig.actuator_max_cooling_w`` for a building with that air system and comfort bound."""
     return rules.full_airflow_cooling_w(
-        frame.zone_temp_c, heat_capacity_j_m3k=k if k is not None else rules.DEFAULT_AIR_HEAT_CAPACITY_J_M3K,
+        frame.zone_temp_c, heat_capacity_j_m3k=air_heat_capacity(frame, cfg, supply_temp_c),
         airflow_max_m3s=airflow_max_m3s, supply_temp_c=supply_temp_c, upper_c=upper_c)
 
 
