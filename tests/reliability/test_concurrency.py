@@ -39,11 +39,12 @@ from typing import Any
 
 import httpx
 import pytest
-from sqlalchemy import create_engine, func, select
+from sqlalchemy import Connection, create_engine, func, select
 
 from service.storage import migrate
 from service.storage.models import ModelAuditEntry, ModelVersion, Reading, TrainingRun
 from tests.conftest import ADMIN_TOKEN, _create_postgres_database, _drop_postgres_database, reading
+from tests.db_sampler import DbSampler
 from tests.procs import ServeProcess
 from tests.scale.test_replicas import _create_building, _records, deployment_env
 
@@ -75,38 +76,25 @@ class Load:
         return r
 
 
-class RegistrySampler(threading.Thread):
+class RegistrySampler(DbSampler):
     """Counts every building's champions and active runs every 0.25 s (keeps the samples above one),
     and the runs that succeeded since ``since`` (naive UTC)."""
 
     def __init__(self, url: str, since: datetime) -> None:
-        super().__init__(daemon=True)
-        self.engine = create_engine(url)
+        super().__init__(url, every_s=0.25)
         self.since = since
-        self.stop_event = threading.Event()
-        self.samples = 0
         self.committed = 0
         self.violations: list[tuple[str, str, int]] = []
 
-    def run(self) -> None:
-        with self.engine.connect() as conn:
-            while not self.stop_event.is_set():
-                champions = conn.execute(select(ModelVersion.building_id, func.count()).where(
-                    ModelVersion.status == "champion").group_by(ModelVersion.building_id)).all()
-                active = conn.execute(select(TrainingRun.building_id, func.count()).where(
-                    TrainingRun.status.in_(["queued", "running"])).group_by(TrainingRun.building_id)).all()
-                finished = conn.execute(select(TrainingRun.finished_at).where(TrainingRun.status == "succeeded")).all()
-                conn.rollback()  # a fresh snapshot next time
-                self.committed = sum(_utc(f) >= self.since for (f,) in finished)
-                self.violations += [("champions", b, n) for b, n in champions if n > 1]
-                self.violations += [("active runs", b, n) for b, n in active if n > 1]
-                self.samples += 1
-                self.stop_event.wait(0.25)
-
-    def stop(self) -> None:
-        self.stop_event.set()
-        self.join(10)
-        self.engine.dispose()
+    def sample(self, conn: Connection) -> None:
+        champions = conn.execute(select(ModelVersion.building_id, func.count()).where(
+            ModelVersion.status == "champion").group_by(ModelVersion.building_id)).all()
+        active = conn.execute(select(TrainingRun.building_id, func.count()).where(
+            TrainingRun.status.in_(["queued", "running"])).group_by(TrainingRun.building_id)).all()
+        finished = conn.execute(select(TrainingRun.finished_at).where(TrainingRun.status == "succeeded")).all()
+        self.committed = sum(_utc(f) >= self.since for (f,) in finished)
+        self.violations += [("champions", b, n) for b, n in champions if n > 1]
+        self.violations += [("active runs", b, n) for b, n in active if n > 1]
 
 
 def _client_loop(base: str, k: int, house: dict[str, Any], spare: dict[str, Any], load: Load, stop: threading.Event) -> None:

@@ -23,7 +23,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import threading
 import time
 import uuid
 from collections.abc import Iterator
@@ -33,10 +32,11 @@ from typing import Any
 
 import httpx
 import pytest
-from sqlalchemy import create_engine, text
+from sqlalchemy import Connection, create_engine, text
 from sqlalchemy.exc import IntegrityError
 
 from tests.conftest import ADMIN_TOKEN
+from tests.db_sampler import DbSampler
 from tests.procs import ServeProcess, service_env, start_scheduler, stop_process
 from tests.registry.conftest import TINY_TRAINING
 from tests.registry.test_execution import LOOSE_GATE
@@ -66,42 +66,29 @@ def deployment_env(db_url: str) -> dict[str, str]:
     return service_env(db_url, ADMIN_TOKEN, **extra)
 
 
-class RunPoller(threading.Thread):
+class RunPoller(DbSampler):
     """Reads training_runs every 0.1 s; remembers the most active runs any building had at once."""
 
     def __init__(self, db_url: str) -> None:
-        super().__init__(daemon=True)
-        self.engine = create_engine(db_url)
-        self.stop_event = threading.Event()
-        self.samples = 0
+        super().__init__(db_url, every_s=0.1)
         self.max_active = 0
         self.violations: list[tuple[str, int]] = []
         self.seen_running: dict[str, set[str]] = {}  # run id -> lease owners seen while running
 
-    def run(self) -> None:
-        with self.engine.connect() as conn:
-            while not self.stop_event.is_set():
-                rows = conn.execute(text(
-                    "SELECT id, building_id, status, lease_owner FROM training_runs "
-                    "WHERE status IN ('queued', 'running')"
-                )).all()
-                conn.rollback()
-                per_building: dict[str, int] = {}
-                for run_id, building_id, status, owner in rows:
-                    per_building[building_id] = per_building.get(building_id, 0) + 1
-                    if status == "running" and owner:
-                        self.seen_running.setdefault(run_id, set()).add(owner)
-                for building_id, n in per_building.items():
-                    self.max_active = max(self.max_active, n)
-                    if n > 1:
-                        self.violations.append((building_id, n))
-                self.samples += 1
-                self.stop_event.wait(0.1)
-
-    def stop(self) -> None:
-        self.stop_event.set()
-        self.join(10)
-        self.engine.dispose()
+    def sample(self, conn: Connection) -> None:
+        rows = conn.execute(text(
+            "SELECT id, building_id, status, lease_owner FROM training_runs "
+            "WHERE status IN ('queued', 'running')"
+        )).all()
+        per_building: dict[str, int] = {}
+        for run_id, building_id, status, owner in rows:
+            per_building[building_id] = per_building.get(building_id, 0) + 1
+            if status == "running" and owner:
+                self.seen_running.setdefault(run_id, set()).add(owner)
+        for building_id, n in per_building.items():
+            self.max_active = max(self.max_active, n)
+            if n > 1:
+                self.violations.append((building_id, n))
 
 
 @dataclass
