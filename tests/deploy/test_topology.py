@@ -482,6 +482,9 @@ def test_every_step_was_decided_by_the_service(topology: Topology) -> None:
         if cold:
             print(f"\n{name}: {len(cold)} step(s) timed out while the API loaded the champion: "
                   f"{[(r['interval_start'], r['latency_ms']) for r in cold]}")  # fmt: skip
+        # The house waited for the training run and then for its champion to load: it never ran on the
+        # model_loading fallback (the bridge asks again while the new champion loads).
+        assert not [r for r in rows if r["reason"].startswith("model_loading")], name
         service = kpis["service"]
         assert set(service["failed_steps_by_kind"]) <= {"timeout"} and service["readings_unsent"] == 0, (
             name,
