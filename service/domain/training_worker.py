@@ -546,7 +546,10 @@ def _jsonable(value: Any) -> Any:
 
 
 def _preload() -> None:
-    """Import what a run imports lazily (the control law, the probes, the MPC), for a spare child."""
+    """Import what a run imports lazily, for a spare child: the control law, the probes, the MPC, and
+    torch._dynamo, which torch imports at a process's first optimiser (1.3-2.2 CPU s, once per child)."""
+    import torch._dynamo  # noqa: F401
+
     from service.ml import mpc_planner, policy, probes  # noqa: F401
 
 

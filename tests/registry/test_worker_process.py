@@ -5,6 +5,7 @@ Whatever happens to a run, the champion and the decisions already served stay as
 
 from __future__ import annotations
 
+import subprocess
 import sys
 import threading
 import time
@@ -220,3 +221,21 @@ def test_a_prestarted_child_executes_the_next_run_and_is_replaced(session: Sessi
     assert not thread.is_alive()
     assert len(spares) >= 2  # one per run (and the next one's, started ahead, unless the stop came first)
     assert worker._spare is None  # the waiting spare was stopped with the worker
+
+
+def test_a_spare_child_has_imported_what_a_run_imports_late() -> None:
+    # A run's first optimiser makes torch import torch._dynamo (seconds of CPU); a spare child does it
+    # before it is given the run, with the control law, the probes and the MPC.
+    late = ("torch._dynamo", "service.ml.policy", "service.ml.probes", "service.ml.mpc_planner")
+
+    def run(code: str) -> str:
+        return subprocess.run([sys.executable, "-c", f"import sys, torch\nlate = {late!r}\n{code}"],
+                              capture_output=True, text=True, check=True).stdout.strip()
+
+    assert run("before = 'torch._dynamo' in sys.modules\n"
+               "torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))])\n"
+               "print(before, 'torch._dynamo' in sys.modules)") == "False True"
+    assert run("from service.domain import training_worker\n"
+               "print('torch._dynamo' in sys.modules)\n"
+               "training_worker._preload()\n"
+               "print([m for m in late if m not in sys.modules])") == "False\n[]"
