@@ -142,6 +142,7 @@ def create_app(settings: Settings, *, engine: Engine | None = None) -> FastAPI:
     app.include_router(readings.router)
     app.include_router(forecasts.router)
     app.router.routes.insert(0, decisions.fast_decision_route)  # serves GET .../decision (see there)
+    app.router.routes.insert(0, decisions.fast_post_decision_route)  # serves a gateway's POST .../decision
     app.include_router(decisions.router)
     app.include_router(training.router)
     app.include_router(models.router)

@@ -104,10 +104,13 @@ def is_database_unavailable(exc: BaseException) -> bool:
 # a promise the service can make; each message says what a retry does instead. Reads (GET) write
 # nothing (a decision whose record fails is still served), so they just say "retry later".
 _UNCONFIRMED = "the database is unavailable or did not confirm the write, so "
+_READINGS_UNCONFIRMED = (_UNCONFIRMED + "the batch may or may not be stored; retrying the same request is safe "
+                         "(readings ingestion is idempotent)")
 UNAVAILABLE_READ_MESSAGE = "the database is unavailable; retry later"
 UNAVAILABLE_WRITE_MESSAGES: dict[tuple[str, str], str] = {
-    ("POST", "/v1/buildings/{building_id}/readings"): _UNCONFIRMED
-    + "the batch may or may not be stored; retrying the same request is safe (readings ingestion is idempotent)",
+    ("POST", "/v1/buildings/{building_id}/readings"): _READINGS_UNCONFIRMED,
+    # the readings' message: a retry stores them once and decides again
+    ("POST", "/v1/buildings/{building_id}/decision"): _READINGS_UNCONFIRMED,
     ("POST", "/v1/buildings/{building_id}/forecasts"): _UNCONFIRMED
     + "the forecast may or may not be stored; retrying the same request is safe (forecast ingestion is idempotent)",
     ("POST", "/v1/buildings"): _UNCONFIRMED

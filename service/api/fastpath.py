@@ -23,7 +23,7 @@ tests/service/test_fast_ingest.py holds the two routes to the same answers.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable, Sequence
 from datetime import timedelta
 from typing import Any
 
@@ -54,6 +54,9 @@ logger = logging.getLogger(__name__)
 
 # (app state, bearer token, path building id, body) -> the 200 body, or None: the documented route answers.
 Serve = Callable[[State, str, str, bytes], bytes | None]
+# The same as a coroutine that makes its own thread-pool call (the decision POST's, in the decisions'
+# executor): (request, bearer token, path building id, body) -> the response, or None.
+Answer = Callable[[Request, str, str, bytes], Awaitable[Response | None]]
 
 
 # Set on a request the fast route hands over: the router, entered again, passes it to the next route.
@@ -65,19 +68,27 @@ class FastPostRoute(Route):
 
     It names itself in ``scope["route"]`` as FastAPI's routes do (the request metrics and the 503
     messages go by its path template, the documented route's). A request it does not serve goes back
-    to the app's router, which this route then does not match: the documented route answers it.
+    to the app's router, which this route then does not match: the documented route answers it; so
+    does a request of another method (its 405 and ``Allow`` are the documented routes').
     """
 
-    def __init__(self, path: str, serve: Serve, *, name: str) -> None:
+    def __init__(self, path: str, serve: Serve | None = None, *, name: str, answer: Answer | None = None) -> None:
         super().__init__(path, _FastPostApp(self), methods=["POST"], include_in_schema=False, name=name)
         self.serve = serve
+        self.answer: Answer = answer or self._serve_in_threadpool
+
+    async def _serve_in_threadpool(self, request: Request, token: str, building_id: str, body: bytes) -> Response | None:
+        assert self.serve is not None
+        answer = await run_in_threadpool(self.serve, request.app.state, token, building_id, body)
+        return None if answer is None else Response(answer, media_type="application/json")
 
     def matches(self, scope: Scope) -> tuple[Match, Scope]:
         if scope.get(_HANDED_OVER):
             return Match.NONE, {}
         match, child_scope = super().matches(scope)
-        if match is not Match.NONE:
-            child_scope["route"] = self
+        if match is not Match.FULL:  # another method: the documented routes of the path answer it (405)
+            return Match.NONE, {}
+        child_scope["route"] = self
         return match, child_scope
 
 
@@ -104,9 +115,9 @@ class _FastPostApp:
                 raise  # the body limit's 413, as the documented route re-raises it
             except Exception as exc:  # a client gone mid-body: the documented route's answer
                 raise StarletteHTTPException(400, "There was an error parsing the body") from exc
-            answer = await run_in_threadpool(self.route.serve, state, token, scope["path_params"]["building_id"], body)
+            answer = await self.route.answer(request, token, scope["path_params"]["building_id"], body)
             if answer is not None:
-                await Response(answer, media_type="application/json")(scope, receive, send)
+                await answer(scope, receive, send)
                 return
             receive = _replay(body, receive)
         scope[_HANDED_OVER] = True
@@ -137,7 +148,7 @@ def _replay(body: bytes, receive: Receive) -> Receive:
     return replay
 
 
-def _parse(model: type[BaseModel], body: bytes, max_rows: int) -> Any:
+def parse_body(model: type[BaseModel], body: bytes, max_rows: int) -> Any:
     """The body as the route's model, or None (the documented route answers): not valid, or perhaps
     more rows than ``max_rows`` (each row is a JSON object, so a body with at most ``max_rows + 1``
     braces has at most ``max_rows`` rows; the documented route refuses a larger batch before it
@@ -183,28 +194,44 @@ def _authorize(session: Session, state: State, *, token: str, token_hash: str, b
 
 def serve_readings(state: State, token: str, building_id: str, body: bytes) -> bytes | None:
     """``POST .../readings`` (``routes.readings.post_readings``) for a gateway token and a valid batch."""
-    settings = state.settings
-    batch = _parse(ReadingBatchCreate, body, settings.max_batch_rows)
+    batch = parse_body(ReadingBatchCreate, body, state.settings.max_batch_rows)
     if batch is None:
         return None
+    return to_json(ingest_readings(state, token=token, building_id=building_id, rows=batch.readings))
+
+
+def ingest_readings(state: State, *, token: str, building_id: str, rows: Sequence[Any],
+                    check: Callable[[], object] | None = None) -> dict[str, Any]:
+    """Ingest validated readings as ``POST .../readings`` does and return its answer (the counts and
+    ``training_run``): a gateway token authorised as above, the admin's as the documented route's
+    dependency already did (the decision POST's documented route calls this for it). ``check``: a
+    further validation of the request, after authorisation and before anything is written (the
+    decision POST's ``at``)."""
+    settings = state.settings
     max_past = timedelta(days=settings.max_past_days) if settings.max_past_days else None
-    with state.sessionmaker() as session:
-        result = _authorised_write(
-            session, state, token=token, building_id=building_id,
-            write=lambda token_hash: readings.ingest(
-                session, building_id=building_id, readings=batch.readings,
-                max_future=timedelta(hours=settings.max_future_hours), max_past=max_past,
-                values_checked=True, token_hash=token_hash,
-            ),
+
+    def write(session: Session, token_hash: str | None) -> readings.IngestResult:
+        if check is not None:
+            check()
+        return readings.ingest(
+            session, building_id=building_id, readings=rows, max_future=timedelta(hours=settings.max_future_hours),
+            max_past=max_past, values_checked=True, token_hash=token_hash,
         )
+
+    with state.sessionmaker() as session:
+        if is_admin_token(token, settings.admin_tokens):
+            result = write(session, None)
+        else:
+            result = _authorised_write(session, state, token=token, building_id=building_id,
+                                       write=lambda token_hash: write(session, token_hash))
         counter = state.metrics.readings_ingested
         for outcome in ("inserted", "updated", "unchanged"):
             counter.inc(getattr(result, outcome), result=outcome)
         run = _data_trigger(session, building_id=building_id, settings=settings)
-    return to_json({
+    return {
         "inserted": result.inserted, "updated": result.updated, "unchanged": result.unchanged,
         "training_run": None if run is None else {"id": run.id, "status": run.status},
-    })
+    }
 
 
 def _data_trigger(session: Session, *, building_id: str, settings: Any) -> training.RunRef | None:
@@ -221,7 +248,7 @@ def _data_trigger(session: Session, *, building_id: str, settings: Any) -> train
 def serve_forecast(state: State, token: str, building_id: str, body: bytes) -> bytes | None:
     """``POST .../forecasts`` (``routes.forecasts.post_forecast``) for a gateway token and a valid issue."""
     settings = state.settings
-    issue = _parse(ForecastCreate, body, settings.max_batch_rows)
+    issue = parse_body(ForecastCreate, body, settings.max_batch_rows)
     if issue is None:
         return None
     with state.sessionmaker() as session:

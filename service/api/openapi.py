@@ -88,7 +88,7 @@ def install_openapi(app: FastAPI, settings: Settings) -> None:
 def complete(document: dict[str, Any], settings: Settings, *, now: datetime) -> dict[str, Any]:
     """Add the settings' limits and the links to FastAPI's document (in place; returned)."""
     schemas = document.get("components", {}).get("schemas", {})
-    for name, field in (("ReadingBatchCreate", "readings"), ("ForecastCreate", "points")):
+    for name, field in (("ReadingBatchCreate", "readings"), ("DecisionRequest", "readings"), ("ForecastCreate", "points")):
         if name in schemas:
             schemas[name]["properties"][field]["maxItems"] = settings.max_batch_rows
     reading = schemas.get("ReadingCreate")

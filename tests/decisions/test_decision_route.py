@@ -327,7 +327,7 @@ def test_the_fast_route_serves_and_answers_as_the_documented_route(client, make_
             (r.status_code, r.json())
             for r in (client.get(b.url("/decision"), params=p, headers=h) for h, p in cases)
         ]
-        for method in ("HEAD", "POST"):  # GET only, as the documented route
+        for method in ("HEAD", "PUT"):  # GET (and POST, with a body) only, as the documented routes
             r = client.request(method, b.url("/decision"), params={"at": AT.isoformat()}, headers=b.headers)
             got.append((r.status_code, r.headers.get("allow")))
         return got

@@ -25,15 +25,19 @@ from service.api.deps import (
     BuildingAccessDep,
     RangeEnd,
     RangeStart,
+    ReadingsRowLimitDep,
     RecordedDecisionsDep,
     SessionDep,
     authorize_building,
     bearer_scheme,
     check_range,
 )
+from service.api.fastpath import FastPostRoute, ingest_readings, parse_body
 from service.api.schemas.common import GRID_RULE, GRID_TIMESTAMP_PATTERN, Timestamp
 from service.api.schemas.decisions import (
+    DecisionIngestPublic,
     DecisionPublic,
+    DecisionRequest,
     DecisionsPublic,
     StoredDecisionPublic,
 )
@@ -50,6 +54,10 @@ logger = logging.getLogger(__name__)
 router = APIRouter(prefix="/v1/buildings/{building_id}", tags=["decisions"])
 
 MAX_PAGE_ROWS = 10_000
+
+# Run in the decisions' thread before the decision (the decision POST's readings): (``at``, the JSON
+# members its answer adds to the decision's body), or None: not served here (the documented route answers).
+Prepare = Callable[[], tuple[str, bytes] | None]
 
 
 async def fast_get_decision(request: Request) -> Response:
@@ -90,6 +98,35 @@ fast_decision_route = _PlainRoute(
 fast_decision_route.methods.discard("HEAD")  # Starlette adds HEAD to a GET route; FastAPI's does not
 
 
+async def fast_post_decision(request: Request, token: str, building_id: str, body: bytes) -> Response | None:
+    """What serves ``POST /decision`` for a gateway token and a JSON body (service.api.fastpath's
+    ``FastPostRoute``): :func:`post_decision` without FastAPI's request handling, in ONE call of the
+    decisions' executor (parse, authorise, ingest, decide). A body the schema refuses, or that may hold
+    more rows than ``MODNN_MAX_BATCH_ROWS``, goes to the documented route (None); tests/decisions/
+    test_decision_post.py checks both give the same answers."""
+    state = request.app.state
+
+    def prepare() -> tuple[str, bytes] | None:
+        asked = parse_body(DecisionRequest, body, state.settings.max_batch_rows)
+        return None if asked is None else _ingest(state, token=token, building_id=building_id, asked=asked)
+
+    return await answer_decision(request, building_id=building_id, token=token, prepare=prepare)
+
+
+# Registered by the app in front of every other route, as fast_decision_route.
+fast_post_decision_route = FastPostRoute(router.prefix + "/decision", name="post_decision_fast",
+                                         answer=fast_post_decision)
+
+
+def _ingest(state: Any, *, token: str, building_id: str, asked: DecisionRequest) -> tuple[str, bytes]:
+    """The decision POST's readings, ingested as ``POST .../readings`` does (after ``at`` is checked:
+    a refused request writes nothing); returns ``at`` and the answer's ``readings`` and ``training_run``."""
+    answer = ingest_readings(state, token=token, building_id=building_id, rows=asked.readings,
+                             check=lambda: decisions.check_decision_time(asked.at))
+    run = answer.pop("training_run")
+    return asked.at.isoformat(), b'"readings":' + to_json(answer) + b',"training_run":' + to_json(run)
+
+
 @router.get(
     "/decision",
     response_model=DecisionPublic,  # documents the body in OpenAPI; the route builds the JSON itself
@@ -114,8 +151,43 @@ async def get_decision(
     return await answer_decision(request, building_id=building_id, token=token, at=at)
 
 
-async def answer_decision(request: Request, *, building_id: str, token: str, at: str) -> Response:
-    """The decision's answer: authorise, decide, answer within the budget; the record behind it."""
+@router.post(
+    "/decision",
+    response_model=DecisionIngestPublic,  # documents the body in OpenAPI; the route builds the JSON itself
+    responses=error_responses(401, 403, 404, 413, 422, 429, 503),
+)
+async def post_decision(
+    request: Request,
+    building: BuildingAccessDep,
+    _rows: ReadingsRowLimitDep,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)],
+    asked: DecisionRequest,
+) -> Response:
+    """Ingest the readings, then decide the interval starting at ``at``: one request per interval.
+
+    First ``readings`` exactly as ``POST .../readings`` (the same validation, idempotency, errors in the
+    same order and data trigger; committed), then the decision exactly as ``GET .../decision?at=`` (the
+    same body, fallbacks, budget and record: the budget starts once the readings are stored). The
+    answer is the GET's body plus ``readings`` (the counts) and ``training_run`` (as POST .../readings
+    reports it). Refused readings (4xx) write nothing and make no decision; a 503 is the readings'
+    (retrying the same request is safe).
+    """
+    # Gateways' requests are served by fast_post_decision, in front of this route.
+    token = credentials.credentials if credentials is not None else ""
+    state = request.app.state
+    answer = await answer_decision(request, building_id=building.id, token=token,
+                                   prepare=lambda: _ingest(state, token=token, building_id=building.id, asked=asked))
+    assert answer is not None  # prepare always serves
+    return answer
+
+
+async def answer_decision(request: Request, *, building_id: str, token: str, at: str = "",
+                          prepare: Prepare | None = None) -> Response | None:
+    """The decision's answer: authorise, decide, answer within the budget; the record behind it.
+
+    ``prepare`` (the decision POST): run first in the same thread; it gives ``at`` and the members
+    added to the body, or None (this returns None: not served here). The budget starts when it is done.
+    """
     # ONE thread-pool call: authorisation, then ``at`` (so 401/403/404 come before a 422 for it, as on
     # the other building routes, which validate in a dependency), the reads, the control law and the
     # JSON; the record is written behind the answer (DecisionRecorder). The loop holds the budget
@@ -126,19 +198,49 @@ async def answer_decision(request: Request, *, building_id: str, token: str, at:
     state = request.app.state
     settings: Settings = state.settings
     race = decisions.DecisionRace()
-    task = asyncio.get_running_loop().run_in_executor(_deciders(), functools.partial(
-        serve_decision, state.sessionmaker, token=token, building_id=building_id, at=at,
+    decide = functools.partial(
+        serve_decision, state.sessionmaker, token=token, building_id=building_id,
         champions=state.champions, typical_days=state.typical_days, settings=settings, metrics=state.metrics,
         race=race, deciding=state.deciding, gateways=state.gateways, recorder=state.recorder,
-    ))
+    )
+    loop = asyncio.get_running_loop()
+    members = b""
+    if prepare is None:
+        task = loop.run_in_executor(_deciders(), functools.partial(decide, at=at))
+    else:
+        prepared: asyncio.Future[bytes] = loop.create_future()
+        task = loop.run_in_executor(_deciders(), _prepare_then_decide, prepare, decide, loop, prepared)
+        # The readings' write has no budget (as the decision's reads): the decision's starts after it.
+        await asyncio.wait({task, prepared}, return_when=asyncio.FIRST_COMPLETED)
+        if not prepared.done() and await task is None:  # (awaiting raises what the thread raised)
+            return None
+        members = prepared.result()
     done, _ = await asyncio.wait({task}, timeout=settings.decision_budget_ms / 1000.0)
     if not done:
         fallback = race.expire()
         if fallback is not None:
             task.add_done_callback(_log_late_failure)
-            return Response(decision_json(fallback), media_type="application/json")
+            return Response(_with_members(decision_json(fallback), members), media_type="application/json")
     # Answered in time, or still before the model (reading the database has no budget: a 503 if it fails).
-    return Response(await task, media_type="application/json")
+    body = await task
+    assert body is not None
+    return Response(_with_members(body, members), media_type="application/json")
+
+
+def _prepare_then_decide(prepare: Prepare, decide: Callable[..., bytes], loop: asyncio.AbstractEventLoop,
+                         prepared: asyncio.Future[bytes]) -> bytes | None:
+    """The decision POST's thread: ``prepare`` (the readings), tell the loop (its budget starts), decide."""
+    ready = prepare()
+    if ready is None:
+        return None
+    at, members = ready
+    loop.call_soon_threadsafe(lambda: prepared.done() or prepared.set_result(members))
+    return decide(at=at)
+
+
+def _with_members(body: bytes, members: bytes) -> bytes:
+    """A JSON object's bytes with ``members`` (``"key":value,...``) added at its end."""
+    return body[:-1] + b"," + members + b"}" if members else body
 
 
 _DECIDERS: concurrent.futures.ThreadPoolExecutor | None = None

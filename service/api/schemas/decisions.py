@@ -5,7 +5,10 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
+
+from service.api.schemas.common import GRID_RULE, GridTimestamp
+from service.api.schemas.readings import ReadingCreate, TrainingRunRef
 
 
 class PlanStepPublic(BaseModel):
@@ -49,6 +52,45 @@ class DecisionPublic(BaseModel):
             ]
         }
     }
+
+
+class DecisionRequest(BaseModel):
+    """The readings that just ended and the interval to decide: ``POST .../readings`` and then ``GET
+    .../decision?at=`` in one request."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
+        "at": "2024-06-01T15:15:00-07:00",
+        "readings": [{"timestamp": "2024-06-01T15:15:00-07:00", "zone_temp_c": 24.3, "outdoor_temp_c": 31.0,
+                      "solar_w_m2": 640.0, "occupancy": 0.0, "hvac_power_w": -2150.0, "supply_airflow_m3s": 0.16}],
+    }]})
+
+    at: GridTimestamp = Field(description=f"start of the interval to control: ISO 8601 with a UTC offset, {GRID_RULE}")
+    readings: list[ReadingCreate] = Field(
+        default_factory=list,
+        description="Ingested first, exactly as by POST .../readings (at most MODNN_MAX_BATCH_ROWS, 413 past it; "
+        "one bad row refuses the request, and then nothing is written and no decision is made); may be empty.",
+    )
+
+
+class ReadingCountsPublic(BaseModel):
+    """How the request's readings changed the table (POST .../readings' counts)."""
+
+    inserted: int = Field(description="new timestamps")
+    updated: int = Field(description="timestamps already stored with other values, now overwritten")
+    unchanged: int = Field(description="timestamps already stored with the same values (no-op)")
+
+
+class DecisionIngestPublic(DecisionPublic):
+    """The decision, made after the request's readings were stored, and what the readings did."""
+
+    model_config = {"json_schema_extra": {"examples": [{
+        **DecisionPublic.model_config["json_schema_extra"]["examples"][0],  # type: ignore[index]
+        "readings": {"inserted": 1, "updated": 0, "unchanged": 0}, "training_run": None,
+    }]}}
+
+    readings: ReadingCountsPublic
+    training_run: TrainingRunRef | None = Field(
+        default=None, description="the building's queued or running training run, as POST .../readings reports it")
 
 
 class StoredDecisionPublic(BaseModel):
