@@ -165,6 +165,13 @@ class ServiceClient:
         """GET the decision for the interval starting at `at` (ISO 8601 with offset, URL-encoded)."""
         return self._request("GET", f"/decision?at={quote(at.isoformat(), safe='')}")
 
+    def post_decision(self, at: datetime, readings: list[dict[str, Any]]) -> dict[str, Any]:
+        """POST the readings and ask for the decision for the interval starting at `at`, in ONE request
+        (``POST .../decision``: the readings stored as by post_readings, then the decision as by
+        get_decision); return the decision's body, with the readings' ``readings`` counts and
+        ``training_run``. Refused readings (4xx) are refused as by post_readings, and no decision is made."""
+        return self._request("POST", "/decision", {"at": at.isoformat(), "readings": readings})
+
     def get_training_run(self, run_id: Any) -> dict[str, Any]:
         """GET one training run (for the training wait hook)."""
         return self._request("GET", f"/training-runs/{quote(str(run_id), safe='')}")

@@ -11,7 +11,9 @@ clock):
 2. the reading goes to the service; while the service is away it waits in the on-disk spool
    (gateway.spool) and the backlog is sent oldest first, before the newer reading,
    once the service answers (400/422: refused for good, logged and dropped);
-3. GET the decision for [t, t + 15 min) and write its commands at the configured priority.
+3. ask for the decision for [t, t + 15 min) and write its commands at the configured priority;
+   with an empty spool the reading and the decision are one request (POST .../decision), else
+   GET .../decision after the backlog.
    The decision's ``valid_until`` is a lease: when it has passed without a new decision, or the
    service answers with its fallback (unless ``on_fallback = "write"``), the gateway writes null
    at its priority (relinquish) and the BMS's own control acts;
@@ -115,29 +117,39 @@ class ServiceLink:
         return sum(1 for e in self.spool.read() if e.building_id == self.cfg.building_id)
 
     def _post(self, readings: list[dict[str, Any]]) -> None:
-        body = self.client.post_readings(readings)
+        self._note_training_run(self.client.post_readings(readings))
+
+    def _note_training_run(self, body: dict[str, Any]) -> None:
         run = body.get("training_run")
         if isinstance(run, dict) and run.get("status") in _TRAINING and run.get("id") is not None:
             self.training_run = run
+
+    def _send_alone(self, reading: dict[str, Any], at: str,
+                    send: Callable[[], dict[str, Any]]) -> tuple[str, dict[str, Any] | ServiceError | None]:
+        """Send ``reading`` (the spool is empty) by ``send``: what became of it, and the answer (None if
+        the service refused the reading, the ServiceError if it is away: the reading is spooled)."""
+        stats = self.stats or Stats()
+        try:
+            body = send()
+        except ServiceError as exc:
+            if exc.status in _PERMANENT:
+                stats.readings_rejected_service += 1
+                logger.error("reading %s refused by the service, dropped: %s", reading["timestamp"], exc)
+                return "refused", None
+            self._away(at, exc)
+            self.spool.append(self.cfg.building_id, [reading])
+            stats.readings_spooled += 1
+            return "buffered", exc
+        self._note_training_run(body)
+        stats.readings_posted += 1
+        self._back(0)
+        return "posted", body
 
     def deliver(self, reading: dict[str, Any] | None, at: str) -> str:
         """Post ``reading`` after whatever the spool holds, oldest first; return what became of it."""
         stats = self.stats or Stats()
         if reading is not None and not self.spool.path.exists():
-            try:
-                self._post([reading])
-            except ServiceError as exc:
-                if exc.status in _PERMANENT:
-                    stats.readings_rejected_service += 1
-                    logger.error("reading %s refused by the service, dropped: %s", reading["timestamp"], exc)
-                    return "refused"
-                self._away(at, exc)
-                self.spool.append(self.cfg.building_id, [reading])
-                stats.readings_spooled += 1
-                return "buffered"
-            stats.readings_posted += 1
-            self._back(0)
-            return "posted"
+            return self._send_alone(reading, at, lambda: self.client.post_readings([reading]))[0]
         if reading is not None:
             self.spool.append(self.cfg.building_id, [reading])
             stats.readings_spooled += 1
@@ -195,12 +207,23 @@ class ServiceLink:
             return exc
 
     def step(self, reading: dict[str, Any] | None, at: datetime) -> tuple[str, dict[str, Any] | ServiceError]:
-        """One interval's HTTP work: deliver, (wait for training,) then decide (the decision sees the reading)."""
-        delivered = self.deliver(reading, at.isoformat())
+        """One interval's HTTP work: deliver, (wait for training,) then decide (the decision sees the reading).
+
+        The common interval (a reading, an empty spool) is ONE request: the reading with the decision's
+        (POST .../decision). Else the spool and the reading go first (deliver), then GET .../decision;
+        so too after a refused reading, or a training run waited for (the decision answered with the
+        reading was made before the run)."""
+        decision: dict[str, Any] | ServiceError | None = None
+        if reading is not None and not self.spool.path.exists():
+            delivered, decision = self._send_alone(reading, at.isoformat(),
+                                                   lambda: self.client.post_decision(at, [reading]))
+        else:
+            delivered = self.deliver(reading, at.isoformat())
         waited = self.cfg.wait_for_training and self.training_run is not None
         if waited:
             waited = self.wait_for_training() == "succeeded"
-        decision = self.decide(at)
+        if decision is None or waited:
+            decision = self.decide(at)
         if waited and isinstance(decision, dict):  # the pause lasts until the run's champion serves
             try:
                 decision, _ = decision_once_loaded(self.client, at, decision)

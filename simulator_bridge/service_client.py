@@ -3,12 +3,14 @@
 At the control point of the interval starting at t (docs/architecture.md,
 "Bridge <-> service"):
 
-1. POST /v1/buildings/{id}/readings with every unsent reading (the one that
-   ended at t plus any left over from an outage), in batches of <= 1000;
-2. POST /v1/buildings/{id}/forecasts when one is due (hourly): 96 points from
+1. POST /v1/buildings/{id}/forecasts when one is due (hourly): 96 points from
    the weather file, each the interval ending at its timestamp;
-3. GET /v1/buildings/{id}/decision?at=t and apply its supply_airflow_m3s
-   (clipped to [0, 0.16]) for [t, t + 15 min).
+2. POST /v1/buildings/{id}/decision with at=t and every unsent reading (the one
+   that ended at t plus any left over from an outage; a backlog larger than one
+   batch of <= 1000 first goes out oldest first by POST .../readings), and apply
+   its supply_airflow_m3s (clipped to [0, 0.16]) for [t, t + 15 min). One request
+   per interval: the service stores the readings, then decides (as POST
+   .../readings and then GET .../decision?at=t would).
 
 If any call of the step times out (default 2 s), cannot connect, answers with
 an HTTP error or with a body the bridge cannot use, the step is decided by the
@@ -20,7 +22,9 @@ and the one the next decision needs), then sends the backlog oldest first. Every
 control point is one retry, at the building's pace; the simulation never waits
 for the service.
 400/422 answers to readings mean the service rejects that data for good: those
-readings are dropped and counted (`readings_rejected`). A re-posted reading is
+readings are dropped and counted (`readings_rejected`); refused with the decision's
+request, nothing was stored or decided, so the decision is then asked for alone
+(GET .../decision). A re-posted reading is
 answered 200 ("unchanged"; the service upserts by building and timestamp), so a
 batch that went through but whose answer was lost is simply sent again.
 
@@ -131,13 +135,13 @@ class ServiceController:
         self.buffer.append(reading)
 
     def decide(self, ctx: StepContext) -> Decision:
-        """Flush readings, post a due forecast, ask for the decision; baseline on any failure."""
+        """Post a due forecast, then the readings with the decision's request; baseline on any failure."""
         t0 = time.perf_counter()
         try:
-            self._flush()
+            self._flush(keep=self.batch_size)  # a backlog past one batch: its oldest readings first
             if self._next_forecast_at is None or ctx.interval_start >= self._next_forecast_at:
                 self._post_forecast(ctx.interval_start)
-            body = self.client.get_decision(ctx.interval_start)
+            body = self._post_decision(ctx.interval_start)
             if self._champion_pending:
                 body = self._wait_for_the_champion(ctx, body)
             decision = self._decision(ctx, body)
@@ -234,41 +238,69 @@ class ServiceController:
         }
 
     # -- steps ----------------------------------------------------------------------------
-    def _flush(self, probe_newest: bool = True) -> None:
+    def _flush(self, probe_newest: bool = True, keep: int = 0) -> None:
+        """POST the buffered readings until at most ``keep`` are left (they go with the decision)."""
         if self.buffer and not self._healthy:
             # After a failure, probe with one reading instead of re-serialising up to 1000 readings
             # every step of an outage. During the run the newest (the one the step's decision needs);
             # at the end, when no decision follows, the oldest, so the end delivers strictly in order.
             self._post_batch(1, newest=probe_newest)
-        while self.buffer:
-            self._post_batch(min(self.batch_size, len(self.buffer)))
+        while len(self.buffer) > keep:
+            self._post_batch(min(self.batch_size, len(self.buffer) - keep))
 
     def _post_batch(self, n: int, newest: bool = False) -> None:
         """POST the n oldest buffered readings (or the newest one) and drop them once accepted."""
         batch = [self.buffer[-1]] if newest else [self.buffer[i] for i in range(n)]
         try:
-            body = self.client.post_readings(batch)
+            body: dict[str, Any] | None = self.client.post_readings(batch)
         except ServiceError as exc:
-            if exc.status == 413 and self.batch_size > 1:
-                self.batch_size = max(1, self.batch_size // 2)  # the service's limit is lower
-                logger.warning("readings batch too large, now %d per request", self.batch_size)
-                raise
-            if exc.status is None or exc.status >= 500 or exc.status in _RETRYABLE_STATUS:
-                raise
-            # 400/422: the service rejects this data for good; resending cannot help.
-            logger.error("readings rejected, dropping %d: %s", len(batch), exc)
-            self.readings_rejected += len(batch)
+            self._refused(exc, len(batch))
             body = None
-        else:
-            self.readings_sent += len(batch)
+        self._sent(len(batch), newest=newest, accepted=body is not None)
+        if body is not None and self.wait_for_training:
+            self._maybe_wait_for_training(body)
+
+    def _post_decision(self, at: datetime) -> dict[str, Any]:
+        """The decision for ``at``, asked for with the buffered readings (at most a batch, the ones
+        ``_flush`` kept) in one request; refused readings are dropped and the decision asked for alone.
+        A training run the readings report, waited for: the decision is asked for again (the one
+        answered was made before the run)."""
+        n = len(self.buffer)
+        try:
+            body = self.client.post_decision(at, list(self.buffer))
+        except ServiceError as exc:
+            if not n:
+                raise
+            self._refused(exc, n)
+            self._sent(n, newest=False, accepted=False)
+            return self.client.get_decision(at)
+        self._sent(n, newest=False, accepted=True)
+        if self.wait_for_training and self._maybe_wait_for_training(body):
+            body = self.client.get_decision(at)
+        return body
+
+    def _refused(self, exc: ServiceError, n: int) -> None:
+        """Re-raise a failure worth retrying (the readings stay buffered); log and count a refusal."""
+        if exc.status == 413 and self.batch_size > 1:
+            self.batch_size = max(1, self.batch_size // 2)  # the service's limit is lower
+            logger.warning("readings batch too large, now %d per request", self.batch_size)
+            raise exc
+        if exc.status is None or exc.status >= 500 or exc.status in _RETRYABLE_STATUS:
+            raise exc
+        # 400/422: the service rejects this data for good; resending cannot help.
+        logger.error("readings rejected, dropping %d: %s", n, exc)
+        self.readings_rejected += n
+
+    def _sent(self, n: int, *, newest: bool, accepted: bool) -> None:
+        """Drop the n oldest buffered readings (or the newest one), delivered or refused for good."""
+        if accepted:
+            self.readings_sent += n
             self._healthy = True
         if newest:
             self.buffer.pop()
         else:
-            for _ in batch:
+            for _ in range(n):
                 self.buffer.popleft()
-        if body is not None and self.wait_for_training:
-            self._maybe_wait_for_training(body)
 
     def _post_forecast(self, issued_at: datetime) -> None:
         assert self.weather is not None, "forecasts need the weather file"
@@ -300,10 +332,11 @@ class ServiceController:
         return Decision(airflow, setpoint, source, reason, predicted_zone_temp_c=predicted if plan else (),
                         planned_power_w=_plan_value(plan, 0, "hvac_power_w"))
 
-    def _maybe_wait_for_training(self, body: dict[str, Any]) -> None:
+    def _maybe_wait_for_training(self, body: dict[str, Any]) -> bool:
+        """Pause while the training run the readings answer reports is queued or running; whether it paused."""
         run = body.get("training_run")
         if not isinstance(run, dict) or run.get("status") not in _TRAINING_ACTIVE or run.get("id") is None:
-            return
+            return False
         self.training_waits += 1
         run_id, status = run["id"], run["status"]
         self.progress(f"training run {run_id}: {status}; simulation paused")
@@ -313,7 +346,7 @@ class ServiceController:
                 self.progress(
                     f"training run {run_id}: still {status} after {self.training_wait_max_s:.0f} s, resuming"
                 )
-                return
+                return True
             time.sleep(self.training_poll_s)
             try:
                 new = self.client.get_training_run(run_id).get("status", status)
@@ -327,6 +360,7 @@ class ServiceController:
             f"training run {run_id}: {status} after {time.monotonic() - t0:.1f} s; simulation resumed"
         )
         self._champion_pending = status == "succeeded"
+        return True
 
     def _wait_for_the_champion(self, ctx: StepContext, body: dict[str, Any]) -> dict[str, Any]:
         """The pause for a run lasts until its champion serves (gateway.client.decision_once_loaded)."""

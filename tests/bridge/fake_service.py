@@ -1,7 +1,7 @@
 """A small stand-in for the service's gateway endpoints, on a real socket (stdlib http.server).
 
 It speaks the bridge's contract (docs/architecture.md): readings, forecasts,
-decision, training runs, with a bearer token. It can stall or fail chosen
+decision (GET, and POST with the readings), training runs, with a bearer token. It can stall or fail chosen
 steps (a step is named by its control point `t`: the decision's `at`, the last
 reading's timestamp of the readings batch posted at t, the forecast's
 issued_at; a stall or failure of readings happens once per step; an outage
@@ -34,7 +34,7 @@ STEP = timedelta(minutes=15)
 class Behaviour:
     """Which steps misbehave, keyed by the control point t (ISO 8601 strings)."""
 
-    stall_decision_at: set[str] = field(default_factory=set)  # sleep stall_s, then answer (too late)
+    stall_decision_at: set[str] = field(default_factory=set)  # sleep stall_s, then answer (too late; POST: 503)
     fail_decision_at: set[str] = field(default_factory=set)  # HTTP 500
     stall_readings_at: set[str] = field(default_factory=set)  # sleep, then 503, nothing stored
     fail_readings_at: set[str] = field(default_factory=set)  # 503 once, nothing stored
@@ -123,7 +123,9 @@ class FakeService:
                 if route is None:
                     return
                 if route == "/readings":
-                    self._readings(body)
+                    self._send(*self._readings(body))
+                elif route == "/decision":
+                    self._send(*self._readings_then_decision(body))
                 elif route == "/forecasts":
                     if outer._down(body["issued_at"]):
                         self._send(503, {"error": {"code": "unavailable", "message": "down", "details": []}})
@@ -134,36 +136,30 @@ class FakeService:
                 else:
                     self._send(404, {"error": {"code": "not_found", "message": route, "details": []}})
 
-            def _readings(self, body: dict[str, Any]) -> None:
+            def _readings(self, body: dict[str, Any]) -> tuple[int, dict[str, Any]]:
                 rows = body["readings"]
                 with outer.lock:
                     outer.batch_sizes.append(len(rows))
                 if len(rows) > 1000:
-                    self._send(413, {"error": {"code": "too_large", "message": "batch", "details": []}})
-                    return
+                    return 413, {"error": {"code": "too_large", "message": "batch", "details": []}}
                 t = rows[-1]["timestamp"]
                 b = outer.behaviour
                 first_time = t not in outer._failed_once
                 if t in b.stall_readings_at and first_time:
                     outer._failed_once.add(t)
                     time.sleep(b.stall_s)
-                    self._send(503, {"error": {"code": "unavailable", "message": "stalled", "details": []}})
-                    return
+                    return 503, {"error": {"code": "unavailable", "message": "stalled", "details": []}}
                 if t in b.fail_readings_at and first_time:
                     outer._failed_once.add(t)
-                    self._send(503, {"error": {"code": "unavailable", "message": "failed", "details": []}})
-                    return
+                    return 503, {"error": {"code": "unavailable", "message": "failed", "details": []}}
                 if outer._down(max(r["timestamp"] for r in rows)):
-                    self._send(503, {"error": {"code": "unavailable", "message": "down", "details": []}})
-                    return
+                    return 503, {"error": {"code": "unavailable", "message": "down", "details": []}}
                 with outer.lock:
                     for r in rows:
                         outer.stored[r["timestamp"]] += 1
                         outer.readings[r["timestamp"]] = r
                 training = {"id": 7, "status": "queued"} if t == b.training_run_at else None
-                self._send(
-                    200, {"inserted": len(rows), "updated": 0, "unchanged": 0, "training_run": training}
-                )
+                return 200, {"inserted": len(rows), "updated": 0, "unchanged": 0, "training_run": training}
 
             def do_GET(self) -> None:  # noqa: N802
                 route = self._route()
@@ -171,7 +167,7 @@ class FakeService:
                     return
                 if route == "/decision":
                     at_text = parse_qs(urlparse(self.path).query)["at"][0]
-                    self._decision(at_text)
+                    self._send(*self._decision(at_text))
                 elif route.startswith("/training-runs/"):
                     with outer.lock:
                         outer.training_polls += 1
@@ -181,21 +177,21 @@ class FakeService:
                 else:
                     self._send(404, {"error": {"code": "not_found", "message": route, "details": []}})
 
-            def _decision(self, at_text: str) -> None:
+            def _decision(self, at_text: str, *, stalled_answer: bool = True) -> tuple[int, dict[str, Any]]:
                 b = outer.behaviour
                 with outer.lock:
                     outer.decision_requests.append(at_text)
                 if at_text in b.stall_decision_at:
                     time.sleep(b.stall_s)
+                    if not stalled_answer:
+                        return 503, {"error": {"code": "unavailable", "message": "stalled", "details": []}}
                 if at_text in b.fail_decision_at:
-                    self._send(500, {"error": {"code": "internal", "message": "boom", "details": []}})
-                    return
+                    return 500, {"error": {"code": "internal", "message": "boom", "details": []}}
                 if outer._down(at_text):
-                    self._send(503, {"error": {"code": "unavailable", "message": "down", "details": []}})
-                    return
+                    return 503, {"error": {"code": "unavailable", "message": "down", "details": []}}
                 at = datetime.fromisoformat(at_text)
                 fallback = at.hour in b.fallback_hours
-                self._send(
+                return (
                     200,
                     {
                         "building_id": outer.building_id,
@@ -210,6 +206,21 @@ class FakeService:
                         "plan": [],
                     },
                 )
+
+            def _readings_then_decision(self, body: dict[str, Any]) -> tuple[int, dict[str, Any]]:
+                """POST /decision: the decision's failures first (a stalled one answers 503, too late),
+                then the readings as POST /readings, then the decision: nothing stored unless it answers 200."""
+                status, decided = self._decision(body["at"], stalled_answer=False)
+                if status != 200:
+                    return status, decided
+                if not body.get("readings"):
+                    return 200, {**decided, "readings": {"inserted": 0, "updated": 0, "unchanged": 0},
+                                 "training_run": None}
+                status, answer = self._readings(body)
+                if status != 200:
+                    return status, answer
+                run = answer.pop("training_run")
+                return 200, {**decided, "readings": answer, "training_run": run}
 
         self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
         self.server.daemon_threads = True

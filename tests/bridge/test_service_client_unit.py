@@ -60,32 +60,54 @@ def ctx(zone_temp_c: float = 25.0) -> StepContext:
     return StepContext(T0, zone_temp_c, 24.0, True, 0.0)
 
 
+def asked_at(request: httpx.Request) -> str:
+    """The decision's ``at``: GET's query parameter, or POST's body."""
+    return request.url.params.get("at") or json.loads(request.content)["at"]
+
+
+def readings_of(request: httpx.Request) -> list[dict]:
+    """The readings a request carries (POST .../readings, POST .../decision)."""
+    return json.loads(request.content).get("readings", []) if request.method == "POST" else []
+
+
 def ok_handler(**decision_overrides: object) -> Callable[[httpx.Request], httpx.Response]:
     def handler(request: httpx.Request) -> httpx.Response:
         if request.url.path.endswith("/decision"):
-            return httpx.Response(200, json=decision(request.url.params["at"], **decision_overrides))
+            body = decision(asked_at(request), **decision_overrides)
+            if request.method == "POST":
+                body.update(readings={"inserted": len(readings_of(request)), "updated": 0, "unchanged": 0},
+                            training_run=None)
+            return httpx.Response(200, json=body)
         return httpx.Response(200, json={"inserted": 1, "updated": 0, "unchanged": 0})
 
     return handler
 
 
-def test_one_step_posts_readings_then_forecast_then_asks_for_the_interval_starting_at_t() -> None:
+def test_one_step_posts_the_forecast_then_the_reading_with_the_decision_request_for_t() -> None:
     ctl, seen = controller(ok_handler())
     ctl.on_reading(reading(T0))  # the interval that ended at t
     d = ctl.decide(ctx())
     assert (d.source, d.supply_airflow_m3s, d.reason) == ("service-policy", 0.05, "champion v1")
     assert [(r.method, r.url.raw_path.split(b"?")[0]) for r in seen] == [
-        ("POST", b"/v1/buildings/b%201/readings"),  # the building id is URL-encoded
-        ("POST", b"/v1/buildings/b%201/forecasts"),
-        ("GET", b"/v1/buildings/b%201/decision"),
+        ("POST", b"/v1/buildings/b%201/forecasts"),  # the building id is URL-encoded
+        ("POST", b"/v1/buildings/b%201/decision"),  # one request: the reading, then the decision
     ]
-    assert b"at=2017-07-01T12%3A00%3A00-07%3A00" in seen[2].url.raw_path
-    assert seen[2].url.params["at"] == "2017-07-01T12:00:00-07:00"
     assert all(r.headers["Authorization"] == "Bearer tok" for r in seen)
-    assert json.loads(seen[0].content) == {"readings": [reading(T0)]}
-    forecast = json.loads(seen[1].content)
+    assert json.loads(seen[1].content) == {"at": "2017-07-01T12:00:00-07:00", "readings": [reading(T0)]}
+    forecast = json.loads(seen[0].content)
     assert forecast["issued_at"] == T0.isoformat() and len(forecast["points"]) == 96
-    assert ctl.buffer == type(ctl.buffer)()
+    assert ctl.buffer == type(ctl.buffer)() and ctl.readings_sent == 1
+    # The next interval: its reading and the decision, one request (no forecast due).
+    ctl.on_reading(reading(T0 + timedelta(minutes=15)))
+    ctl.decide(StepContext(T0 + timedelta(minutes=15), 25.0, 24.0, True, 0.0))
+    assert [(r.method, r.url.path.rsplit("/", 1)[-1]) for r in seen[2:]] == [("POST", "decision")]
+
+
+def test_the_get_asks_for_the_interval_starting_at_t() -> None:
+    ctl, seen = controller(ok_handler())
+    assert ctl.client.get_decision(T0)["source"] == "policy"
+    assert b"at=2017-07-01T12%3A00%3A00-07%3A00" in seen[0].url.raw_path
+    assert seen[0].url.params["at"] == "2017-07-01T12:00:00-07:00"
 
 
 @pytest.mark.parametrize(("value", "applied"), [(0.5, 0.16), (-0.2, 0.0), (0.1, 0.1)])
@@ -150,48 +172,53 @@ def test_the_plan_s_predictions_and_planned_power_are_kept() -> None:
 
 def test_rejected_readings_are_dropped_and_counted_not_resent_forever() -> None:
     def handler(request: httpx.Request) -> httpx.Response:
-        if request.url.path.endswith("/readings"):
+        if readings_of(request):
             return httpx.Response(
                 422, json={"error": {"code": "validation_error", "message": "x", "details": []}}
             )
         return ok_handler()(request)
 
-    ctl, _ = controller(handler)
+    ctl, seen = controller(handler)
     ctl.on_reading(reading(T0))
     d = ctl.decide(ctx())
     assert d.source == "service-policy"
-    assert ctl.readings_rejected == 1 and not ctl.buffer
+    assert ctl.readings_rejected == 1 and not ctl.buffer and ctl.readings_sent == 0
+    # Refused with the decision's request (nothing stored, nothing decided): the decision asked alone.
+    assert [(r.method, r.url.path.rsplit("/", 1)[-1]) for r in seen[1:]] == [("POST", "decision"), ("GET", "decision")]
 
 
 def test_413_halves_the_batch_size() -> None:
     sizes: list[int] = []
 
     def handler(request: httpx.Request) -> httpx.Response:
-        if request.url.path.endswith("/readings"):
-            n = len(json.loads(request.content)["readings"])
+        n = len(readings_of(request))
+        if n:
             sizes.append(n)
             if n > 300:
                 return httpx.Response(
                     413, json={"error": {"code": "too_large", "message": "", "details": []}}
                 )
-            return httpx.Response(200, json={"inserted": n})
+            if request.url.path.endswith("/readings"):
+                return httpx.Response(200, json={"inserted": n})
         return ok_handler()(request)
 
     ctl, _ = controller(handler)
     for k in range(1000):
         ctl.on_reading(reading(T0 - timedelta(minutes=15 * (1000 - k))))
-    assert ctl.decide(ctx()).source == "local-baseline"  # 1000 -> 413
-    assert ctl.decide(ctx()).source == "local-baseline"  # probe 1, then 500 -> 413
-    assert ctl.decide(ctx()).source == "service-policy"  # probe 1, then 250 + 250 + 250 + 248
+    assert ctl.decide(ctx()).source == "local-baseline"  # 1000 with the decision -> 413
+    assert ctl.decide(ctx()).source == "local-baseline"  # probe 1, then 499 (all but a batch of 500) -> 413
+    # probe 1, then 250 + 250 + 248 oldest first, and the newest 250 with the decision
+    assert ctl.decide(ctx()).source == "service-policy"
     assert ctl.batch_size == 250 and not ctl.buffer and ctl.readings_sent == 1000
-    assert sizes == [1000, 1, 500, 1, 250, 250, 250, 248]
+    assert sizes == [1000, 1, 499, 1, 250, 250, 248, 250]
 
 
 def test_training_run_is_ignored_without_the_wait_option() -> None:
     def handler(request: httpx.Request) -> httpx.Response:
-        if request.url.path.endswith("/readings"):
-            return httpx.Response(200, json={"inserted": 1, "training_run": {"id": 3, "status": "running"}})
         assert "training-runs" not in request.url.path
+        if request.url.path.endswith("/decision"):
+            return httpx.Response(200, json={**decision(asked_at(request)), "readings": {"inserted": 1},
+                                             "training_run": {"id": 3, "status": "running"}})
         return ok_handler()(request)
 
     ctl, _ = controller(handler)
@@ -208,14 +235,14 @@ def waiting_controller(decisions: list[dict]) -> tuple[ServiceController, list[h
 
     def handler(request: httpx.Request) -> httpx.Response:
         seen.append(request)
-        if request.url.path.endswith("/readings"):
-            first = sum(r.url.path.endswith("/readings") for r in seen) == 1  # the run is the first POST's
-            return httpx.Response(200, json={"inserted": 1, "training_run": {"id": 3, "status": "running"} if first
-                                             else None})
         if "training-runs" in request.url.path:
             return httpx.Response(200, json={"id": 3, "status": "succeeded"})
         if request.url.path.endswith("/decision"):
-            return httpx.Response(200, json=decision(request.url.params["at"], **next(answers)))
+            body = decision(asked_at(request), **next(answers))
+            if request.method == "POST":  # the run is the first POST's (its readings completed the span)
+                first = sum(r.method == "POST" and r.url.path.endswith("/decision") for r in seen) == 1
+                body.update(readings={"inserted": 1}, training_run={"id": 3, "status": "running"} if first else None)
+            return httpx.Response(200, json=body)
         return httpx.Response(200, json={"inserted": 1, "updated": 0, "unchanged": 0})
 
     client = ServiceClient("http://svc", "b1", "tok", transport=httpx.MockTransport(handler))
@@ -228,12 +255,14 @@ LOADING = {"source": "fallback", "reason": "model_loading: champion v1 is being 
 
 
 def test_after_a_waited_for_run_a_loading_champion_is_asked_again_until_it_serves() -> None:
-    ctl, seen = waiting_controller([LOADING, LOADING, {}, LOADING])
+    # The decision made with the readings, before the run (discarded), then the ones asked after it.
+    ctl, seen = waiting_controller([{"reason": "made before the run"}, LOADING, LOADING, {}, LOADING])
     ctl.on_reading(reading(T0))
     d = ctl.decide(ctx())
     assert (d.source, d.reason) == ("service-policy", "champion v1")
     assert ctl.training_waits == 1 and ctl.champion_waits == 2
-    assert sum(r.url.path.endswith("/decision") for r in seen) == 3
+    asked = [r.method for r in seen if r.url.path.endswith("/decision")]
+    assert asked == ["POST", "GET", "GET", "GET"]
     # Only the decisions right after the run wait: a later model_loading is applied as it comes.
     ctl.on_reading(reading(T0 + timedelta(minutes=15)))
     later = ctl.decide(StepContext(T0 + timedelta(minutes=15), 25.0, 24.0, True, 0.0))

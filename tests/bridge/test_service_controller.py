@@ -143,8 +143,9 @@ def test_forecasts_cover_the_next_24_hours_from_the_weather_file(flaky_run) -> N
             if r is not None and p["timestamp"] > t("2017-07-01 01:00"):
                 assert p["outdoor_temp_c"] == pytest.approx(r["outdoor_temp_c"], abs=0.01)
     hours = {(a.date(), a.hour) for a in issued}
-    # Hourly, except during the outage; the 03:00 one went out at 03:15 (its step had failed).
-    assert t("2017-07-01 03:15") in {a.isoformat() for a in issued}
+    # Hourly, except during the outage; the 03:00 one went out although its step failed (the forecast
+    # goes first, the step's readings with the decision's request after it).
+    assert t("2017-07-01 03:00") in {a.isoformat() for a in issued}
     assert (date(2017, 7, 1), 18) not in hours and (date(2017, 7, 1), 19) not in hours
     assert len(issued) == 48 - 2
     assert issued[0].isoformat() == t("2017-07-01 00:00")
@@ -173,13 +174,13 @@ def test_training_wait_hook_pauses_the_simulation() -> None:
     assert fake.training_polls == 3  # running, running, succeeded
     assert result.service_stats["training_waits"] == 1
     assert any("succeeded" in m for m in messages), messages
-    # Nothing else happened between the readings post of 06:00 and the last poll: the
-    # simulated building waited for the model.
+    # Nothing else happened between the decision request with the readings of 06:00 and the last
+    # poll: the simulated building waited for the model, then asked for the decision again.
     log = [(method, path.split("?")[0].rsplit("/", 1)[-1], status) for _, method, path, status in fake.log]
     polls = [i for i, entry in enumerate(log) if entry[0] == "GET" and entry[1] == "7"]
     assert len(polls) == 3 and polls == list(range(polls[0], polls[0] + 3))
-    assert log[polls[0] - 1][:2] == ("POST", "readings")
-    assert log[polls[-1] + 1][:2] in {("POST", "forecasts"), ("GET", "decision")}
+    assert log[polls[0] - 1][:2] == ("POST", "decision")
+    assert log[polls[-1] + 1][:2] == ("GET", "decision")
     first, last = fake.log[polls[0]][0], fake.log[polls[-1]][0]
     assert last - first >= 2 * 0.5 - 0.05  # polled every 0.5 s
     assert result.controller_counts == {"service-policy": 96}
@@ -235,8 +236,8 @@ def test_a_long_outage_is_replayed_in_batches_of_at_most_1000() -> None:
     assert counts["local-baseline"] == 11 * 96 + 1  # July 12 00:00 is decided before the service is back
     assert counts["service-policy"] == 96 - 1
     # During the outage each step probed with one reading, not with the whole buffer; then the
-    # probe that succeeded and the backlog in two batches.
+    # probe that succeeded and the backlog in two batches, the newest 1000 with the decision's request.
     sizes = fake.batch_sizes
     i = sizes.index(1000)
-    assert sizes[i + 1] == 11 * 96 - 1000  # 1057 buffered at July 12 00:15, minus the probe
-    assert set(sizes[:i] + sizes[i + 2 :]) == {1}
+    assert sizes[i - 1] == 11 * 96 - 1000  # 1057 buffered at July 12 00:15, minus the probe
+    assert set(sizes[: i - 1] + sizes[i + 1 :]) == {1}
