@@ -38,6 +38,7 @@ from service.config import Settings
 from service.domain import buildings as buildings_domain
 from service.domain import registry, training
 from service.domain.frames import frame_for_building
+from service.ml import shards
 from service.ml.data import NUMERIC_COLUMNS, DataError, ReadingsFrame, time_split, window_starts
 from service.ml.gate import GateThresholds, evaluate_gate
 from service.ml.metrics import CheckRecord, accuracy
@@ -376,46 +377,49 @@ def _execute(sm: sessionmaker[Session], *, run_id: str, owner: str, settings: Se
         except Exception as exc:
             champion_error = f"the champion v{champion_bytes[0]} does not load: {exc}"
 
-    trained: list[Trained] = []
-    for kind in kinds:
-        progress.stage(f"training {kind}", kind=kind, max_epochs=cfg.max_epochs)
-        # Fine-tuned from the champion when it is of this kind and architecture (TrainConfig.warm_start).
-        tm = train_and_evaluate(frame, kind, cfg, progress=progress.epoch,
-                                init=champion[1] if champion is not None else None)
-        progress.stage("evaluating", kind=kind)
-        report = gate_report(tm, frame, settings, champion, champion_error)
-        artifact = tm.to_bytes()
-        trained.append(Trained(kind=kind, model=tm, gate=artifact_check(report, artifact), artifact=artifact))
+    # The run's batches of windows in cfg.shard_threads threads (service.ml.shards): its gate, its
+    # evaluation on the champion and the control law's set-up included.
+    with shards.threads(cfg.shard_threads):
+        trained: list[Trained] = []
+        for kind in kinds:
+            progress.stage(f"training {kind}", kind=kind, max_epochs=cfg.max_epochs)
+            # Fine-tuned from the champion when it is of this kind and architecture (TrainConfig.warm_start).
+            tm = train_and_evaluate(frame, kind, cfg, progress=progress.epoch,
+                                    init=champion[1] if champion is not None else None)
+            progress.stage("evaluating", kind=kind)
+            report = gate_report(tm, frame, settings, champion, champion_error)
+            artifact = tm.to_bytes()
+            trained.append(Trained(kind=kind, model=tm, gate=artifact_check(report, artifact), artifact=artifact))
 
-    progress.stage("gating")
-    chosen = registry.choose_promotion(
-        [registry.Candidate(key=i, kind=t.kind, gate_passed=bool(t.gate["passed"]), mae_c=t.model.metrics.get("mae_c"))
-         for i, t in enumerate(trained)]
-    )
-    for t in trained:
-        if not t.gate["passed"]:
-            names = ", ".join(c["name"] for c in registry.failing_checks(t.gate))
-            t.status_reason = f"failed the gate: {names}"
-    policy_error: str | None = None
-    if chosen is not None:
-        t = trained[chosen.key]
-        progress.stage("training policy", kind=t.kind)
-        try:
-            t.policy_artifact, t.policy_metrics = train_policy(t.model, frame, building, settings, progress=progress.epoch,
-                                                               init=champion_policy)
-            _check_policy_artifact(t.policy_artifact)
-        except LeaseLost:
-            raise
-        except Exception as exc:
-            logger.exception("training run %s: control law training failed", run_id)
-            policy_error = f"control law training failed: {type(exc).__name__}: {exc}"
-            t.status_reason = f"passed the gate but was not promoted: {policy_error}"
-    for i, t in enumerate(trained):
-        if t.gate["passed"] and t.status_reason is None and (chosen is None or i != chosen.key):
-            better = trained[chosen.key] if chosen is not None else None
-            t.status_reason = (
-                f"passed the gate; the {better.kind} with the lower MAE was promoted" if better else "passed the gate"
-            )
+        progress.stage("gating")
+        chosen = registry.choose_promotion(
+            [registry.Candidate(key=i, kind=t.kind, gate_passed=bool(t.gate["passed"]), mae_c=t.model.metrics.get("mae_c"))
+             for i, t in enumerate(trained)]
+        )
+        for t in trained:
+            if not t.gate["passed"]:
+                names = ", ".join(c["name"] for c in registry.failing_checks(t.gate))
+                t.status_reason = f"failed the gate: {names}"
+        policy_error: str | None = None
+        if chosen is not None:
+            t = trained[chosen.key]
+            progress.stage("training policy", kind=t.kind)
+            try:
+                t.policy_artifact, t.policy_metrics = train_policy(t.model, frame, building, settings, progress=progress.epoch,
+                                                                   init=champion_policy)
+                _check_policy_artifact(t.policy_artifact)
+            except LeaseLost:
+                raise
+            except Exception as exc:
+                logger.exception("training run %s: control law training failed", run_id)
+                policy_error = f"control law training failed: {type(exc).__name__}: {exc}"
+                t.status_reason = f"passed the gate but was not promoted: {policy_error}"
+        for i, t in enumerate(trained):
+            if t.gate["passed"] and t.status_reason is None and (chosen is None or i != chosen.key):
+                better = trained[chosen.key] if chosen is not None else None
+                t.status_reason = (
+                    f"passed the gate; the {better.kind} with the lower MAE was promoted" if better else "passed the gate"
+                )
 
     progress.stage("promoting")
     progress.end_stage()

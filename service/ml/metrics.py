@@ -51,6 +51,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from service.ml import shards
 from service.ml.data import STEP_HOURS, Scalers, Windows
 
 MMD_SIGMA = 1.0  # kernel bandwidth after standardisation by Q's per-column std
@@ -89,8 +90,10 @@ def predict_scaled(model: nn.Module, w: Windows, batch_size: int = 2048, dtype=t
     """Run ``model`` (already in ``dtype``) over windows; returns (B, F) scaled temperatures as float64."""
     out = []
     for i in range(0, len(w), batch_size):
-        t = _tensors(w.take(slice(i, i + batch_size)), dtype)
-        out.append(model(**t).double().numpy())
+        batch = w.take(slice(i, i + batch_size))
+        # as shards in threads inside shards.threads() (a training run); each window's prediction is its own
+        out.extend(shards.map_parts(lambda part, b=batch: model(**_tensors(b.take(part), dtype)).double().numpy(),
+                                    len(batch)))
     if not out:
         return np.zeros((0, w.fut_u.shape[1]))
     return np.concatenate(out, axis=0)

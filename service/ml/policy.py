@@ -69,6 +69,7 @@ from torch import nn
 from service.control import forecast as fc
 from service.control import rules
 from service.ml import metrics as M
+from service.ml import shards
 from service.ml.data import (
     STEP_HOURS,
     ReadingsFrame,
@@ -432,7 +433,8 @@ def train_policy(trained_model: TrainedModel, frame: ReadingsFrame, policy_cfg: 
     if trained_model.config.num_threads:
         torch.set_num_threads(trained_model.config.num_threads)  # same reason as TrainConfig.num_threads
     try:
-        return _train_policy(trained_model, frame, cfg, progress, init)
+        with shards.threads(trained_model.config.shard_threads):
+            return _train_policy(trained_model, frame, cfg, progress, init)
     finally:
         torch.set_num_threads(threads)
 

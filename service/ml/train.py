@@ -43,6 +43,7 @@ from torch import nn
 from service.control import rules
 from service.ml import metrics as M
 from service.ml import probes as P
+from service.ml import shards
 from service.ml.data import (
     STEP,
     DataError,
@@ -129,6 +130,10 @@ class TrainConfig:
     # torch intra-op threads during the run (restored after). 1 by default: on a busy machine two
     # OpenMP threads make a GRU batch many times slower under contention, one thread never does.
     num_threads: int | None = 1
+    # A batch's windows (the gradient steps, the evaluations' predictions) as this many shards, one
+    # thread each (service.ml.shards): a second core's help when one is free; the result depends on
+    # this number, not on the load.
+    shard_threads: int = 1
 
     @classmethod
     def from_dict(cls, d: dict) -> TrainConfig:
@@ -355,10 +360,10 @@ def fit(model: nn.Module, train_w: Windows, val_w: Windows, cfg: TrainConfig, te
     to_c2 = temp_scale_c**2  # report MSE in degC^2
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=cfg.lr_decay_patience)
     best, best_state, bad = math.inf, None, 0
+    steps_of = _Steps(model, tr, tr_y, cfg)
     if keep_initial:
         model.eval()
-        with torch.no_grad():
-            best = float(torch.mean((model(**va) - va_y) ** 2)) * to_c2
+        best = steps_of.mse(va, va_y) * to_c2
         best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
     history: list[dict] = []
     t_start = time.monotonic()
@@ -374,21 +379,15 @@ def fit(model: nn.Module, train_w: Windows, val_w: Windows, cfg: TrainConfig, te
         tot, seen = 0.0, 0
         for _ in range(per_epoch if max_steps is None else min(eval_steps, max_steps - steps)):
             idx = next(batches)
-            pred = model(**{k: v[idx] for k, v in tr.items()})
-            err2 = (pred - tr_y[idx]) ** 2  # (B, F)
-            loss = err2.mean()
-            if cfg.short_horizon_weight:
-                loss = loss + cfg.short_horizon_weight * err2[:, : cfg.short_horizon_steps].mean()
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            loss = steps_of.backward(idx)
             nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             opt.step()
-            tot += float(loss.detach()) * len(idx)
+            tot += loss * len(idx)
             seen += len(idx)
             steps += 1
         model.eval()
-        with torch.no_grad():
-            val = float(torch.mean((model(**va) - va_y) ** 2))
+        val = steps_of.mse(va, va_y)
         train_loss, val_loss = tot / seen * to_c2, val * to_c2
         elapsed = time.monotonic() - t_start
         entry = {"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "seconds": elapsed}
@@ -414,6 +413,48 @@ def fit(model: nn.Module, train_w: Windows, val_w: Windows, cfg: TrainConfig, te
         model.load_state_dict(best_state)
     model.eval()
     return history
+
+
+class _Steps:
+    """The gradient of a batch's training loss and the validation error, each as shards of windows
+    (service.ml.shards): a shard's loss is its windows' share of the batch loss (sums over the shard
+    divided by the batch's counts), so the accumulated gradient is the whole batch's."""
+
+    def __init__(self, model: nn.Module, tr: dict[str, torch.Tensor], tr_y: torch.Tensor, cfg: TrainConfig) -> None:
+        self.model, self.tr, self.tr_y, self.cfg = model, tr, tr_y, cfg
+
+    def backward(self, idx: torch.Tensor) -> float:
+        """Accumulate the gradient of the batch ``idx``'s training loss; return the loss."""
+        cfg, b, k = self.cfg, len(idx), self.cfg.short_horizon_steps
+
+        def shard(part: slice) -> torch.Tensor:
+            rows = idx[part]
+            err2 = (self.model(**{key: v[rows] for key, v in self.tr.items()}) - self.tr_y[rows]) ** 2  # (b, F)
+            if part.stop - part.start == b:  # the whole batch
+                loss = err2.mean()
+                if cfg.short_horizon_weight:
+                    loss = loss + cfg.short_horizon_weight * err2[:, :k].mean()
+            else:
+                loss = err2.sum() / err2[0].numel() / b
+                if cfg.short_horizon_weight:
+                    loss = loss + cfg.short_horizon_weight * err2[:, :k].sum() / err2[0, :k].numel() / b
+            loss.backward()
+            return loss.detach()
+
+        return float(sum(shards.map_parts(shard, b)))
+
+    def mse(self, x: dict[str, torch.Tensor], y: torch.Tensor) -> float:
+        """The mean squared error of the model on the windows ``x`` (targets ``y``), without gradients."""
+
+        if len(shards.parts(len(y))) == 1:
+            with torch.no_grad():
+                return float(torch.mean((self.model(**x) - y) ** 2))
+
+        def shard(part: slice) -> torch.Tensor:
+            with torch.no_grad():
+                return ((self.model(**{key: v[part] for key, v in x.items()}) - y[part]) ** 2).sum()
+
+        return float(sum(shards.map_parts(shard, len(y)))) / y.numel()
 
 
 def _batches(n: int, batch_size: int, gen: torch.Generator, weight: np.ndarray | None):
@@ -531,7 +572,8 @@ def train_and_evaluate(frame: ReadingsFrame, kind: str, cfg: TrainConfig | None 
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     try:
-        return _train_and_evaluate(frame, kind, cfg, progress, warm_start_from(init, kind, cfg))
+        with shards.threads(cfg.shard_threads):
+            return _train_and_evaluate(frame, kind, cfg, progress, warm_start_from(init, kind, cfg))
     finally:
         torch.set_num_threads(threads)
 
