@@ -1,15 +1,19 @@
 """One closed-loop step through a real ``modnn serve`` (SQLite), call by call, as the bridge makes it.
 
-    python -m benchmarks.step_bench [--steps 384] [--mode mpc] [--profile out/step_client.prof]
-                                    [--server-profile out/step_server.txt]
+    python -m benchmarks.step_bench [--steps 384] [--mode mpc] [--three-requests | --alternate]
+                                    [--profile out/step_client.prof] [--server-profile out/step_server.txt]
 
 Set-up (not timed): two weeks of EnergyPlus testbed readings (baseline on-off, Denver) through the
 API and a champion of tiny training settings (``benchmarks.decision_bench``'s set-up), then the
 building's control mode. Then ``--steps`` steps of the next days, each as the bridge's service
-controller does it (``simulator_bridge.service_client``): POST the one reading that just ended, POST
-the 96-point weather forecast on the hour, GET the decision for the interval. Reported per call: the
-client's p50 / mean ms, and the server's own mean per route (its ``/metrics`` timer, first
-middleware to the answer's last byte); the rest of a call is the client and loopback. ``--profile``
+controller does it (``simulator_bridge.service_client``): POST the 96-point weather forecast on the
+hour, then ONE request, ``POST .../decision`` with the reading that just ended. ``--three-requests``:
+the step as before that route (POST the reading, the forecast on the hour, GET the decision).
+``--alternate``: both, hour by hour (the steps of an even hour three requests, of an odd hour one;
+each kind posts the forecasts of its own hours), so that the other load on the machine falls on both
+alike. Reported per kind and call: the client's p50 / mean ms, and the server's own mean per route
+(its ``/metrics`` timer, first middleware to the answer's last byte; the forecast's route is both
+kinds'); the rest of a call is the client and loopback. ``--profile``
 writes the client side's cProfile (CPU time); ``--server-profile`` samples the server during the
 timed steps with py-spy (not a dependency: ``pip install py-spy``) and writes its collapsed stacks.
 """
@@ -30,6 +34,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import httpx
 
@@ -40,7 +45,9 @@ from simulator_bridge.weather import read_epw, resolve_weather
 
 ROUTES = {"readings": ("POST", "/v1/buildings/{building_id}/readings"),
           "forecast": ("POST", "/v1/buildings/{building_id}/forecasts"),
-          "decision": ("GET", "/v1/buildings/{building_id}/decision")}
+          "decision": ("GET", "/v1/buildings/{building_id}/decision"),
+          "decision_post": ("POST", "/v1/buildings/{building_id}/decision")}
+CALLS = {"three": ("readings", "forecast", "decision"), "one": ("forecast", "decision_post")}
 
 
 def _server_seconds(http: httpx.Client, method: str, route: str) -> tuple[float, float]:
@@ -71,7 +78,60 @@ def _py_spy(pid: int, out: str) -> subprocess.Popen:
                              "--output", out], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
-def bench(steps: int, mode: str, profile: str | None, server_profile: str | None = None) -> dict:
+def _step(client: ServiceClient, weather: Any, kind: str, r: dict, times: dict[str, list[float]]) -> str:
+    """One step as the bridge makes it (``kind`` "one": the forecast on the hour, then POST /decision
+    with the reading; "three": POST the reading, the forecast on the hour, GET the decision); the
+    calls' times go to ``times``; returns the decision's source."""
+    at = dt.datetime.fromisoformat(r["timestamp"])
+    t1 = time.perf_counter()
+    if kind == "three":
+        client.post_readings([r])
+        t2 = time.perf_counter()
+        times["readings"].append(t2 - t1)
+        t1 = t2
+    if at.minute == 0:
+        client.post_forecast(at, weather.forecast_points(at, 96))
+        t2 = time.perf_counter()
+        times["forecast"].append(t2 - t1)
+        t1 = t2
+    if kind == "three":
+        source = client.get_decision(at)["source"]
+        times["decision"].append(time.perf_counter() - t1)
+    else:
+        source = client.post_decision(at, [r])["source"]
+        times["decision_post"].append(time.perf_counter() - t1)
+    return str(source)
+
+
+def _timed(http: httpx.Client, client: ServiceClient, weather: Any, steps: list[tuple[str, dict]]) -> dict:
+    """``steps`` as (kind, reading): per kind and call the client's p50 / mean and the server's mean."""
+    kinds = list(dict.fromkeys(kind for kind, _ in steps))
+    routes = list(dict.fromkeys(c for kind in kinds for c in CALLS[kind]))
+    before = {c: _server_seconds(http, *ROUTES[c]) for c in routes}
+    times: dict[str, dict[str, list[float]]] = {kind: {c: [] for c in CALLS[kind]} for kind in kinds}
+    sources: dict[str, dict[str, int]] = {kind: {} for kind in kinds}
+    cpu = dict.fromkeys(kinds, 0.0)
+    load = os.getloadavg()[0]
+    for kind, r in steps:
+        c0 = time.process_time()
+        source = _step(client, weather, kind, r, times[kind])
+        cpu[kind] += time.process_time() - c0
+        sources[kind][source] = sources[kind].get(source, 0) + 1
+    after = {c: _server_seconds(http, *ROUTES[c]) for c in routes}
+    server = {c: 1000 * (after[c][0] - before[c][0]) / max(after[c][1] - before[c][1], 1) for c in routes}
+    out: dict = {"load_avg_1m": round(load, 2)}
+    for kind in kinds:
+        n = sum(1 for k, _ in steps if k == kind)
+        out[kind] = {"steps": n, "sources": sources[kind], "client_cpu_ms_per_step": round(1000 * cpu[kind] / n, 2)}
+        for c, ts in times[kind].items():
+            out[kind][c] = {"calls": len(ts), "p50_ms": round(1000 * statistics.median(ts), 2),
+                            "mean_ms": round(1000 * statistics.fmean(ts), 2), "server_mean_ms": round(server[c], 2)}
+        out[kind]["step_mean_ms"] = round(1000 * sum(sum(ts) for ts in times[kind].values()) / n, 2)
+    return out
+
+
+def bench(steps: int, mode: str, profile: str | None, server_profile: str | None = None, *,
+          kinds: tuple[str, ...] = ("one",)) -> dict:
     with tempfile.TemporaryDirectory(prefix="modnn-step-bench-") as tmp:
         end = dt.date(2017, 6, 15) + dt.timedelta(days=math.ceil(steps / 96))
         rows = _readings(Path(tmp), end.isoformat())
@@ -89,63 +149,40 @@ def bench(steps: int, mode: str, profile: str | None, server_profile: str | None
                     if client.get_decision(dt.datetime.fromisoformat(rest[0]["timestamp"]))["source"] == "policy":
                         break
                     time.sleep(0.2)
-                before = {k: _server_seconds(http, *r) for k, r in ROUTES.items()}
-                times: dict[str, list[float]] = {k: [] for k in ROUTES}
-                sources: dict[str, int] = {}
                 prof = cProfile.Profile(time.process_time) if profile else None
                 spy = _py_spy(server.proc.pid, server_profile) if server_profile and server.proc else None
                 if spy:
                     time.sleep(1.0)  # py-spy attaches
-                load = os.getloadavg()[0]
-                c0 = time.process_time()
                 if prof:
                     prof.enable()
-                for r in rest:
-                    at = dt.datetime.fromisoformat(r["timestamp"])
-                    t0 = time.perf_counter()
-                    client.post_readings([r])
-                    t1 = time.perf_counter()
-                    times["readings"].append(t1 - t0)
-                    if at.minute == 0:
-                        client.post_forecast(at, weather.forecast_points(at, 96))
-                        t2 = time.perf_counter()
-                        times["forecast"].append(t2 - t1)
-                        t1 = t2
-                    source = client.get_decision(at)["source"]
-                    times["decision"].append(time.perf_counter() - t1)
-                    sources[source] = sources.get(source, 0) + 1
+                out = _timed(http, client, weather, [
+                    (kinds[dt.datetime.fromisoformat(r["timestamp"]).hour % len(kinds)], r) for r in rest])
                 if prof:
                     prof.disable()
                     prof.dump_stats(profile)
                 if spy:
                     spy.send_signal(2)  # SIGINT: py-spy writes what it sampled
                     spy.wait(timeout=60)
-                client_cpu = time.process_time() - c0
-                after = {k: _server_seconds(http, *r) for k, r in ROUTES.items()}
                 client.close()
         finally:
             server.stop()
-    out: dict = {"steps": len(rest), "mode": mode, "sources": sources, "load_avg_1m": round(load, 2),
-                 "client_cpu_ms_per_step": round(1000 * client_cpu / max(len(rest), 1), 2)}
-    total = 0.0
-    for k, ts in times.items():
-        (s0, c0_), (s1, c1) = before[k], after[k]
-        out[k] = {"calls": len(ts), "p50_ms": round(1000 * statistics.median(ts), 2),
-                  "mean_ms": round(1000 * statistics.fmean(ts), 2),
-                  "server_mean_ms": round(1000 * (s1 - s0) / max(c1 - c0_, 1), 2)}
-        total += sum(ts)
-    out["step_mean_ms"] = round(1000 * total / max(len(rest), 1), 2)
-    return out
+    return {"steps": len(rest), "mode": mode, **out}
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=384, help="steps after the two weeks (default 384: 4 days)")
     ap.add_argument("--mode", choices=("policy", "mpc"), default="mpc")
+    how = ap.add_mutually_exclusive_group()
+    how.add_argument("--three-requests", action="store_true",
+                     help="the step as before POST /decision: POST the reading, GET the decision")
+    how.add_argument("--alternate", action="store_true",
+                     help="both steps, hour by hour (three requests in even hours, one in odd hours)")
     ap.add_argument("--profile", help="write the client side's cProfile here")
     ap.add_argument("--server-profile", help="write the server's py-spy samples (collapsed stacks) here")
     args = ap.parse_args(argv)
-    print(json.dumps(bench(args.steps, args.mode, args.profile, args.server_profile), indent=1))
+    kinds = ("three", "one") if args.alternate else ("three",) if args.three_requests else ("one",)
+    print(json.dumps(bench(args.steps, args.mode, args.profile, args.server_profile, kinds=kinds), indent=1))
     return 0
 
 
