@@ -99,6 +99,31 @@ def predict_scaled(model: nn.Module, w: Windows, batch_size: int = 2048, dtype=t
     return np.concatenate(out, axis=0)
 
 
+@torch.no_grad()
+def predict_scaled_many(model: nn.Module, w: Windows, us: list[np.ndarray], batch_size: int = 2048,
+                        dtype=torch.float64) -> list[np.ndarray]:
+    """``[predict_scaled(model, w.with_u(u)) for u in us]``, the same numbers: a model with ``encode``
+    and ``decode`` (ModNN) runs its part without u once per batch and only the rest per sequence."""
+    if not (hasattr(model, "encode") and hasattr(model, "decode")):
+        return [predict_scaled(model, w.with_u(u), batch_size, dtype) for u in us]
+    us = [np.broadcast_to(u, w.fut_u.shape) for u in us]
+    out: list[list[np.ndarray]] = [[] for _ in us]
+    for i in range(0, len(w), batch_size):
+        rows = slice(i, i + batch_size)
+        batch = w.take(rows)
+
+        def shard(part: slice, batch: Windows = batch, rows: slice = rows) -> list[np.ndarray]:
+            t = _tensors(batch.take(part), dtype)
+            lat = model.encode(**{k: v for k, v in t.items() if k != "fut_u"})
+            return [model.decode(lat, torch.tensor(u[rows][part], dtype=dtype)).double().numpy()
+                    for u in us]
+
+        for preds in shards.map_parts(shard, len(batch)):
+            for k, p in enumerate(preds):
+                out[k].append(p)
+    return [np.concatenate(o, axis=0) if o else np.zeros((0, w.fut_u.shape[1])) for o in out]
+
+
 # --------------------------------------------------------------------------- accuracy
 
 
@@ -126,9 +151,7 @@ def trv_scenarios(w: Windows, sc: Scalers) -> tuple[np.ndarray, np.ndarray]:
 def trv(model64: nn.Module, w: Windows, sc: Scalers) -> dict[str, float]:
     """Return TRV+ and TRV- (degC*h, totals over windows and steps) of a float64 model on windows ``w``."""
     u_off, u_max = trv_scenarios(w, sc)
-    t_orig = predict_scaled(model64, w)
-    t_off = predict_scaled(model64, w.with_u(u_off))
-    t_max = predict_scaled(model64, w.with_u(u_max))
+    t_orig, t_off, t_max = predict_scaled_many(model64, w, [w.fut_u, u_off, u_max])
     return trv_from_predictions(t_orig, t_off, t_max, sc)
 
 
@@ -198,9 +221,11 @@ def random_hvac_sequences(w: Windows, rng: np.random.Generator) -> np.ndarray:
     return w.fut_u[rng.permutation(len(w))]
 
 
-def model_pairs(model64: nn.Module, w: Windows, sc: Scalers, u_test_scaled: np.ndarray) -> np.ndarray:
-    """Return P: (n, 2) pairs (delta u W, delta T degC) of the model's predictions under ``u_test_scaled``."""
-    t = predict_scaled(model64, w.with_u(u_test_scaled))  # (B, F)
+def model_pairs(model64: nn.Module, w: Windows, sc: Scalers, u_test_scaled: np.ndarray,
+                predicted: np.ndarray | None = None) -> np.ndarray:
+    """Return P: (n, 2) pairs (delta u W, delta T degC) of the model's predictions under ``u_test_scaled``
+    (``predicted``: those scaled predictions if already made)."""
+    t = predict_scaled(model64, w.with_u(u_test_scaled)) if predicted is None else predicted  # (B, F)
     temp = sc.t_inv(np.concatenate([w.hist_temp[:, -1:], t], axis=1))  # (B, F+1) degC, T0 measured
     u = sc.u_inv(np.concatenate([w.hist_u[:, -1:], u_test_scaled], axis=1))  # (B, F+1) W
     return np.stack([np.diff(u, axis=1).ravel(), np.diff(temp, axis=1).ravel()], axis=1)

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -103,6 +104,16 @@ class ModelConfig:
         assert self.max_envelope_rate + self.max_mass_rate < 1 and 2 * self.max_envelope_rate < 1, (
             "envelope rate bounds must keep the diagonal of A positive")
         assert self.init_hvac_gain > 0, "init_hvac_gain must be > 0"
+
+
+class ModNNLatent(NamedTuple):
+    """What ModNN.encode computes from the history and the horizon's disturbances (scaled units)."""
+
+    q_free: torch.Tensor  # (B, F, L) the latent heat fluxes of the disturbances, outside + inside
+    temp0: torch.Tensor  # (B,) the measured zone temperature at the decision point
+    tout: torch.Tensor  # (B, F) the outdoor temperature over the horizon
+    mass: torch.Tensor | None  # (B,) the mass node's initial temperature (2-node envelope)
+    mass_drive: torch.Tensor | None  # (B, F) the heat flux into the mass (2-node envelope)
 
 
 class ModNN(nn.Module):
@@ -192,6 +203,12 @@ class ModNN(nn.Module):
         return a, a_out, a_mo
 
     def forward(self, hist_ext, hist_int, hist_temp, hist_u, fut_ext, fut_int, fut_u):
+        return self.decode(self.encode(hist_ext, hist_int, hist_temp, hist_u, fut_ext, fut_int), fut_u)
+
+    def encode(self, hist_ext, hist_int, hist_temp, hist_u, fut_ext, fut_int) -> ModNNLatent:
+        """The part of forward() that does not depend on the horizon's HVAC power: the GRUs and the
+        disturbance heads. decode(encode(...), fut_u) is forward(), operation for operation, so the
+        evaluation runs this once for several HVAC sequences (metrics.predict_scaled_many)."""
         hx = torch.cat([hist_ext, hist_temp[..., None], hist_u[..., None]], dim=-1)  # (B, H, 6)
         hi = torch.cat([hist_int, hist_temp[..., None], hist_u[..., None]], dim=-1)  # (B, H, 5)
         h = self.cfg.hidden_size
@@ -205,17 +222,22 @@ class ModNN(nn.Module):
         q_ext, q_int = self.head_ext(oe), self.head_int(on)  # (B, F, L) latent heat fluxes
         if self.cfg.nonnegative_gains:
             q_ext, q_int = nn.functional.softplus(q_ext), nn.functional.softplus(q_int)
-        q = q_ext + q_int + fut_u[..., None] * self.hvac_w()  # (B, F, L)
-        d_temp = (q * self.balance_b()).sum(-1)  # (B, F) scaled degC per step, the only path from u
         temp0 = hist_temp[:, -1]
-        tout = fut_ext[..., EXT_OUTDOOR]
         mass = self.mass0(he)[:, 0] + temp0 if self.cfg.envelope_nodes == 2 else None  # (B,) from history only
         mass_drive = None
         if self.cfg.envelope_nodes == 2:
             mass_drive = self.head_mass(oe)[..., 0]  # (B, F)
             if self.cfg.nonnegative_gains:
                 mass_drive = nn.functional.softplus(mass_drive)
-        return self._integrate(temp0, tout, d_temp, mass, mass_drive)
+        return ModNNLatent(q_free=q_ext + q_int, temp0=temp0, tout=fut_ext[..., EXT_OUTDOOR], mass=mass,
+                           mass_drive=mass_drive)
+
+    def decode(self, lat: ModNNLatent, fut_u: torch.Tensor) -> torch.Tensor:
+        """(B, F) scaled zone temperatures under the horizon's HVAC power ``fut_u``: the HVAC module, the
+        heat balance and the envelope (the only path from u, through positive constants)."""
+        q = lat.q_free + fut_u[..., None] * self.hvac_w()  # (B, F, L)
+        d_temp = (q * self.balance_b()).sum(-1)  # (B, F) scaled degC per step
+        return self._integrate(lat.temp0, lat.tout, d_temp, lat.mass, lat.mass_drive)
 
     def response_matrices(self, horizon: int, dtype: torch.dtype = torch.float64) -> EnvelopeResponse:
         """The linear envelope's lower-triangular impulse responses over ``horizon`` steps (see _integrate).

@@ -252,9 +252,7 @@ def trv_probe(model64: nn.Module, w: Windows, bounds: ProbeBounds, sc: Scalers, 
     c_less, c_more = comparison_weights(n, f, rng), comparison_weights(n, f, rng)
     u_less = probes + c_less * (bounds.u_hi - probes)
     u_more = probes + c_more * (bounds.u_lo - probes)
-    t = M.predict_scaled(model64, rep.with_u(probes))
-    t_less = M.predict_scaled(model64, rep.with_u(u_less))
-    t_more = M.predict_scaled(model64, rep.with_u(u_more))
+    t, t_less, t_more = M.predict_scaled_many(model64, rep, [probes, u_less, u_more])
     plus = float(np.sum(np.maximum(0.0, t - t_less)) * sc.temp_scale_c * STEP_HOURS)
     minus = float(np.sum(np.maximum(0.0, t_more - t)) * sc.temp_scale_c * STEP_HOURS)
     return {"trv_probe_ch": plus + minus, "trv_probe_plus_ch": plus, "trv_probe_minus_ch": minus}

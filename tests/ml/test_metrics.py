@@ -120,3 +120,32 @@ def test_measured_pairs_respect_segments():
     u = np.array([0.0, -1.0, -1.0, 5.0, 4.0])
     q = M.measured_pairs(t, u, [(0, 3), (3, 5)])
     np.testing.assert_allclose(q, [[-1.0, 1.0], [0.0, 2.0], [-1.0, 1.0]])
+
+
+@pytest.mark.parametrize("kind", ["modnn", "lstm"])
+@pytest.mark.parametrize("shard_threads", [1, 2])
+def test_predictions_under_several_hvac_sequences_are_each_ones_own(rc_frame, kind, shard_threads):
+    # predict_scaled_many runs ModNN's part without u (ModNN.encode) once for all the sequences: the
+    # same numbers as one prediction per sequence, for any batch size and shard count.
+    from service.ml import shards
+    from service.ml.models import ModelConfig, build_model
+    from service.ml.train import prepare
+    from tests.ml.conftest import small_cfg
+
+    cfg = small_cfg()
+    prep = prepare(rc_frame, cfg)
+    w = make_windows(prep.features, prep.test_t0[:37], cfg.model.history_steps, cfg.model.horizon_steps)
+    torch.manual_seed(4)
+    m64 = M.as_float64(build_model(kind, ModelConfig()))
+    with torch.no_grad():
+        for p in m64.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    rng = np.random.default_rng(0)
+    us = [w.fut_u, np.zeros_like(w.fut_u), -rng.random(w.fut_u.shape), M.random_hvac_sequences(w, rng)]
+    each = [M.predict_scaled(m64, w.with_u(u)) for u in us]
+    with shards.threads(shard_threads):
+        many = M.predict_scaled_many(m64, w, us, batch_size=16)
+    assert len(many) == len(us)
+    for a, b in zip(each, many, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert not np.allclose(many[1], many[2])  # the sequences do move the prediction
