@@ -364,7 +364,10 @@ class _Frozen:
         self.model32 = copy.deepcopy(tm.model).float().eval()
         for p in self.model32.parameters():
             p.requires_grad_(False)
-        self.base = torch.as_tensor(tm.predict_windows(w.with_u(np.zeros_like(w.fut_u))), dtype=torch.float32)
+        # The HVAC-off prediction the affine path adds the gain to, in float32 like every tensor of the
+        # policy's training (the float64 model's prediction rounded to float32 differs by a few ulps).
+        base = M.predict_scaled(self.model32, w.with_u(np.zeros_like(w.fut_u)), dtype=torch.float32)
+        self.base = torch.as_tensor(sc.t_inv(base), dtype=torch.float32)
         jac = M.jacobian_dT_du(tm.model, w, sc, index=0) / 1000.0  # (F, F) degC per W
         self.jac = torch.as_tensor(jac, dtype=torch.float32)
         # Check affinity on a few windows with random plans; otherwise run the model in the loop.
