@@ -98,8 +98,8 @@ class RequestMetricsMiddleware:
             self.metrics.http_latency.observe(end - start, method=method, route=template)
 
 
-# The ingestion endpoints the rate limit applies to (POST only).
-INGESTION_PATH = re.compile(r"^/v1/buildings/[^/]+/(readings|forecasts)/?$")
+# The ingestion endpoints the rate limit applies to (POST only; POST .../decision carries readings).
+INGESTION_PATH = re.compile(r"^/v1/buildings/[^/]+/(readings|forecasts|decision)/?$")
 
 
 class TokenBucketLimiter:

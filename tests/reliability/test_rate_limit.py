@@ -70,6 +70,11 @@ def test_ingestion_past_the_limit_is_429_with_retry_after_and_writes_nothing(
             headers=a,
         )
         assert forecast.status_code == 429
+        # So do the readings that come with a decision's request (POST .../decision): nothing written.
+        combined = client.post(f"/v1/buildings/{made[0]['id']}/decision", headers=a, json={
+            "at": T0.replace(hour=7).isoformat(), "readings": readings_series(1, start=T0.replace(hour=7))})
+        assert combined.status_code == 429 and combined.json()["error"]["code"] == "too_many_requests"
+        assert count(engine, made[0]["id"]) == 2
         assert client.get(url, headers=a).status_code == 200
         decision = client.get(f"/v1/buildings/{made[0]['id']}/decision", params={"at": T0.isoformat()}, headers=a)
         assert decision.status_code == 200
