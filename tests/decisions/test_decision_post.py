@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 from sqlalchemy import Engine, func, select
+from sqlalchemy.exc import OperationalError
 
 import service.api.routes.decisions as routes
 from service.api.errors import unavailable_message
@@ -269,8 +270,31 @@ def test_the_budget_starts_after_the_readings(apps, monkeypatch: pytest.MonkeyPa
     assert response.json()["source"] == "policy", response.json()["reason"]
 
 
-def test_a_database_error_is_the_readings_503() -> None:
-    assert unavailable_message("POST", PATH) == unavailable_message("POST", "/v1/buildings/{building_id}/readings")
+def _down(*_args: Any, **_kwargs: Any) -> Any:
+    raise OperationalError("SELECT 1", {}, Exception("server closed the connection"))
+
+
+@pytest.mark.parametrize("part", ["readings", "decision"])
+def test_a_database_error_is_the_readings_503(apps, engine: Engine, monkeypatch: pytest.MonkeyPatch, part: str) -> None:
+    """The database away while the readings are written, or while deciding after they were: the
+    readings route's 503 (retrying the same request is safe), from the fast path and the documented route."""
+    import service.api.fastpath as fastpath
+    from service.domain import decisions as decisions_domain
+
+    readings_503 = unavailable_message("POST", "/v1/buildings/{building_id}/readings")
+    assert unavailable_message("POST", PATH) == readings_503 and "retrying the same request is safe" in readings_503
+    client, _ = apps()
+    building_id, token = _building(client, "a")
+    monkeypatch.setattr(*((fastpath.readings, "ingest") if part == "readings" else (decisions_domain, "decide")), _down)
+    for headers in ({"Authorization": f"Bearer {token}"}, ADMIN):
+        response = client.post(f"/v1/buildings/{building_id}/decision", content=_body(AT, [reading(AT)]),
+                               headers={**headers, **JSON})
+        assert response.status_code == 503, response.text
+        assert response.headers["Retry-After"] == "5"
+        assert response.json()["error"] == {"code": "database_unavailable", "message": readings_503, "details": []}
+    _flush(client)
+    rows, decided = _stored(engine, building_id)
+    assert len(rows) == (0 if part == "readings" else 1) and decided == []
 
 
 def test_the_route_is_documented(apps) -> None:
