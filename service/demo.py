@@ -249,10 +249,13 @@ def run(args: argparse.Namespace) -> int:
             "MODNN_TRAINING_PRESTART": "true",
         }
     )
+    # The simulation waits while a run trains, so a run has both cores: its batches as two shards, one
+    # thread each (TrainConfig.shard_threads).
+    config = {"shard_threads": 2, **json.loads(env.get("MODNN_TRAINING_CONFIG") or "{}")}
     if not args.fresh_retrains:
         # Each retrain fine-tunes the champion (TrainConfig.warm_start) for a fixed number of steps.
-        config = json.loads(env.get("MODNN_TRAINING_CONFIG") or "{}")
-        env["MODNN_TRAINING_CONFIG"] = json.dumps({"warm_start": True, **config})
+        config = {"warm_start": True, **config}
+    env["MODNN_TRAINING_CONFIG"] = json.dumps(config)
     if args.max_epochs is not None:
         env["MODNN_TRAINING_MAX_EPOCHS"] = str(args.max_epochs)
     if args.max_train_seconds is not None:
