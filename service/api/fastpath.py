@@ -45,7 +45,7 @@ from service.api.deps import authorize_building
 from service.api.routes.forecasts import router as forecasts_router
 from service.api.routes.readings import router as readings_router
 from service.api.schemas.forecasts import ForecastCreate
-from service.api.schemas.readings import ReadingBatchCreate
+from service.api.schemas.readings import FastReadingBatchCreate
 from service.domain import buildings, forecasts, readings, training
 from service.domain.errors import InvalidInputError
 from service.domain.security import hash_token, is_admin_token
@@ -194,7 +194,7 @@ def _authorize(session: Session, state: State, *, token: str, token_hash: str, b
 
 def serve_readings(state: State, token: str, building_id: str, body: bytes) -> bytes | None:
     """``POST .../readings`` (``routes.readings.post_readings``) for a gateway token and a valid batch."""
-    batch = parse_body(ReadingBatchCreate, body, state.settings.max_batch_rows)
+    batch = parse_body(FastReadingBatchCreate, body, state.settings.max_batch_rows)
     if batch is None:
         return None
     return to_json(ingest_readings(state, token=token, building_id=building_id, rows=batch.readings))

@@ -104,6 +104,12 @@ CATALOGUE: list[tuple[str, str, bytes, str, str | None]] = [
     ("more rows than the limit", "/readings", _readings(readings_series(6)), "own", "application/json"),
     ("more rows than the limit, one bad", "/readings", _readings([*readings_series(5), reading(T0, occupancy=7.0)]), "own", "application/json"),
     ("at the limit, braces in a string", "/readings", _readings([reading(T0 + timedelta(hours=8), timestamp="{{{{{{")]), "own", "application/json"),
+    # The fast path parses the timestamp with pydantic's own checks (schemas.readings.FastTimestamp):
+    # what it accepts is what the documented schema accepts, with the same values.
+    *[(f"timestamp {ts!r}", "/readings", _readings([reading(T0, timestamp=ts)]), "own", "application/json") for ts in (
+        1717200000, "1717201800", "1900-01-01T00:00:00Z", "1900-01-01T00:00:00+01:00", "1899-12-31T23:00:00-01:00",
+        "8999-12-31T23:45:00Z", "9000-01-01T00:00:00Z", "8999-12-31T23:30:00-01:00", "9000-01-01T00:30:00+01:00",
+        "2024-06-01", "2024-06-01 00:15:00+00:00", "2024-06-01T00:30Z", True, None)],
     ("a new issue", "/forecasts", _forecast(1, points=5), "own", "application/json"),
     ("the same issue again", "/forecasts", _forecast(1, points=5), "own", "application/json"),
     ("the issue corrected", "/forecasts", _forecast(1, outdoor=31.0, points=5), "own", "application/json"),
@@ -155,7 +161,7 @@ def test_the_fast_routes_answer_as_the_documented_ones(twin, engine: Engine) -> 
             for name in ("fast", "slow")
         }
     assert stored["fast"] == stored["slow"]
-    assert [len(rows) for rows in stored["fast"]] == [10, 10, 7]
+    assert [len(rows) for rows in stored["fast"]] == [11, 10, 7]  # 11: one timestamp case is on the grid and new
 
 
 def test_the_fast_path_serves_the_gateways_posts(twin) -> None:

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AwareDatetime, BaseModel, ConfigDict, Field
 
-from service.api.schemas.common import GridTimestamp, Timestamp, bounded
+from service.api.schemas.common import EARLIEST, LATEST, GridTimestamp, Timestamp, bounded
 from service.domain.readings import READING_RANGES as R
 
 _EXAMPLE: dict[str, Any] = {
@@ -48,6 +48,23 @@ class ReadingBatchCreate(BaseModel):
         "on the 15-minute grid, at most MODNN_MAX_FUTURE_HOURS ahead and, when set, MODNN_MAX_PAST_DAYS "
         "behind the server clock; any order."
     )
+
+
+# The ingestion fast path's parse of a batch (service.api.fastpath): the timestamp's checks in
+# pydantic's own validator (a string only, inside [EARLIEST, LATEST) by its UTC instant) instead of
+# Timestamp's two Python checks per row, which were 1.25 of 2.96 ms per 1000 rows. It accepts what
+# ReadingBatchCreate accepts, with the same values, and refuses nothing that schema accepts with
+# another answer: a body it refuses goes to the documented route, which answers as before
+# (tests/service/test_fast_ingest.py).
+FastTimestamp = Annotated[AwareDatetime, Field(strict=True, ge=EARLIEST, lt=LATEST)]
+
+
+class FastReadingCreate(ReadingCreate):
+    timestamp: FastTimestamp  # type: ignore[assignment]
+
+
+class FastReadingBatchCreate(ReadingBatchCreate):
+    readings: list[FastReadingCreate]  # type: ignore[assignment]
 
 
 class ReadingPublic(ReadingBase):
