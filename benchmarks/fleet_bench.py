@@ -19,7 +19,8 @@ one a day; small budgets (3 ModNN epochs, 3 control-law epochs, default model si
 decision cost is the production one) and an open gate (this measures serving and the run queue,
 not model quality). The simulated house waits while its run is queued or running, as in the demo.
 
-Measured: every ``GET /decision`` of every bridge, timed around the HTTP request inside the
+Measured: every decision request of every bridge (``POST /decision`` with the interval's reading,
+so its time includes the reading's write; ``GET /decision`` after a refused reading), timed around the HTTP request inside the
 bridge's transport (loopback, keep-alive): decisions per second over the fleet's wall time,
 latency p50/p99 and the slowest, decisions by source and fallback reason (and the steps the
 bridge's own baseline decided because the service did not answer in time); training runs per
@@ -98,7 +99,7 @@ def run_house(args: argparse.Namespace) -> int:
     others: dict[str, list[float]] = {"readings": [], "forecasts": [], "training-runs": []}  # ms of other requests
 
     class TimedTransport(httpx.BaseTransport):
-        """The bridge's keep-alive transport, timing each GET /decision (the body read included)."""
+        """The bridge's keep-alive transport, timing each decision request (the body read included)."""
 
         def __init__(self) -> None:
             self.inner = httpx.HTTPTransport()
