@@ -8,7 +8,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from service.api.schemas.common import GRID_RULE, GridTimestamp
-from service.api.schemas.readings import ReadingCreate, TrainingRunRef
+from service.api.schemas.readings import ReadingCountsPublic, ReadingCreate, TrainingRunRef
 
 
 class PlanStepPublic(BaseModel):
@@ -70,14 +70,6 @@ class DecisionRequest(BaseModel):
         description="Ingested first, exactly as by POST .../readings (at most MODNN_MAX_BATCH_ROWS, 413 past it; "
         "one bad row refuses the request, and then nothing is written and no decision is made); may be empty.",
     )
-
-
-class ReadingCountsPublic(BaseModel):
-    """How the request's readings changed the table (POST .../readings' counts)."""
-
-    inserted: int = Field(description="new timestamps")
-    updated: int = Field(description="timestamps already stored with other values, now overwritten")
-    unchanged: int = Field(description="timestamps already stored with the same values (no-op)")
 
 
 class DecisionIngestPublic(DecisionPublic):

@@ -78,16 +78,21 @@ class TrainingRunRef(BaseModel):
     status: str
 
 
-class ReadingIngestPublic(BaseModel):
+class ReadingCountsPublic(BaseModel):
+    """How a request's readings changed the table."""
+
+    inserted: int = Field(description="new timestamps")
+    updated: int = Field(description="timestamps already stored with other values, now overwritten")
+    unchanged: int = Field(description="timestamps already stored with the same values (no-op)")
+
+
+class ReadingIngestPublic(ReadingCountsPublic):
     """How the batch changed the table."""
 
     model_config = ConfigDict(
         json_schema_extra={"examples": [{"inserted": 96, "updated": 0, "unchanged": 0, "training_run": None}]}
     )
 
-    inserted: int = Field(description="new timestamps")
-    updated: int = Field(description="timestamps already stored with other values, now overwritten")
-    unchanged: int = Field(description="timestamps already stored with the same values (no-op)")
     training_run: TrainingRunRef | None = None
 
 
