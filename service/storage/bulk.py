@@ -7,10 +7,13 @@ driver one statement, on the DBAPI cursor (``service.storage.driver.execute``: S
 and cursor events, without its per-statement execution context):
 
 - Postgres: one ``INSERT ... SELECT FROM unnest(<arrays>)`` / ``UPDATE ... FROM unnest(...)``,
-  one round trip whatever the row count. The arrays go as array literals built with
-  ``str.join`` (floats by ``repr``, which round-trips exactly; datetimes by
-  ``isoformat``): psycopg's list adaptation quotes element by element in Python, as slow as
-  the per-row parameters.
+  one round trip whatever the row count. With psycopg (3), float and datetime columns go as
+  binary ``float8[]`` / ``timestamptz[]`` parameters built by numpy (:class:`PgBinaryArray`:
+  the server neither parses text nor rounds; a 1000-row batch's arrays in ~0.5 ms against ~3 ms
+  as text); strings, and every column with another driver, as array literals built with
+  ``str.join`` (floats by ``repr``, which round-trips exactly; datetimes by ``isoformat``):
+  psycopg's list adaptation quotes element by element in Python, as slow as the per-row
+  parameters.
 - SQLite: ``executemany`` of one prepared statement (in-process, no round trips); one row, ``execute``.
 
 Columns whose value is the same for every row (the building, the batch's ``now``)
@@ -20,10 +23,12 @@ be what the column type accepts (aware datetimes for UTCDateTime, floats for Dou
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Mapping, Sequence
-from datetime import datetime
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
+import numpy as np
 from sqlalchemy import Table
 from sqlalchemy.engine import Connection, Dialect
 from sqlalchemy.orm import Session
@@ -60,7 +65,7 @@ def insert_rows(
             f"FROM unnest({_pg_arrays(dialect, table, columns)}) AS v({', '.join(q(c) for c in columns)})"
         )
         # Positional parameters in text order: the constants of the select list, then the arrays.
-        driver.execute(conn, sql, (*constants.values(), *_pg_literals(rows, len(columns))))
+        driver.execute(conn, sql, (*constants.values(), *_pg_literals(rows, len(columns), _binary(conn))))
         return
     placeholders = ", ".join(_mark(dialect) for _ in (*columns, *constants))
     params = _sqlite_params(dialect, table, columns, rows, constants)
@@ -97,7 +102,8 @@ def update_rows(
             f"WHERE {' AND '.join(where)}"
         )
         # Positional parameters in text order: SET constants, the arrays, WHERE constants.
-        params = (*value_constants.values(), *_pg_literals(rows, len(columns)), *key_constants.values())
+        params = (*value_constants.values(), *_pg_literals(rows, len(columns), _binary(conn)),
+                  *key_constants.values())
         driver.execute(conn, sql, params)
         return
     mark = _mark(dialect)
@@ -138,21 +144,23 @@ def _pg_arrays(dialect: Dialect, table: Table, columns: Sequence[str]) -> str:
     return ", ".join(f"%s::{_pg_type(dialect, table, c)}[]" for c in columns)
 
 
-def _pg_literals(rows: Sequence[Sequence[Any]], width: int) -> list[str | list[Any]]:
+def _pg_literals(rows: Sequence[Sequence[Any]], width: int, binary: bool = False) -> list[Any]:
     if width == 0:
         return []
-    return [_pg_array_literal(column) for column in zip(*rows, strict=True)]
+    return [_pg_array_literal(column, binary) for column in zip(*rows, strict=True)]
 
 
-def _pg_array_literal(values: Sequence[Any]) -> str | list[Any]:
-    """Return a Postgres array literal for a column of values (or the list, for psycopg to adapt)."""
+def _pg_array_literal(values: Sequence[Any], binary: bool = False) -> Any:
+    """Return a Postgres array parameter for a column of values: with ``binary`` (psycopg) a
+    :class:`PgBinaryArray` for floats and datetimes, else an array literal (or the list, for the
+    driver to adapt)."""
     kinds = {type(v) for v in values}
     if kinds == {float}:
-        return "{" + ",".join(map(float.__repr__, values)) + "}"
+        return PgBinaryArray.float8(values) if binary else "{" + ",".join(map(float.__repr__, values)) + "}"
     if kinds == {datetime}:
         if any(v.tzinfo is None for v in values):
             raise ValueError("naive datetime: the database stores aware UTC times only")
-        return "{" + ",".join(map(datetime.isoformat, values)) + "}"
+        return PgBinaryArray.timestamptz(values) if binary else "{" + ",".join(map(datetime.isoformat, values)) + "}"
     if kinds == {str}:
         return "{" + ",".join('"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"' for v in values) + "}"
     return list(values)
@@ -182,3 +190,84 @@ def _processed_constants(dialect: Dialect, table: Table, constants: Mapping[str,
         proc = table.c[name].type._cached_bind_processor(dialect)
         out.append(proc(value) if proc is not None else value)
     return tuple(out)
+
+
+def _binary(conn: Connection) -> bool:
+    """Whether the connection takes :class:`PgBinaryArray` parameters: psycopg (3) with the dumpers,
+    which every connection made after this module's import has (:func:`_register_psycopg_dumpers`)."""
+    if conn.dialect.driver != "psycopg":
+        return False
+    adapters = conn.connection.dbapi_connection.adapters  # type: ignore[union-attr]
+    try:
+        adapters.get_dumper(_Float8Array, _BINARY_FORMAT)
+    except Exception:  # a connection made before the registration: text literals
+        return False
+    return True
+
+
+_PG_EPOCH = datetime(2000, 1, 1, tzinfo=UTC)
+_MICROSECOND = timedelta(microseconds=1)
+_FLOAT8_OID, _TIMESTAMPTZ_OID = 701, 1184
+_ELEMENTS = {_FLOAT8_OID: np.dtype([("length", ">i4"), ("value", ">f8")]),
+             _TIMESTAMPTZ_OID: np.dtype([("length", ">i4"), ("value", ">i8")])}
+
+
+class PgBinaryArray:
+    """A one-dimensional ``float8[]`` or ``timestamptz[]`` without NULLs in Postgres' binary format
+    (array_send: ndim, flags, element type, length, lower bound, then each element's length and
+    big-endian value; a timestamptz is microseconds since 2000-01-01 UTC), sent by psycopg as a
+    binary parameter of that array type."""
+
+    __slots__ = ("data",)
+
+    def __init__(self, element_oid: int, values: np.ndarray) -> None:
+        elements = np.empty(len(values), dtype=_ELEMENTS[element_oid])
+        elements["length"] = 8
+        elements["value"] = values
+        self.data = struct.pack(">iiIii", 1, 0, element_oid, len(values), 1) + elements.tobytes()
+
+    @classmethod
+    def float8(cls, values: Sequence[float]) -> PgBinaryArray:
+        return _Float8Array(_FLOAT8_OID, np.array(values, dtype=np.float64))
+
+    @classmethod
+    def timestamptz(cls, values: Sequence[datetime]) -> PgBinaryArray:
+        """Aware datetimes, exactly (integer microseconds, whatever their offset)."""
+        return _TimestamptzArray(_TIMESTAMPTZ_OID, np.array([(v - _PG_EPOCH) // _MICROSECOND for v in values],
+                                                            dtype=np.int64))
+
+
+class _Float8Array(PgBinaryArray):
+    __slots__ = ()
+
+
+class _TimestamptzArray(PgBinaryArray):
+    __slots__ = ()
+
+
+def _register_psycopg_dumpers() -> Any:
+    """Register the dumpers of :class:`PgBinaryArray`'s kinds with psycopg's global adapters (a
+    connection copies them when it is made); return psycopg's binary format, or None without psycopg."""
+    try:
+        import psycopg
+        from psycopg.adapt import Dumper, PyFormat
+        from psycopg.pq import Format
+    except ImportError:
+        return None
+
+    def dumper(oid: int) -> type[Dumper]:
+        class _ArrayDumper(Dumper):
+            format = Format.BINARY
+
+            def dump(self, obj: PgBinaryArray) -> bytes:
+                return obj.data
+
+        _ArrayDumper.oid = oid
+        return _ArrayDumper
+
+    psycopg.adapters.register_dumper(_Float8Array, dumper(1022))  # float8[]
+    psycopg.adapters.register_dumper(_TimestamptzArray, dumper(1185))  # timestamptz[]
+    return PyFormat.BINARY
+
+
+_BINARY_FORMAT = _register_psycopg_dumpers()

@@ -98,3 +98,54 @@ def test_floats_round_trip_exactly(session: Session) -> None:
     session.commit()
     got = session.scalars(select(Reading.hvac_power_w).order_by(Reading.ts)).all()
     assert got == values
+
+
+def test_datetimes_round_trip_exactly(session: Session) -> None:
+    """Any offset, microseconds, before the Postgres epoch (2000) and far after it: the same instant back."""
+    bulk.insert_rows(
+        session, Building.__table__, COLUMNS, [_building_row("b", "b", datetime(2024, 1, 1, tzinfo=UTC))]
+    )
+    stamps = [
+        datetime(1999, 12, 31, 23, 59, 59, 999999, tzinfo=UTC),
+        datetime(1900, 1, 1, tzinfo=UTC),
+        datetime(2000, 1, 1, tzinfo=UTC),
+        datetime(2024, 6, 1, 12, 0, 0, 1, tzinfo=timezone(timedelta(hours=-7))),
+        datetime(2024, 6, 1, 12, 0, 0, tzinfo=timezone(timedelta(hours=5, minutes=45))),
+        datetime(8999, 12, 31, 23, 45, tzinfo=UTC),
+    ]
+    cols = ("building_id", "ts", "zone_temp_c", "outdoor_temp_c", "solar_w_m2", "occupancy", "hvac_power_w",
+            "supply_airflow_m3s", "created_at", "updated_at")
+    rows = [("b", ts, 1.0, 2.0, 3.0, 0.5, -4.0, 0.1, ts, ts) for ts in stamps]
+    bulk.insert_rows(session, Reading.__table__, cols, rows)
+    session.commit()
+    got = session.execute(select(Reading.ts, Reading.created_at).order_by(Reading.ts)).all()
+    assert [g[0] for g in got] == sorted(stamps) and [g[1] for g in got] == sorted(stamps)
+    assert all(g[0].tzinfo is UTC for g in got)
+    # An update with datetime and float arrays (the key a datetime column).
+    bulk.update_rows(session, Reading.__table__, ("ts",), ("zone_temp_c", "updated_at"),
+                     [(stamps[3], 0.1 + 0.2, stamps[0])], key_constants={"building_id": "b"})
+    session.commit()
+    session.expire_all()
+    assert session.execute(select(Reading.zone_temp_c, Reading.updated_at).where(Reading.ts == stamps[3])).one() == (
+        0.1 + 0.2, stamps[0])
+
+
+def test_naive_datetimes_are_refused(session: Session) -> None:
+    import pytest
+
+    with pytest.raises(ValueError, match="naive datetime"):
+        bulk.insert_rows(session, Building.__table__, COLUMNS,
+                         [_building_row("n", "n", datetime(2024, 1, 1))])  # noqa: DTZ001
+
+
+def test_postgres_takes_binary_arrays(session: Session, backend: str) -> None:
+    """On Postgres (psycopg) float and datetime columns go as binary arrays, strings as text literals."""
+    conn = session.connection()
+    params = bulk._pg_literals([(1.5, datetime(2024, 1, 1, tzinfo=UTC), "a")] * 2, 3, bulk._binary(conn))
+    if backend == "postgres":
+        assert isinstance(params[0], bulk.PgBinaryArray) and isinstance(params[1], bulk.PgBinaryArray)
+        got = conn.exec_driver_sql("SELECT %s::float8[], %s::timestamptz[]", (params[0], params[1])).one()
+        assert got == ([1.5, 1.5], [datetime(2024, 1, 1, tzinfo=UTC)] * 2)
+    else:
+        assert not bulk._binary(conn) and isinstance(params[0], str)
+    assert params[2] == '{"a","a"}'

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import random
 from dataclasses import dataclass, replace
-from datetime import UTC, datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta, timezone, tzinfo
 
 import pytest
 from sqlalchemy import select
@@ -14,6 +14,8 @@ from sqlalchemy.orm import Session
 from service.domain import buildings, readings
 from service.domain.errors import InvalidInputError
 from service.storage.models import Reading
+
+STEP = readings.STEP
 
 T0 = datetime(2024, 6, 1, tzinfo=UTC)
 NOW = datetime(2025, 1, 1, tzinfo=UTC)
@@ -240,3 +242,63 @@ def test_concurrent_overlapping_batches(engine, building_id: str) -> None:  # ty
     assert n == distinct
     assert sum(r.inserted for r in results) == distinct
     assert sum(r.inserted + r.unchanged + r.updated for r in results) == sum(len(b) for b in batches)
+
+
+def _answer(stamps: list[datetime], **bounds: object) -> object:
+    """check_timestamps' answer for ``stamps``: the UTC list, or the refusal's message and details."""
+    try:
+        out = readings.check_timestamps(stamps, **bounds)  # type: ignore[arg-type]
+    except InvalidInputError as exc:
+        return exc.message, [(d.row, d.field, d.reason) for d in exc.details]
+    assert all(ts.tzinfo is UTC for ts in out)
+    return out
+
+
+def _row_by_row(stamps: list[datetime], **bounds: object) -> object:
+    try:
+        out = readings._check_row_by_row(stamps, past_reason="timestamp is too far in the past",
+                                         latest_allowed=bounds.get("latest_allowed"),  # type: ignore[arg-type]
+                                         earliest_allowed=bounds.get("earliest_allowed"))  # type: ignore[arg-type]
+    except InvalidInputError as exc:
+        return exc.message, [(d.row, d.field, d.reason) for d in exc.details]
+    return out
+
+
+class _NoOffset(tzinfo):
+    """A tzinfo whose utcoffset is None: the datetime counts as naive."""
+
+    def utcoffset(self, dt: datetime | None) -> None:
+        return None
+
+
+def test_the_whole_batch_check_answers_as_the_row_by_row_check() -> None:
+    """The fast whole-batch check (a good batch) and the row-by-row one (which names bad rows) answer
+    alike for good batches and for every kind of bad row, at exact bounds too."""
+    rng = random.Random(7)
+    t0 = datetime(2024, 6, 1, tzinfo=UTC)
+    offsets = [UTC, timezone(timedelta(hours=-7)), timezone(timedelta(hours=5, minutes=45)),
+               timezone(timedelta(seconds=30)), timezone(timedelta(microseconds=1)), timezone(timedelta(hours=14))]
+    latest, earliest = t0 + timedelta(hours=30), t0 - timedelta(days=3)
+    bad_kinds = ["naive", "no offset", "off grid", "microsecond", "second", "duplicate", "future", "past",
+                 "at latest", "at earliest", "just past latest", "just before earliest"]
+    for case in range(400):
+        n = rng.randint(1, 40)
+        stamps = [(t0 + STEP * rng.randint(-200, 110)).astimezone(rng.choice(offsets[:3])) for _ in range(n)]
+        stamps = list({ts: None for ts in stamps})  # unique instants
+        if case % 3:
+            i, kind = rng.randrange(len(stamps)), rng.choice(bad_kinds)
+            ts = stamps[i]
+            stamps[i] = {
+                "naive": ts.replace(tzinfo=None), "no offset": ts.replace(tzinfo=_NoOffset()),
+                "off grid": ts + timedelta(minutes=7), "microsecond": ts + timedelta(microseconds=1),
+                "second": ts.replace(tzinfo=rng.choice(offsets[3:5])), "duplicate": stamps[0],
+                "future": latest + STEP, "past": earliest - STEP * 8, "at latest": latest, "at earliest": earliest,
+                "just past latest": latest + timedelta(microseconds=1) if latest.microsecond else latest + STEP,
+                "just before earliest": earliest - STEP,
+            }[kind]
+        for bounds in ({}, {"latest_allowed": latest, "earliest_allowed": earliest}):
+            assert _answer(stamps, **bounds) == _row_by_row(stamps, **bounds), (case, stamps)
+    assert _answer([]) == []
+    # A good batch is answered by the whole-batch check, its instants at both bounds included.
+    good = [earliest.astimezone(offsets[1]), latest.astimezone(offsets[2]), t0]
+    assert readings._all_good(good, latest, earliest) == [earliest, latest, t0]
