@@ -7,6 +7,7 @@ from alembic import context
 import service.storage.models  # noqa: F401  (registers every table on Base.metadata)
 from service.storage.base import Base
 from service.storage.db import make_engine
+from service.storage.migrate import include_object_for
 
 config = context.config
 target_metadata = Base.metadata
@@ -32,14 +33,14 @@ def run_migrations_offline() -> None:
 def run_migrations_online() -> None:
     connection = config.attributes.get("connection")
     if connection is not None:
-        _configure(connection=connection)
+        _configure(connection=connection, include_object=include_object_for(connection.dialect.name))
         with context.begin_transaction():
             context.run_migrations()
         return
     engine = make_engine(config.get_main_option("sqlalchemy.url") or "")
     try:
         with engine.connect() as connection:
-            _configure(connection=connection)
+            _configure(connection=connection, include_object=include_object_for(connection.dialect.name))
             with context.begin_transaction():
                 context.run_migrations()
     finally:

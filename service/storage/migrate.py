@@ -4,14 +4,34 @@ from __future__ import annotations
 
 import importlib.resources
 import logging
+from collections.abc import Callable
 
 from alembic import command
 from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
-from sqlalchemy import Connection, Engine
+from sqlalchemy import Connection, Engine, ForeignKeyConstraint
 
 logger = logging.getLogger(__name__)
+
+# On Postgres the building references of these tables are statement-level triggers, not foreign keys
+# (migration 0007); the models declare the foreign keys SQLite keeps.
+TRIGGER_REFERENCES = frozenset({"readings", "forecast_points", "forecast_latest"})
+
+
+def include_object_for(dialect_name: str) -> Callable[..., bool]:
+    """Alembic's ``include_object`` hook for comparing the models with a database of this dialect: on
+    Postgres it leaves out the foreign keys of :data:`TRIGGER_REFERENCES` to buildings (triggers there)."""
+
+    def include_object(obj: object, name: str | None, type_: str, reflected: bool, compare_to: object) -> bool:
+        if dialect_name != "postgresql" or type_ != "foreign_key_constraint":
+            return True
+        fk = obj if isinstance(obj, ForeignKeyConstraint) else compare_to
+        if not isinstance(fk, ForeignKeyConstraint) or fk.table is None:
+            return True
+        return not (fk.table.name in TRIGGER_REFERENCES and fk.referred_table.name == "buildings")
+
+    return include_object
 
 
 def script_location() -> str:

@@ -44,7 +44,8 @@ def test_upgrade_downgrade_upgrade_on_a_fresh_database(fresh_db_url: str) -> Non
 
 def test_models_match_the_migrated_schema(engine) -> None:  # type: ignore[no-untyped-def]
     with engine.connect() as conn:
-        diff = compare_metadata(MigrationContext.configure(conn, opts={"compare_type": True}), Base.metadata)
+        opts = {"compare_type": True, "include_object": migrate.include_object_for(conn.dialect.name)}
+        diff = compare_metadata(MigrationContext.configure(conn, opts=opts), Base.metadata)
     assert diff == [], f"models and migrations disagree; write a migration: {diff}"
 
 
@@ -57,12 +58,14 @@ def test_constraint_names_follow_the_naming_convention(engine) -> None:  # type:
         "ts",
         "issued_at",
     ]
+    postgres = engine.dialect.name == "postgresql"
     fks = {fk["name"] for fk in insp.get_foreign_keys("readings")}
-    assert fks == {"fk_readings_building_id_buildings"}
+    assert fks == (set() if postgres else {"fk_readings_building_id_buildings"})  # triggers on Postgres (0007)
     assert insp.get_pk_constraint("forecast_latest")["name"] == "pk_forecast_latest"
     assert insp.get_pk_constraint("forecast_latest")["constrained_columns"] == ["building_id", "ts"]
-    (fk,) = insp.get_foreign_keys("forecast_latest")
-    assert fk["name"] == "fk_forecast_latest_building_id_buildings" and fk["options"].get("ondelete") == "CASCADE"
+    if not postgres:
+        (fk,) = insp.get_foreign_keys("forecast_latest")
+        assert fk["name"] == "fk_forecast_latest_building_id_buildings" and fk["options"].get("ondelete") == "CASCADE"
     uniques = {uq["name"] for uq in insp.get_unique_constraints("buildings")}
     assert "uq_buildings_gateway_token_hash" in uniques
 
