@@ -8,8 +8,9 @@ other over one keep-alive connection (bodies are serialised before the clock
 starts, so the client's JSON encoding is not counted) and reports readings/s;
 then re-posts the same batches (every row ``unchanged``: the idempotent path).
 The median over runs is printed. The server runs as in production (one uvicorn
-process, access log off) without its scheduler: the first fortnight's data queues a training
-run, which would otherwise train beside the runs that follow. Postgres gets a throw-away database, dropped afterwards.
+process, access log off) without its scheduler and its serving warm-up: the first fortnight's
+data queues a training run, which would otherwise train beside the runs that follow, and the
+warm-up's imports and kernel compilation take the first seconds. Postgres gets a throw-away database, dropped afterwards.
 """
 
 from __future__ import annotations
@@ -93,7 +94,9 @@ def bench(database_url: str, *, runs: int, batches: int, batch_rows: int) -> dic
     """Run the benchmark against one database; return readings/s per run for 'insert' and 'unchanged'."""
     # No scheduler in the server: the training run the first batches' data queues stays queued (each
     # batch still checks the data trigger, as in production) instead of taking a core beside the runs.
-    server = Server(database_url, extra_env={"MODNN_SCHEDULER_IN_PROCESS": "false"})
+    # No serving warm-up: its imports and kernel compilation (seconds, for decisions) would hold the
+    # GIL beside the first runs.
+    server = Server(database_url, extra_env={"MODNN_SCHEDULER_IN_PROCESS": "false", "MODNN_SERVING_WARM_UP": "false"})
     try:
         with httpx.Client(base_url=server.base, timeout=60) as http:
             created = http.post(
