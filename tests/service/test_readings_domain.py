@@ -302,3 +302,21 @@ def test_the_whole_batch_check_answers_as_the_row_by_row_check() -> None:
     # A good batch is answered by the whole-batch check, its instants at both bounds included.
     good = [earliest.astimezone(offsets[1]), latest.astimezone(offsets[2]), t0]
     assert readings._all_good(good, latest, earliest) == [earliest, latest, t0]
+
+
+def test_created_and_updated_times_and_equal_values(session: Session, building_id: str) -> None:
+    """created_at is the first write's, updated_at the last change's; a value equal to the stored one
+    (-0.0 and 0.0 too) is no change, any other difference in any one value is (both backends)."""
+    first = [replace(r, hvac_power_w=0.0) for r in series(8)]
+    readings.ingest(session, building_id=building_id, readings=first, now=NOW)
+    later = NOW + timedelta(hours=1)
+    again = [replace(first[0], hvac_power_w=-0.0), *first[1:3],
+             *(replace(r, **{f: getattr(r, f) - 1e-9}) for r, f in zip(first[3:8], readings.VALUE_FIELDS[1:], strict=False)),
+             R(timestamp=T0 + timedelta(days=2))]
+    assert readings.ingest(session, building_id=building_id, readings=again, now=later) == readings.IngestResult(
+        inserted=1, updated=5, unchanged=3)
+    times = {ts: (c, u) for ts, c, u in session.execute(
+        select(Reading.ts, Reading.created_at, Reading.updated_at).where(Reading.building_id == building_id))}
+    assert [times[r.timestamp] for r in first[:3]] == [(NOW, NOW)] * 3
+    assert [times[r.timestamp] for r in first[3:]] == [(NOW, later)] * 5
+    assert times[T0 + timedelta(days=2)] == (later, later)
