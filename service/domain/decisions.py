@@ -49,7 +49,7 @@ from service.domain.errors import ErrorDetail, InvalidInputError
 from service.domain.frames import frame_from_columns
 from service.domain.lru import LRU
 from service.domain.registry import champion_ref, champion_refs
-from service.storage.db import begin_write
+from service.storage.db import begin_write, read_autocommit
 from service.storage.driver import DriverStatement, epoch_seconds
 from service.storage.models import Building, Decision, ForecastLatest, ModelVersion, Reading
 
@@ -870,13 +870,12 @@ def record_many(session: Session, served: Sequence[tuple[DecisionResult, dt.date
 
 
 def begin_decision(session: Session) -> None:
-    """Start a decision's session: on Postgres in autocommit, so its reads need no BEGIN and COMMIT and
-    its record is one statement, its own transaction (three round trips fewer). The reads then see
-    committed data statement by statement, which a decision does not mind: the readings, the champion
-    and the horizon's forecasts come in one statement. On SQLite nothing changes (its transactions are
-    in-process calls, and ``begin_write`` orders its writers)."""
-    if session.get_bind().dialect.name == "postgresql":
-        session.connection(execution_options={"isolation_level": "AUTOCOMMIT"})
+    """Start a decision's session as reads in autocommit (``storage.db.read_autocommit``): no BEGIN and
+    ROLLBACK around its reads (on Postgres three round trips fewer, on SQLite two statements). The reads
+    then see committed data statement by statement, which a decision does not mind: the readings, the
+    champion and the horizon's forecasts come in one statement. Its record is written by the recorder,
+    in a session of its own."""
+    read_autocommit(session)
 
 
 _DECISION_VALUES = (

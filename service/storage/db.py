@@ -19,6 +19,7 @@ from sqlalchemy.orm import Session, sessionmaker
 SQLITE_BUSY_TIMEOUT_MS = 10_000
 PG_CONNECT_TIMEOUT_S = 5
 _IMMEDIATE = "modnn_sqlite_immediate"
+_NO_BEGIN = "modnn_sqlite_autocommit"
 
 
 def make_engine(database_url: str, *, echo: bool = False) -> Engine:
@@ -88,13 +89,25 @@ def _configure_sqlite(engine: Engine) -> None:
 
     @event.listens_for(engine, "begin")
     def _on_begin(connection: Any) -> None:
-        immediate = connection.get_execution_options().get(_IMMEDIATE, False)
-        connection.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
+        options = connection.get_execution_options()
+        if options.get(_NO_BEGIN, False):
+            return  # read_autocommit: each statement its own transaction
+        connection.exec_driver_sql("BEGIN IMMEDIATE" if options.get(_IMMEDIATE, False) else "BEGIN")
 
 
 def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:
     """Create the session factory (objects stay readable after commit)."""
     return sessionmaker(bind=engine, expire_on_commit=False)
+
+
+def read_autocommit(session: Session) -> Connection:
+    """Start the session as reads in autocommit: each statement sees the data committed when it starts,
+    in a transaction of its own (no BEGIN and ROLLBACK around them; on Postgres AUTOCOMMIT, on SQLite no
+    BEGIN, which the sqlite3 module then leaves out too). For a unit of work of reads that does not need
+    one snapshot across its statements, and that writes nothing; return its connection."""
+    if session.get_bind().dialect.name == "sqlite":
+        return session.connection(execution_options={_NO_BEGIN: True})
+    return session.connection(execution_options={"isolation_level": "AUTOCOMMIT"})
 
 
 def begin_write(session: Session) -> Connection:

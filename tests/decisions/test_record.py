@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 from datetime import timedelta
 
-from sqlalchemy import text
+from sqlalchemy import event, text
 
 from service.domain import decisions
 from service.domain.decisions import DecisionResult
@@ -52,23 +52,38 @@ def test_the_postgres_upsert_turns_synchronous_commit_off_for_its_own_transactio
         assert [d.model_version for d in decisions.get_all(session, building_id=b.id)] == [None]
 
 
-def test_a_decision_session_on_postgres_is_autocommit(make_building, app, backend) -> None:
-    """The decision's reads need no BEGIN/COMMIT on Postgres, and its record is its own transaction:
-    written and visible to another session without a commit call; the pool connection goes back to
-    transactions afterwards."""
+def test_a_decision_session_is_autocommit(make_building, app, backend) -> None:
+    """The decision's reads need no BEGIN/COMMIT (both backends), and a statement in its session is its
+    own transaction: written and visible to another session without a commit call; the pool connection
+    goes back to transactions afterwards."""
     b = make_building()
-    with app.state.sessionmaker() as session:
-        decisions.begin_decision(session)
-        session.execute(decisions._upsert_statement(session.get_bind().dialect.name), {
-            "building_id": b.id, "ts": AT, "served_at": AT, "source": "fallback", "model_version": None,
-            "supply_airflow_m3s": 0.0, "setpoint_c": 24.0, "hvac_power_w": 0.0, "reason": "r",
-        })
-        if backend == "postgres":
+    seen: list[str] = []
+
+    def listen(conn, cursor, statement, parameters, context, executemany):  # type: ignore[no-untyped-def]
+        seen.append(statement)
+
+    engine = app.state.engine
+    event.listen(engine, "before_cursor_execute", listen)
+    try:
+        with app.state.sessionmaker() as session:
+            decisions.begin_decision(session)
+            session.execute(decisions._upsert_statement(session.get_bind().dialect.name), {
+                "building_id": b.id, "ts": AT, "served_at": AT, "source": "fallback", "model_version": None,
+                "supply_airflow_m3s": 0.0, "setpoint_c": 24.0, "hvac_power_w": 0.0, "reason": "r",
+            })
             with app.state.sessionmaker() as other:  # no commit yet: autocommit wrote it already
                 assert [d.source for d in decisions.get_all(other, building_id=b.id)] == ["fallback"]
-        session.commit()
+            session.commit()
+    finally:
+        event.remove(engine, "before_cursor_execute", listen)
+    if backend == "sqlite":  # (psycopg sends its BEGIN without a cursor statement)
+        assert seen[0].startswith("INSERT INTO decisions")  # no BEGIN before the decision session's statement
+        assert "BEGIN" in seen[1:]  # the other session's
     with app.state.sessionmaker() as session:
         session.execute(text("SELECT 1"))
         assert session.in_transaction()
+        raw = session.connection().connection.dbapi_connection
         if backend == "postgres":
-            assert session.connection().connection.dbapi_connection.autocommit is False
+            assert raw.autocommit is False
+        else:
+            assert raw.in_transaction  # BEGIN again

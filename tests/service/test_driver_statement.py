@@ -162,3 +162,24 @@ def test_driver_execute_raises_sqlalchemys_errors(client, make_building, session
     with pytest.raises(IntegrityError):  # the primary key (and the NOT NULL values): what the ingestion retries on
         driver.execute(session.connection(), sql, (b.id, Reading.__table__.c.ts.type.process_bind_param(ts, session.get_bind().dialect)))
     session.rollback()
+
+
+def test_sqlite_unixepoch_gives_what_strftime_gave() -> None:
+    """epoch_seconds on SQLite 3.38+ is unixepoch(); over the accepted range of stored texts (1900 to
+    8999, before 1970 too, with a fraction) it gives the integers strftime('%s') gave."""
+    import sqlite3
+
+    import pytest
+
+    if sqlite3.sqlite_version_info < (3, 38, 0):
+        pytest.skip("SQLite before 3.38 has no unixepoch(); epoch_seconds uses strftime there")
+    rng = random.Random(3)
+    t0 = datetime(1900, 1, 1, tzinfo=UTC)
+    stamps = [t0 + timedelta(seconds=rng.randrange(int(7100 * 365.25 * 86400)), microseconds=rng.choice([0, 1, 500000]))
+              for _ in range(2000)] + [datetime(1970, 1, 1, tzinfo=UTC), datetime(1969, 12, 31, 23, 59, 59, 500000, tzinfo=UTC)]
+    texts = [ts.replace(tzinfo=None).isoformat(" ", "microseconds") for ts in stamps]  # UTCDateTime's text
+    db = sqlite3.connect(":memory:")
+    got = [db.execute("SELECT unixepoch(?), CAST(strftime('%s', ?) AS INTEGER)", (t, t)).fetchone() for t in texts]
+    assert all(a == b for a, b in got)
+    whole = [(ts, a) for ts, (a, _) in zip(stamps, got, strict=True) if ts.microsecond == 0]
+    assert whole and all(a == (ts - datetime(1970, 1, 1, tzinfo=UTC)).total_seconds() for ts, a in whole)
