@@ -36,7 +36,6 @@ from service.storage.models import Reading
 logger = logging.getLogger(__name__)
 
 STEP = timedelta(minutes=15)  # the model's grid, dt = 0.25 h
-STEP_S = 900
 
 # Physical range of each value, inclusive; a value outside is a sensor or unit error.
 READING_RANGES: dict[str, tuple[float, float]] = {
@@ -77,7 +76,8 @@ class IngestResult:
 
 def is_on_grid(ts: datetime) -> bool:
     """Tell whether an aware timestamp lies on the 15-minute grid (of UTC; whole seconds)."""
-    return ts.microsecond == 0 and int(ts.timestamp()) % STEP_S == 0
+    utc = ts if ts.tzinfo is UTC else ts.astimezone(UTC)
+    return not (utc.microsecond or utc.second or utc.minute % 15)  # an hour is four steps from 00:00 UTC
 
 
 def check_timestamps(
@@ -149,7 +149,7 @@ def _all_good(
         return None
     utc = [ts.astimezone(UTC) for ts in timestamps]
     # On the UTC grid; unique instants; within the bounds (exact comparisons of aware datetimes).
-    if any(ts.microsecond or ts.second or ts.minute % 15 for ts in utc) or len(set(utc)) != len(utc):
+    if not all(map(is_on_grid, utc)) or len(set(utc)) != len(utc):
         return None
     if utc and ((latest_allowed is not None and max(utc) > latest_allowed)
                 or (earliest_allowed is not None and min(utc) < earliest_allowed)):

@@ -194,13 +194,15 @@ def _processed_constants(dialect: Dialect, table: Table, constants: Mapping[str,
 
 def _binary(conn: Connection) -> bool:
     """Whether the connection takes :class:`PgBinaryArray` parameters: psycopg (3) with the dumpers,
-    which every connection made after this module's import has (:func:`_register_psycopg_dumpers`)."""
+    which every connection of an engine from ``storage.db.make_engine`` has (:func:`register_psycopg_dumpers`)."""
     if conn.dialect.driver != "psycopg":
         return False
+    from psycopg.adapt import PyFormat
+
     adapters = conn.connection.dbapi_connection.adapters  # type: ignore[union-attr]
     try:
-        adapters.get_dumper(_Float8Array, _BINARY_FORMAT)
-    except Exception:  # a connection made before the registration: text literals
+        adapters.get_dumper(_Float8Array, PyFormat.BINARY)
+    except Exception:  # a connection made before the registration (another engine's): text literals
         return False
     return True
 
@@ -245,15 +247,19 @@ class _TimestamptzArray(PgBinaryArray):
     __slots__ = ()
 
 
-def _register_psycopg_dumpers() -> Any:
-    """Register the dumpers of :class:`PgBinaryArray`'s kinds with psycopg's global adapters (a
-    connection copies them when it is made); return psycopg's binary format, or None without psycopg."""
-    try:
-        import psycopg
-        from psycopg.adapt import Dumper, PyFormat
-        from psycopg.pq import Format
-    except ImportError:
-        return None
+_REGISTERED = False
+
+
+def register_psycopg_dumpers() -> None:
+    """Register the dumpers of :class:`PgBinaryArray`'s kinds with psycopg's global adapters, once (a
+    connection copies them when it is made: ``storage.db.make_engine`` calls this for a Postgres engine,
+    before its first connection; SQLite-only processes never import psycopg)."""
+    global _REGISTERED
+    if _REGISTERED:
+        return
+    import psycopg
+    from psycopg.adapt import Dumper
+    from psycopg.pq import Format
 
     def dumper(oid: int) -> type[Dumper]:
         class _ArrayDumper(Dumper):
@@ -267,7 +273,4 @@ def _register_psycopg_dumpers() -> Any:
 
     psycopg.adapters.register_dumper(_Float8Array, dumper(1022))  # float8[]
     psycopg.adapters.register_dumper(_TimestamptzArray, dumper(1185))  # timestamptz[]
-    return PyFormat.BINARY
-
-
-_BINARY_FORMAT = _register_psycopg_dumpers()
+    _REGISTERED = True

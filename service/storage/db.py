@@ -43,6 +43,10 @@ def make_engine(database_url: str, *, echo: bool = False) -> Engine:
 
 
 def _configure_postgres(engine: Engine) -> None:
+    if engine.dialect.driver == "psycopg":
+        from service.storage.bulk import register_psycopg_dumpers
+
+        register_psycopg_dumpers()  # the bulk writes' binary arrays, before the engine's first connection
     # A replica survives a Postgres restart (or pg_terminate_backend) without serving one error per
     # pooled connection: a connection the server has closed is replaced at checkout. The server says
     # so on the socket (a FATAL message, then EOF), so the checkout looks there first, without a round
