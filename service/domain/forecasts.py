@@ -29,7 +29,7 @@ from collections.abc import Sequence
 from datetime import UTC, datetime, timedelta
 from typing import Any, Protocol
 
-from sqlalchemy import Connection, Table, and_, bindparam, delete, func, select
+from sqlalchemy import Connection, Table, Text, and_, bindparam, cast, delete, func, literal_column, select
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.dialects.postgresql import distinct_on as postgresql_distinct_on
 from sqlalchemy.exc import DBAPIError, IntegrityError
@@ -49,10 +49,19 @@ logger = logging.getLogger(__name__)
 FORECAST_FIELDS: tuple[str, ...] = ("outdoor_temp_c", "solar_w_m2")
 MAX_RANGE = timedelta(days=31)  # longest range one GET may ask for (~3000 points)
 _MAX_ATTEMPTS = 6
-# Postgres deadlock_detected, serialization_failure: the transaction is rolled back whole and retried
-# (two concurrent issues lock forecast_latest rows in ts order, so they queue; only an issue with points
-# older than another transaction's retention cutoff could interleave with its prune).
+# Postgres deadlock_detected, serialization_failure: the transaction is rolled back whole and retried.
+# A building's forecast writes queue on _BUILDING_FORECAST_LOCK, so two of them never interleave; the
+# retry is for what else could (a DELETE of the building, a future writer that does not take the lock).
 _RETRY_SQLSTATES = frozenset({"40P01", "40001"})
+# Postgres: a transaction-scoped advisory lock per building, taken first by every forecast write. Without
+# it, one issue's retention deletes (forecast_points then forecast_latest, each in its scan order) could
+# interleave with another issue's upsert or retention and deadlock, several times in a row under load.
+# The key space (first argument) is this module's; a hash collision only queues two buildings' issues.
+_FORECAST_LOCK_SPACE = 0x466F7263  # "Forc"
+_BUILDING_FORECAST_LOCK = DriverStatement(
+    select(func.pg_advisory_xact_lock(literal_column(str(_FORECAST_LOCK_SPACE)),
+                                      func.hashtext(cast(bindparam("building_id"), Text))))
+)
 
 
 class ForecastPointLike(Protocol):
@@ -163,6 +172,8 @@ def _upsert(
     token_hash: str | None = None,
 ) -> IngestResult:
     connection = begin_write(session)
+    if connection.dialect.name == "postgresql":
+        _BUILDING_FORECAST_LOCK.rows(connection, {"building_id": building_id})
     if token_hash is not None and not buildings.token_is_current(connection, building_id=building_id, token_hash=token_hash):
         raise buildings.TokenNotCurrentError(building_id)
     existing = _stored_points(connection, building_id, issued_at, incoming) if incoming else {}
@@ -276,8 +287,8 @@ def latest_upsert_statement(dialect: str) -> Any:
     rows: the range may hold the issue's unchanged points too). So a corrected re-post of the winning
     issue updates it, an older issue posted late never replaces a newer winner. On Postgres the conflict
     arm locks the row and evaluates the WHERE on its latest committed version, so two issues stored at
-    once end with the later one's points whichever commits first; the rows are taken in ``ts`` order,
-    so two such transactions lock the rows they share in the same order (one waits, no deadlock).
+    once end with the later one's points whichever commits first (``ingest`` also queues a building's
+    forecast writes on one lock, so they do not interleave; the rows are taken in ``ts`` order).
     One statement instead of one upsert per point: about half the time for a 96-point issue on either
     backend.
     """

@@ -206,8 +206,8 @@ def _issue(issued: datetime, temp: float, first: int = 1, n: int = 96) -> list[P
 
 @pytest.mark.parametrize("later_first", [True, False], ids=["later-issue-locks-first", "earlier-issue-locks-first"])
 def test_overlapping_transactions_end_with_the_later_issue(engine: Engine, backend: str, later_first: bool) -> None:
-    """Two issues of one building in two transactions held open at once: the second blocks on the first's
-    forecast_latest rows, and whichever commits first, the later issued_at wins every shared step."""
+    """Two issues of one building in two transactions held open at once: the second waits for the first
+    (the building's forecast lock), and whichever commits first, the later issued_at wins every shared step."""
     if backend != "postgres":
         pytest.skip("Postgres: two write transactions at once (SQLite has one writer)")
     maker = make_sessionmaker(engine)
@@ -230,7 +230,7 @@ def test_overlapping_transactions_end_with_the_later_issue(engine: Engine, backe
         t = threading.Thread(target=second_writer)
         t.start()
         time.sleep(0.3)
-        assert not done.is_set(), "the second transaction should wait for the first's forecast_latest rows"
+        assert not done.is_set(), "the second transaction should wait for the first (the building's forecast lock)"
         s1.commit()
         t.join(10)
         assert done.is_set()
@@ -279,3 +279,60 @@ def test_concurrent_posts_from_two_threads_end_with_the_later_issue(engine: Engi
             weather = _weather(s, building_id, base + STEP, base + 97 * STEP)
             assert [w[1] for w in weather] == [30.0 + r] * 96, r
             assert _latest_table(s, building_id) == _reference_table(s, building_id)
+
+
+def test_concurrent_posts_with_retention_do_not_deadlock(engine: Engine, backend: str,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """Four threads post overlapping issues while readings advance, so each post also prunes: one post's
+    retention deletes (both tables, in their scan order) once interleaved with another's upsert or prune
+    and deadlocked. A building's forecast writes now queue on one lock: no attempt fails, and the winners
+    stay exact."""
+    if backend != "postgres":
+        pytest.skip("Postgres: concurrent writers (SQLite has one writer)")
+    maker = make_sessionmaker(engine)
+    with maker() as s:
+        building_id = _new_building(s)
+    failed: list[str] = []
+    real_upsert = forecasts._upsert
+
+    def counted_upsert(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return real_upsert(*args, **kwargs)
+        except Exception as exc:
+            failed.append(f"{type(exc).__name__}: {getattr(getattr(exc, 'orig', None), 'sqlstate', None)}")
+            raise
+
+    monkeypatch.setattr(forecasts, "_upsert", counted_upsert)
+    errors: list[BaseException] = []
+    stop = time.monotonic() + 6.0
+    step = iter(range(10**6))
+    lock = threading.Lock()
+
+    def client(k: int) -> None:
+        rng = random.Random(k)
+        try:
+            with maker() as s:
+                while time.monotonic() < stop:
+                    with lock:
+                        n = next(step)
+                    if k == 0:  # readings advance a few hours at a time: every post's cutoff moves
+                        s.add(Reading(building_id=building_id, ts=T0 + (96 + 4 * n) * STEP, zone_temp_c=22.0,
+                                      outdoor_temp_c=20.0, solar_w_m2=0.0, occupancy=0.0, hvac_power_w=0.0,
+                                      supply_airflow_m3s=0.0))
+                        s.commit()
+                    issued = T0 + rng.randrange(0, 4 * 96) * STEP
+                    forecasts.ingest(s, building_id=building_id, issued_at=issued, keep_days=0.5,
+                                     points=_issue(issued, 20.0 + rng.random(), n=96))
+        except BaseException as exc:  # noqa: BLE001  (re-raised in the main thread)
+            errors.append(exc)
+
+    threads = [threading.Thread(target=client, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert not errors, errors
+    assert next(step) > 40, "too few posts to have exercised the race"
+    assert not failed, failed
+    with maker() as s:
+        assert _latest_table(s, building_id) == _reference_table(s, building_id)
