@@ -262,6 +262,9 @@ class LpSolver:
         self.reuse = reuse
         self._h: highspy.Highs | None = None
         self._key: tuple | None = None
+        # The costs and bounds the kept model holds (cost, col_lo, col_hi, row_lo, row_hi): a decision
+        # passes HiGHS only those that changed (the column bounds hardly ever do; ~50 us a change).
+        self._data: tuple[np.ndarray, ...] = ()
         self.warm_solves = 0  # solves that started from the previous basis
 
     def solve(self, problem: MpcProblem, weights: MpcWeights) -> MpcPlan:
@@ -276,11 +279,17 @@ class LpSolver:
 
     def _run(self, lp: _Lp) -> tuple[np.ndarray, float]:
         h = self._h
+        data = (lp.cost, lp.col_lo, lp.col_hi, lp.row_lo, lp.row_hi)
         if self.reuse and h is not None and lp.key == self._key:
+            cost, col_lo, col_hi, row_lo, row_hi = self._data
             cols = np.arange(lp.n, dtype=np.int32)
-            h.changeColsCost(lp.n, cols, lp.cost)
-            h.changeColsBounds(lp.n, cols, lp.col_lo, lp.col_hi)
-            h.changeRowsBounds(len(lp.row_lo), np.arange(len(lp.row_lo), dtype=np.int32), lp.row_lo, lp.row_hi)
+            if not np.array_equal(lp.cost, cost):
+                h.changeColsCost(lp.n, cols, lp.cost)
+            if not (np.array_equal(lp.col_lo, col_lo) and np.array_equal(lp.col_hi, col_hi)):
+                h.changeColsBounds(lp.n, cols, lp.col_lo, lp.col_hi)
+            if not (np.array_equal(lp.row_lo, row_lo) and np.array_equal(lp.row_hi, row_hi)):
+                h.changeRowsBounds(len(lp.row_lo), np.arange(len(lp.row_lo), dtype=np.int32), lp.row_lo, lp.row_hi)
+            self._data = data
             h.run()
             if h.getModelStatus() == highspy.HighsModelStatus.kOptimal:
                 self.warm_solves += 1
@@ -299,7 +308,7 @@ class LpSolver:
                 raise MpcError(f"the MPC's linear program was not solved: {h.modelStatusToString(status)}")
             h.setOptionValue("solver", "simplex")
         if self.reuse:
-            self._h, self._key = h, lp.key
+            self._h, self._key, self._data = h, lp.key, data
         return np.asarray(h.getSolution().col_value, dtype=float), float(h.getInfo().objective_function_value)
 
 

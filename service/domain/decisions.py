@@ -75,6 +75,9 @@ _NUMERIC = ("zone_temp_c", "outdoor_temp_c", "solar_w_m2", "occupancy", "hvac_po
 # (each part comes in its key's order anyway): sorted in numpy, cheaper than SQLite's temporary sort
 # trees for ORDER BY.
 FORECAST_STEPS_READ = 96  # the horizon read with the readings; a longer model horizon reads the rest apart
+# A horizon step that ends at most this long after ``at`` takes its persistence weather from a reading
+# older than HISTORY_READ (at - RECENT + the step's end offset <= at - HISTORY_READ).
+_OLDER_PERSISTENCE_S = int((RECENT - HISTORY_READ).total_seconds())
 _ZERO = literal_column("0.0")
 _READINGS_PART = select(
     literal_column("0").label("kind"),
@@ -652,8 +655,17 @@ def _horizon_inputs(
     hit = (k >= 0) & (k < horizon_steps) & (offset == (k + 1) * step_s)
     covered = int(hit.sum())
     source = "forecast" if covered == len(ends) else ("persistence" if covered == 0 else "mixed")
-    if covered < horizon_steps or history_steps > HISTORY_READ // STEP:
-        # The rest of RECENT: yesterday's weather for the steps without a forecast, a longer history.
+    # A step without a forecast takes the reading that ended RECENT before it (yesterday's weather):
+    # for the horizon's later steps that reading is within HISTORY_READ, read already. An hourly issue
+    # of 96 points leaves only the last one to three steps without a forecast.
+    older_needed = history_steps > HISTORY_READ // STEP
+    if covered < horizon_steps and not older_needed:
+        uncovered = np.ones(horizon_steps, dtype=bool)
+        uncovered[k[hit]] = False
+        first_uncovered = int(np.argmax(uncovered))
+        older_needed = (first_uncovered + 1) * step_s <= _OLDER_PERSISTENCE_S
+    if older_needed:
+        # The rest of RECENT: yesterday's weather for the earlier steps without a forecast, a longer history.
         older = _OLDER_READINGS.rows(session.connection(), {"building_id": building.id, "since": at - RECENT,
                                                             "at": at - HISTORY_READ})
         if older:
@@ -686,7 +698,8 @@ def _horizon_inputs(
     mask = fc.occupied_mask(prob, horizon_slots)
     comfort = buildings_domain.comfort_of(building)
     upper = fc.comfort_upper_c(mask, occupied_upper_c=comfort.occupied_upper_c, unoccupied_upper_c=comfort.unoccupied_upper_c)
-    occupancy = np.nan_to_num(prob[horizon_slots], nan=1.0)  # expected occupancy, for the internal gains
+    occupancy = prob[horizon_slots]
+    occupancy = np.where(np.isnan(occupancy), 1.0, occupancy)  # expected occupancy, for the internal gains
     return HorizonInputs(
         history=history,
         outdoor_temp_c=temp,

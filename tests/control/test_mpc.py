@@ -169,3 +169,31 @@ def test_a_reused_solver_gives_the_fresh_optimum_decision_after_decision():
             assert reused.objective == pytest.approx(fresh.objective, rel=1e-7, abs=1e-9)
             assert mpc.objective(p, w, reused.cooling_w) == pytest.approx(fresh.objective, rel=1e-6, abs=1e-6)
     assert solver.warm_solves >= 20  # all but the first solve of each weight's structure
+
+
+def test_a_reused_solver_follows_a_change_of_any_one_part():
+    # The kept model is given only the costs and bounds that changed: a change of the column bounds alone
+    # (the cooling limit), of the costs alone (the price), of the row bounds alone (the free response),
+    # or none, each gives the fresh optimum.
+    gain, k = _two_state_gain(), 96
+    rng = np.random.default_rng(5)
+    hours = np.arange(k)
+    base = {"free": 24 + 3 * np.sin(hours / 96 * 2 * np.pi), "price": np.where((hours >= 60) & (hours < 72), 3.0, 1.0),
+            "max_cooling_w": 3000.0}
+    solver = mpc.LpSolver()
+    w = mpc.MpcWeights(demand_weight=2.0)
+    for step in range(16):
+        part = ("max_cooling_w", "price", "free", None)[step % 4]
+        if part == "max_cooling_w":
+            base[part] = float(rng.uniform(800.0, 3000.0))
+        elif part == "price":
+            base[part] = base[part] * rng.uniform(0.5, 1.5, k)
+        elif part == "free":
+            base[part] = base[part] + rng.normal(0, 0.5, k)
+        p = _problem(base["free"], gain, occupancy_prob=np.full(k, 0.8), price=base["price"], peak=hours >= 60,
+                     delivery_w_per_k=160.0, max_cooling_w=base["max_cooling_w"], zone_temp_c=float(base["free"][0]),
+                     gain_recurrence=mpc.recurrence(gain))
+        fresh, reused = mpc.solve(p, w), solver.solve(p, w)
+        assert reused.objective == pytest.approx(fresh.objective, rel=1e-7, abs=1e-9), part
+        assert reused.cooling_w.max() <= base["max_cooling_w"] + 1e-6, part
+    assert solver.warm_solves == 15

@@ -476,13 +476,33 @@ def test_the_older_readings_are_read_only_when_needed(client, make_building, app
     assert np.array_equal(seen["inputs"].solar_w_m2, expected_solar)
     assert len(set(expected_temp[HISTORY_READ // STEP :].tolist())) > 1  # the older readings mattered
     assert len(seen["inputs"].history) == 48
-    # A whole forecast: one statement, the same history.
     points = [
         {"timestamp": (AT + timedelta(minutes=15 * (k + 1))).isoformat(), "outdoor_temp_c": 30.0, "solar_w_m2": 0.0}
         for k in range(96)
     ]
-    assert client.post(b.url("/forecasts"), json={"issued_at": AT.isoformat(), "points": points},
-                       headers=b.headers).status_code in (200, 201)
+
+    def post(steps: range) -> None:
+        body = {"issued_at": AT.isoformat(), "points": [points[k] for k in steps]}
+        assert client.post(b.url("/forecasts"), json=body, headers=b.headers).status_code in (200, 201)
+
+    # A forecast of steps 40-92: the steps before 40 take readings older than HISTORY_READ (read), the
+    # last three the latest ones (read with the rest).
+    post(range(40, 93))
+    assert decide(48) == 2
+    got = seen["inputs"].outdoor_temp_c
+    assert seen["inputs"].forecast_source == "mixed"
+    assert (got[40:93] == 30.0).all()
+    assert np.array_equal(got[:40], expected_temp[:40]) and np.array_equal(got[93:], expected_temp[93:])
+    # Steps 0-92 (an hourly issue, 45 minutes on): only the last three need yesterday's weather, and
+    # the readings they take are within HISTORY_READ: one statement, the same values.
+    post(range(0, 93))
+    assert decide(48) == 1
+    got = seen["inputs"].outdoor_temp_c
+    assert (got[:93] == 30.0).all() and np.array_equal(got[93:], expected_temp[93:])
+    assert np.array_equal(seen["inputs"].solar_w_m2[93:], expected_solar[93:])
+    assert len(set(expected_temp[93:].tolist())) > 1  # not all the latest reading's
+    # A whole forecast: one statement, the same history.
+    post(range(96))
     assert decide(48) == 1
     assert (seen["inputs"].outdoor_temp_c == 30.0).all() and seen["inputs"].forecast_source == "forecast"
     history_48 = seen["inputs"].history
