@@ -185,6 +185,9 @@ def settings_factory(db_url: str, monkeypatch: pytest.MonkeyPatch) -> Callable[.
             "admin_token": ADMIN_TOKEN,
             "env": "development",
             "scheduler_in_process": False,
+            # The app's start-up warm-up thread imports torch and compiles kernels beside the test: in a
+            # process's first tests it held the GIL long enough to run decisions past 100-500 ms budgets.
+            "serving_warm_up": False,
         }
         values.update(overrides)
         return Settings(_env_file=None, **values)  # type: ignore[call-arg]
