@@ -16,6 +16,12 @@ alike. Reported per kind and call: the client's p50 / mean ms, and the server's 
 kinds'); the rest of a call is the client and loopback. ``--profile``
 writes the client side's cProfile (CPU time); ``--server-profile`` samples the server during the
 timed steps with py-spy (not a dependency: ``pip install py-spy``) and writes its collapsed stacks.
+
+The reference, measured in the same run (this machine's speed moves by half within minutes): the
+EnergyPlus summer alone (the bridge's baseline controller, 8,832 steps, the whole process, as
+``make bench``), once before the timed steps and once after. Reported: a summer of steps at the
+measured mean (``summer_of_steps_s``) and its ratio to the reference's mean
+(``x_energyplus_alone``; the target is at most 30).
 """
 
 from __future__ import annotations
@@ -68,6 +74,18 @@ def _readings(tmp: Path, end: str) -> list[dict]:
                     "2017-06-01", "--end", end, "--out", str(out), "--quiet"], check=True, stdout=subprocess.DEVNULL)
     with open(out / "readings.csv") as f:
         return [{k: (v if k == "timestamp" else float(v)) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+SUMMER_STEPS = 8832  # 2017-06-01..08-31 in 15-minute steps
+
+
+def _energyplus_summer_s(tmp: Path) -> float:
+    """Wall seconds of the EnergyPlus summer alone: the bridge's baseline controller, the whole process."""
+    t = time.monotonic()
+    subprocess.run([sys.executable, "-m", "simulator_bridge.cli", "run", "--controller", "baseline", "--start",
+                    "2017-06-01", "--end", "2017-08-31", "--out", str(tmp / "summer"), "--quiet"], check=True,
+                   stdout=subprocess.DEVNULL)
+    return time.monotonic() - t
 
 
 def _py_spy(pid: int, out: str) -> subprocess.Popen:
@@ -149,6 +167,7 @@ def bench(steps: int, mode: str, profile: str | None, server_profile: str | None
                     if client.get_decision(dt.datetime.fromisoformat(rest[0]["timestamp"]))["source"] == "policy":
                         break
                     time.sleep(0.2)
+                reference = [_energyplus_summer_s(Path(tmp))]
                 prof = cProfile.Profile(time.process_time) if profile else None
                 spy = _py_spy(server.proc.pid, server_profile) if server_profile and server.proc else None
                 if spy:
@@ -164,9 +183,15 @@ def bench(steps: int, mode: str, profile: str | None, server_profile: str | None
                     spy.send_signal(2)  # SIGINT: py-spy writes what it sampled
                     spy.wait(timeout=60)
                 client.close()
+                reference.append(_energyplus_summer_s(Path(tmp)))
         finally:
             server.stop()
-    return {"steps": len(rest), "mode": mode, **out}
+    eplus = statistics.fmean(reference)
+    for kind in kinds:
+        summer = SUMMER_STEPS * out[kind]["step_mean_ms"] / 1000
+        out[kind]["summer_of_steps_s"] = round(summer, 1)
+        out[kind]["x_energyplus_alone"] = round(summer / eplus, 1)
+    return {"steps": len(rest), "mode": mode, "energyplus_summer_s": [round(r, 2) for r in reference], **out}
 
 
 def main(argv: list[str] | None = None) -> int:
