@@ -200,6 +200,15 @@ def test_a_deadlock_is_retried_and_other_database_errors_are_not(session: Sessio
 # --- concurrency (Postgres: row locks; SQLite serialises writers with BEGIN IMMEDIATE) ---------------------------
 
 
+def _concurrent_writers(engine: Engine, backend: str) -> tuple[Any, str]:
+    """(a sessionmaker, a new building) for a test of concurrent writers: Postgres only."""
+    if backend != "postgres":
+        pytest.skip("Postgres: concurrent writers (SQLite has one writer)")
+    maker = make_sessionmaker(engine)
+    with maker() as s:
+        return maker, _new_building(s)
+
+
 def _issue(issued: datetime, temp: float, first: int = 1, n: int = 96) -> list[P]:
     return [P(issued + (first + k) * STEP, temp, 0.0) for k in range(n)]
 
@@ -249,11 +258,7 @@ def test_overlapping_transactions_end_with_the_later_issue(engine: Engine, backe
 def test_concurrent_posts_from_two_threads_end_with_the_later_issue(engine: Engine, backend: str) -> None:
     """Rounds of two ingest() calls released together from two threads (each its own session), the earlier and
     the later issue of the same steps; after each round the later issued_at holds every step."""
-    if backend != "postgres":
-        pytest.skip("Postgres: concurrent writers (SQLite has one writer)")
-    maker = make_sessionmaker(engine)
-    with maker() as s:
-        building_id = _new_building(s)
+    maker, building_id = _concurrent_writers(engine, backend)
     errors: list[BaseException] = []
     for r in range(12):
         base = T0 + r * 2 * H  # each round's issues are later than every earlier round's
@@ -287,11 +292,7 @@ def test_concurrent_posts_with_retention_do_not_deadlock(engine: Engine, backend
     retention deletes (both tables, in their scan order) once interleaved with another's upsert or prune
     and deadlocked. A building's forecast writes now queue on one lock: no attempt fails, and the winners
     stay exact."""
-    if backend != "postgres":
-        pytest.skip("Postgres: concurrent writers (SQLite has one writer)")
-    maker = make_sessionmaker(engine)
-    with maker() as s:
-        building_id = _new_building(s)
+    maker, building_id = _concurrent_writers(engine, backend)
     failed: list[str] = []
     real_upsert = forecasts._upsert
 
