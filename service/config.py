@@ -134,6 +134,10 @@ class Settings(BaseSettings):
     # 0 writes each record before its answer leaves: none lost, for the write's time in every answer
     # (a fraction of a millisecond: docs/benchmarks.md "Measurements behind the design").
     decision_record_delay_ms: float = Field(default=20.0, ge=0)
+    # SQLite: the API process checkpoints the WAL in a background thread every this many seconds, so no
+    # request's commit pays for copying the WAL into the database (docs/operations.md). 0: each
+    # connection checkpoints itself past 1000 WAL pages, inside the commit that crosses them.
+    sqlite_checkpoint_s: float = Field(default=1.0, ge=0)
 
     @field_validator("cors_origins", mode="before")
     @classmethod

@@ -29,7 +29,7 @@ from service.domain.metrics import Metrics
 from service.domain.model_views import ModelCache
 from service.domain.recorder import DecisionRecorder
 from service.storage import migrate
-from service.storage.db import make_engine, make_sessionmaker
+from service.storage.db import SqliteCheckpointer, make_engine, make_sessionmaker
 
 logger = logging.getLogger(__name__)
 
@@ -70,6 +70,12 @@ def create_app(settings: Settings, *, engine: Engine | None = None) -> FastAPI:
     """Build the API for these settings (an engine may be passed in; otherwise one is made and owned)."""
     owns_engine = engine is None
     engine = engine or make_engine(settings.database_url)
+    # SQLite's WAL checkpoints in a thread of their own, not in the commit of a request (storage.db).
+    checkpointer = (
+        SqliteCheckpointer(engine, settings.sqlite_checkpoint_s)
+        if settings.sqlite_checkpoint_s > 0 and engine.dialect.name == "sqlite"
+        and engine.url.database not in (None, "", ":memory:") else None
+    )
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
@@ -85,12 +91,16 @@ def create_app(settings: Settings, *, engine: Engine | None = None) -> FastAPI:
         refresher = decisions_domain.ChampionRefresher(
             lambda: app.state.champions, app.state.sessionmaker, settings.champion_refresh_s)
         refresher.start()
+        if checkpointer is not None:
+            checkpointer.start()
         if settings.serving_warm_up:
             threading.Thread(target=decisions_domain.warm_up_serving, name="modnn-warm-up", daemon=True).start()
         try:
             yield
         finally:
             refresher.stop()
+            if checkpointer is not None:
+                await asyncio.to_thread(checkpointer.stop)
             if scheduler is not None:
                 await asyncio.to_thread(scheduler.shutdown)  # a run in progress goes back to the queue
             await asyncio.to_thread(app.state.recorder.close)  # the decisions served, recorded

@@ -9,14 +9,22 @@ timeout rather than fail. On Postgres it is a no-op.
 
 from __future__ import annotations
 
+import logging
 import select
+import sqlite3
+import threading
 from typing import Any
 
 from sqlalchemy import Connection, Engine, create_engine, event, make_url
 from sqlalchemy.exc import DisconnectionError
 from sqlalchemy.orm import Session, sessionmaker
 
+logger = logging.getLogger(__name__)
+
 SQLITE_BUSY_TIMEOUT_MS = 10_000
+# With a background checkpointer (SqliteCheckpointer) the connections' own automatic checkpoint waits
+# for this many WAL pages (40 MiB), a bound should the checkpointer fall behind; SQLite's default is 1000.
+SQLITE_AUTOCHECKPOINT_BACKSTOP_PAGES = 10_000
 PG_CONNECT_TIMEOUT_S = 5
 _IMMEDIATE = "modnn_sqlite_immediate"
 _NO_BEGIN = "modnn_sqlite_autocommit"
@@ -97,6 +105,64 @@ def _configure_sqlite(engine: Engine) -> None:
         if options.get(_NO_BEGIN, False):
             return  # read_autocommit: each statement its own transaction
         connection.exec_driver_sql("BEGIN IMMEDIATE" if options.get(_IMMEDIATE, False) else "BEGIN")
+
+
+class SqliteCheckpointer:
+    """Moves SQLite's WAL checkpoints off the requests: a daemon thread that runs a PASSIVE checkpoint
+    every ``period_s`` on a connection of its own, while the engine's connections checkpoint themselves
+    only past SQLITE_AUTOCHECKPOINT_BACKSTOP_PAGES.
+
+    By default the commit that takes the WAL past 1000 pages copies them into the database and syncs
+    it, inside that request: in a closed loop (a reading, a decision record, an hourly forecast: ~14
+    pages a step) every ~70th step paid it. A PASSIVE checkpoint takes no lock a reader or a writer
+    waits for, and the sqlite3 module releases the GIL while it runs. It changes nothing of what a
+    commit guarantees (the WAL is synced as before). A failed checkpoint is logged and the next period
+    tries again; the file is never created (opened read-write only).
+    """
+
+    def __init__(self, engine: Engine, period_s: float) -> None:
+        database = engine.url.database
+        if engine.dialect.name != "sqlite" or database in (None, "", ":memory:") or period_s <= 0:
+            raise ValueError("a background checkpoint needs a SQLite database file and a period > 0")
+        self._path = database
+        self._period_s = period_s
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.checkpoints = 0  # checkpoints run (tests, metrics)
+
+        @event.listens_for(engine, "connect")
+        def _backstop(dbapi_connection: Any, _record: Any) -> None:
+            cursor = dbapi_connection.cursor()
+            cursor.execute(f"PRAGMA wal_autocheckpoint={SQLITE_AUTOCHECKPOINT_BACKSTOP_PAGES}")
+            cursor.close()
+
+    def start(self) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="modnn-sqlite-checkpoint", daemon=True)
+            self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10.0)
+
+    def _run(self) -> None:
+        connection: sqlite3.Connection | None = None
+        while not self._stop.wait(self._period_s):
+            try:
+                if connection is None:
+                    connection = sqlite3.connect(f"file:{self._path}?mode=rw", uri=True, check_same_thread=False,
+                                                 timeout=SQLITE_BUSY_TIMEOUT_MS / 1000)
+                connection.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+                self.checkpoints += 1
+            except sqlite3.Error:
+                logger.warning("SQLite WAL checkpoint of %s failed; retrying in %.0f s", self._path,
+                               self._period_s, exc_info=True)
+                if connection is not None:
+                    connection.close()
+                    connection = None
+        if connection is not None:
+            connection.close()
 
 
 def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:
