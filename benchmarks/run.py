@@ -119,7 +119,8 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def demo_wall(paths: tuple[Path, ...] = DEMO_KPIS) -> tuple[float, str, int] | None:
-    """Return (wall seconds, path, training runs) of the newest full-summer closed-loop demo run on record, if any."""
+    """Return (wall seconds, path, training runs that ran) of the newest full-summer closed-loop demo run on
+    record, if any (a run the data trigger queued as the demo ended did not run)."""
     for path in paths:
         try:
             kpis = json.loads(path.read_text())
@@ -128,7 +129,8 @@ def demo_wall(paths: tuple[Path, ...] = DEMO_KPIS) -> tuple[float, str, int] | N
         cfg = kpis.get("config", {})
         if (cfg.get("start"), cfg.get("end")) == SUMMER and isinstance(kpis.get("wall_seconds"), int | float):
             where = str(path.relative_to(REPO) if path.is_relative_to(REPO) else path)
-            return float(kpis["wall_seconds"]), where, len(kpis.get("training_runs", []))
+            ran = [r for r in kpis.get("training_runs", []) if r.get("status") in ("succeeded", "failed")]
+            return float(kpis["wall_seconds"]), where, len(ran)
     return None
 
 

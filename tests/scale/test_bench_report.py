@@ -88,7 +88,8 @@ def test_the_demo_wall_time_is_read_only_from_a_full_summer(tmp_path: Path) -> N
     june.write_text(json.dumps({"config": {"start": "2017-06-01", "end": "2017-06-30"}, "wall_seconds": 300.0}))
     summer = tmp_path / "summer.json"
     summer.write_text(json.dumps({"config": {"start": "2017-06-01", "end": "2017-08-31"}, "wall_seconds": 900.5,
-                                  "training_runs": [{}, {}]}))
+                                  "training_runs": [{"status": "succeeded"}, {"status": "failed"},
+                                                    {"status": "queued"}]}))  # queued as the demo ended: not run
     assert run.demo_wall((tmp_path / "missing.json", june)) is None
     wall, where, runs = run.demo_wall((june, summer))  # type: ignore[misc]
     assert (wall, runs) == (900.5, 2) and where.endswith("summer.json")
