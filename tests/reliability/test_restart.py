@@ -177,12 +177,15 @@ def test_sigkill_restart_during_a_closed_loop_run_loses_nothing(
     with open(out / "decisions.csv") as fh:
         steps = list(csv.DictReader(fh))
     served = [st for st in steps if st["source"].startswith("service-")]
-    # A record is written behind its answer (service.domain.recorder): the decision answered in the
-    # last 20 ms before the SIGKILL may have lost its record. Only that one: the next step was decided
-    # locally, the service being gone.
+    # A record is written behind its answer (service.domain.recorder), batched over 20 ms: the decisions
+    # answered in the last window before the SIGKILL may have lost their records. Only those: the last
+    # steps the service decided, one after another, the next one decided locally (the service gone). A
+    # step takes a few ms, so a window holds a few (two were seen); ten is far more than 20 ms holds.
     lost = [i for i, st in enumerate(steps)
             if st["source"].startswith("service-") and datetime.fromisoformat(st["interval_start"]) not in decided]
-    assert len(lost) <= 1 and all(steps[i + 1]["source"] == "local-baseline" for i in lost), [steps[i] for i in lost]
+    if lost:
+        assert lost == list(range(lost[0], lost[-1] + 1)) and len(lost) <= 10, [steps[i] for i in lost]
+        assert steps[lost[-1] + 1]["source"] == "local-baseline", [steps[i] for i in lost]
     for st in served:
         d = decided.get(datetime.fromisoformat(st["interval_start"]))
         if d is None:
