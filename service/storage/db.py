@@ -113,11 +113,10 @@ class SqliteCheckpointer:
     only past SQLITE_AUTOCHECKPOINT_BACKSTOP_PAGES.
 
     By default the commit that takes the WAL past 1000 pages copies them into the database and syncs
-    it, inside that request: in a closed loop (a reading, a decision record, an hourly forecast: ~14
-    pages a step) every ~70th step paid it. A PASSIVE checkpoint takes no lock a reader or a writer
-    waits for, and the sqlite3 module releases the GIL while it runs. It changes nothing of what a
-    commit guarantees (the WAL is synced as before). A failed checkpoint is logged and the next period
-    tries again; the file is never created (opened read-write only).
+    it, inside that request. A PASSIVE checkpoint takes no lock a reader or a writer waits for, and the
+    sqlite3 module releases the GIL while it runs. It changes nothing of what a commit guarantees (the
+    WAL is synced as before). A failed checkpoint is logged and the next period tries again; the file
+    is never created (opened read-write only).
     """
 
     def __init__(self, engine: Engine, period_s: float) -> None:
