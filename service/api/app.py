@@ -71,11 +71,8 @@ def create_app(settings: Settings, *, engine: Engine | None = None) -> FastAPI:
     owns_engine = engine is None
     engine = engine or make_engine(settings.database_url)
     # SQLite's WAL checkpoints in a thread of their own, not in the commit of a request (storage.db).
-    checkpointer = (
-        SqliteCheckpointer(engine, settings.sqlite_checkpoint_s)
-        if settings.sqlite_checkpoint_s > 0 and engine.dialect.name == "sqlite"
-        and engine.url.database not in (None, "", ":memory:") else None
-    )
+    checkpointer = (SqliteCheckpointer(engine, settings.sqlite_checkpoint_s)
+                    if SqliteCheckpointer.applies(engine, settings.sqlite_checkpoint_s) else None)
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:

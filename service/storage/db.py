@@ -119,11 +119,15 @@ class SqliteCheckpointer:
     is never created (opened read-write only).
     """
 
+    @staticmethod
+    def applies(engine: Engine, period_s: float) -> bool:
+        """Whether ``engine`` and ``period_s`` take a checkpointer: a SQLite database file, a period > 0."""
+        return engine.dialect.name == "sqlite" and engine.url.database not in (None, "", ":memory:") and period_s > 0
+
     def __init__(self, engine: Engine, period_s: float) -> None:
-        database = engine.url.database
-        if engine.dialect.name != "sqlite" or database in (None, "", ":memory:") or period_s <= 0:
+        if not self.applies(engine, period_s):
             raise ValueError("a background checkpoint needs a SQLite database file and a period > 0")
-        self._path = database
+        self._path = str(engine.url.database)
         self._period_s = period_s
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
