@@ -46,6 +46,7 @@ import httpx
 
 from benchmarks.decision_bench import ADMIN, SERVER_ENV, _setup
 from benchmarks.ingest_bench import Server
+from benchmarks.run import SUMMER
 from gateway.client import ServiceClient
 from simulator_bridge.weather import read_epw, resolve_weather
 
@@ -83,7 +84,7 @@ def _energyplus_summer_s(tmp: Path) -> float:
     """Wall seconds of the EnergyPlus summer alone: the bridge's baseline controller, the whole process."""
     t = time.monotonic()
     subprocess.run([sys.executable, "-m", "simulator_bridge.cli", "run", "--controller", "baseline", "--start",
-                    "2017-06-01", "--end", "2017-08-31", "--out", str(tmp / "summer"), "--quiet"], check=True,
+                    SUMMER[0], "--end", SUMMER[1], "--out", str(tmp / "summer"), "--quiet"], check=True,
                    stdout=subprocess.DEVNULL)
     return time.monotonic() - t
 
