@@ -34,4 +34,13 @@ __all__ = [
     "start_scheduler",
     "stop_process",
     "wait_answering",
+    "around_traceback",
 ]
+
+
+def around_traceback(log: str, before: int = 1500, after: int = 4000) -> str:
+    """The part of ``log`` around its first traceback (what an assertion on a clean log should show)."""
+    at = log.find("Traceback")
+    if at < 0:
+        return log[-after:]
+    return log[max(0, at - before):at + after]

@@ -591,4 +591,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    code = main()
+    # The outcome is committed and the engine disposed: skip the interpreter's teardown of torch and
+    # its kin (a second or more a run, while the worker waits for the exit to claim the next run).
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

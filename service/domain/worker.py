@@ -39,7 +39,7 @@ import service
 from service.config import Settings
 from service.domain import training
 from service.procs import stop_process
-from service.storage.models import TrainingRun
+from service.storage.models import ACTIVE_RUN_STATUSES, TrainingRun
 
 logger = logging.getLogger(__name__)
 
@@ -237,9 +237,17 @@ class TrainingWorker:
                     logger.exception("training run %s: lease renewal failed; retrying", run_id)
                     continue
                 if not held:
+                    if self._recorded(run_id) and _exits_within(proc, KILL_GRACE_S):
+                        return "exited"  # the child stored its outcome (which ends the lease) and is exiting
                     _kill(proc)
                     logger.warning("training run %s: lease lost by %s; child killed", run_id, self.owner)
                     return "lease_lost"
+
+    def _recorded(self, run_id: str) -> bool:
+        """Whether the run is over: its child stored the outcome, which also ends the lease."""
+        with self.sm() as session:
+            run = session.get(TrainingRun, run_id)
+            return run is not None and run.status not in ACTIVE_RUN_STATUSES
 
     def _after_exit(self, run_id: str, returncode: int, stderr_tail: str) -> str:
         with self.sm() as session:
@@ -272,6 +280,14 @@ def _exit_description(returncode: int) -> str:
 def _last_line(text: str) -> str:
     lines = [line.strip() for line in text.strip().splitlines() if line.strip()]
     return lines[-1][:500] if lines else ""
+
+
+def _exits_within(proc: subprocess.Popen[bytes], seconds: float) -> bool:
+    try:
+        proc.wait(timeout=seconds)
+    except subprocess.TimeoutExpired:
+        return False
+    return True
 
 
 def _kill(proc: subprocess.Popen[bytes]) -> None:

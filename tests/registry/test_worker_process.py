@@ -185,6 +185,31 @@ def test_a_lost_lease_kills_the_child_and_records_nothing(session: Session, engi
     assert (run.status, run.lease_owner) == ("running", "someone-else")
 
 
+def test_a_child_that_recorded_its_outcome_is_let_exit_not_killed(session: Session, engine: Engine,
+                                                                   tiny_settings: Callable[..., Settings]) -> None:
+    # Storing the outcome ends the lease, and the child takes a moment to exit after it (torch's
+    # teardown): a renewal in that moment finds no lease, which is the run being over, not lost.
+    b = new_building(session)
+    run_id = queue(session, b.id)
+    sm = make_sessionmaker(engine)
+    worker = TrainingWorker(tiny_settings(lease_s=0.6), sm, command=child("import time; time.sleep(1.5)"))
+    with sm() as s:
+        claimed = training.claim_next(s, owner=worker.owner, lease_s=60)
+        assert claimed is not None
+    result: list[str] = []
+    thread = threading.Thread(target=lambda: result.append(worker.supervise(claimed)))
+    thread.start()
+    time.sleep(0.3)
+    with sm() as s:  # what the child's training.finish stores
+        run = s.get(TrainingRun, run_id)
+        assert run is not None
+        training.finish(s, run=run, result={"versions": []})
+        s.commit()
+    thread.join(15)
+    assert result == ["succeeded"]
+    assert finished(engine, run_id).status == "succeeded"
+
+
 def test_a_prestarted_child_executes_the_next_run_and_is_replaced(session: Session, engine: Engine, rc_records,
                                                                    tiny_settings: Callable[..., Settings]) -> None:
     # MODNN_TRAINING_PRESTART: the worker keeps a spare child started (its imports done); a claimed run

@@ -45,7 +45,7 @@ from service.storage import migrate
 from service.storage.models import ModelAuditEntry, ModelVersion, Reading, TrainingRun
 from tests.conftest import ADMIN_TOKEN, _create_postgres_database, _drop_postgres_database, reading
 from tests.db_sampler import DbSampler
-from tests.procs import ServeProcess
+from tests.procs import ServeProcess, around_traceback
 from tests.scale.test_replicas import _create_building, _records, deployment_env
 
 ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
@@ -261,7 +261,7 @@ def test_eight_clients_and_training_get_no_5xx_and_lose_nothing(database: str, t
           f"versions {len(versions)}; promotions/rollbacks 200: {load.promoted}/{load.rolled_back}; "
           f"{sampler.samples} samples")
     assert not load.server_errors, (load.server_errors[:10], log[-3000:])
-    assert "Traceback" not in log, log[-5000:]
+    assert "Traceback" not in log, around_traceback(log)
     assert load.statuses[("readings", 200)] > 0 and load.statuses[("decision", 200)] > 0, summary
 
     accepted = {_utc(datetime.fromisoformat(t)) for t in load.accepted}

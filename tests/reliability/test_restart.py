@@ -35,6 +35,7 @@ from service.config import Settings
 from service.domain import buildings
 from service.storage.models import Decision, ModelAuditEntry, ModelVersion, Reading
 from tests.conftest import ADMIN_TOKEN
+from tests.procs import around_traceback
 from tests.registry.conftest import TINY_TRAINING, ingest
 from tests.registry.test_execution import LOOSE_GATE, run_in_process
 from tests.reliability.netfault import (
@@ -211,4 +212,4 @@ def test_sigkill_restart_during_a_closed_loop_run_loses_nothing(
         "bridge_wall_s": summary["wall_time_s"],
     }
     print("restart result:", json.dumps(record))
-    assert "Traceback" not in log.read_text(), log.read_text()[-3000:]
+    assert "Traceback" not in log.read_text(), around_traceback(log.read_text())
