@@ -154,6 +154,60 @@ def merge_grus(a: nn.GRU | nn.GRUCell, b: nn.GRU | nn.GRUCell, cols_a, cols_b, n
     return merged
 
 
+# exp(x) in arithmetic LLVM vectorises (the gates' loops call it per element; libm's exp is a scalar call):
+# x = n ln2 + r with |r| <= ln2 / 2 (Cody-Waite, ln2 in two parts), e^r by its Taylor series to r^12
+# (truncation < 2e-16 relative), times 2^n built in the exponent bits. Within a few ulp of libm's exp;
+# x is clamped to +-708 (below: ~3e-308 instead of a smaller number or 0; above: no overflow to inf, which
+# the gates never need), and NaN stays NaN. Plain Python (the kernels' oracle runs) uses math.exp.
+_EXP_SHIFT = 6755399441055744.0  # 1.5 * 2**52: x / ln2 + this rounds to an integer held in the low bits
+_LN2_HI, _LN2_LO = 6.93147180369123816490e-01, 1.90821492927058770002e-10
+
+
+def _exp(x):
+    return math.exp(x)
+
+
+if numba is not None:
+    from llvmlite import ir as _llvm_ir
+    from numba.core import types as _nb_types
+    from numba.extending import intrinsic as _intrinsic
+
+    @_intrinsic
+    def _f64_bits(typingctx, x):
+        """The IEEE-754 bits of a float64 as an int64 (a bitcast)."""
+        def codegen(context, builder, signature, args):
+            return builder.bitcast(args[0], _llvm_ir.IntType(64))
+        return _nb_types.int64(_nb_types.float64), codegen
+
+    @_intrinsic
+    def _bits_f64(typingctx, x):
+        """The float64 of IEEE-754 bits held in an int64 (a bitcast)."""
+        def codegen(context, builder, signature, args):
+            return builder.bitcast(args[0], _llvm_ir.DoubleType())
+        return _nb_types.float64(_nb_types.int64), codegen
+
+    def _exp(x):  # noqa: F811  (the compiled kernels' exp; the plain one above for plain Python)
+        x = 708.0 if x > 708.0 else x
+        x = -708.0 if x < -708.0 else x
+        t = x * 1.4426950408889634 + _EXP_SHIFT
+        n = t - _EXP_SHIFT
+        r = (x - n * _LN2_HI) - n * _LN2_LO
+        p = 1.0 / 479001600.0
+        p = p * r + 1.0 / 39916800.0
+        p = p * r + 1.0 / 3628800.0
+        p = p * r + 1.0 / 362880.0
+        p = p * r + 1.0 / 40320.0
+        p = p * r + 1.0 / 5040.0
+        p = p * r + 1.0 / 720.0
+        p = p * r + 1.0 / 120.0
+        p = p * r + 1.0 / 24.0
+        p = p * r + 1.0 / 6.0
+        p = p * r + 0.5
+        p = p * r + 1.0
+        p = p * r + 1.0
+        return p * _bits_f64((_f64_bits(t) + 1023) << 52)
+
+
 def _add_product(x, w_t, out):
     """out += x @ w_t[:n] for a vector ``x`` (n,): four rows of ``w_t`` per pass over ``out``'s columns
     (vectorised by LLVM over them; no reassociation: fastmath off), then the n % 4 rows left one at a time."""
@@ -186,10 +240,10 @@ def _gru_step(gi, w_hh_t, h, gh):
         gh[j] = w_hh_t[hh, j]
     _add_product(h, w_hh_t, gh)
     for j in range(h2):  # [r, z]
-        gh[j] = 1.0 / (1.0 + math.exp(-2.0 * (gi[j] + gh[j])))
+        gh[j] = 1.0 / (1.0 + _exp(-2.0 * (gi[j] + gh[j])))
     for j in range(hh):
         y = gh[j] * gh[h2 + j] + gi[h2 + j]  # W_in x + b_in + r * (W_hn h + b_hn)
-        e = math.exp(-2.0 * abs(y))
+        e = _exp(-2.0 * abs(y))
         n = math.copysign((1.0 - e) / (1.0 + e), y)
         h[j] = (h[j] - n) * gh[hh + j] + n  # n + z * (h - n)
 
@@ -234,21 +288,25 @@ def _gru_steps(x, h0, w_ih_t, b_ih, w_hh_t):
     return out, h_last
 
 
-def _jit(fn):
+def _jit(fn, error_model: str = "python"):
     """``fn`` compiled without the GIL, cached on disk (numba's cache: NUMBA_CACHE_DIR, else the package's
-    __pycache__ if writable, else the user's cache directory); without a writable one, compiled per process."""
+    __pycache__ if writable, else the user's cache directory); without a writable one, compiled per process.
+
+    ``error_model="numpy"``: a float division by zero gives inf or NaN instead of raising, which leaves
+    LLVM free to vectorise a loop that divides (the gates' sigmoid and tanh: their divisors are >= 1)."""
     try:
-        return numba.njit(cache=True, nogil=True, fastmath=False)(fn)
+        return numba.njit(cache=True, nogil=True, fastmath=False, error_model=error_model)(fn)
     except RuntimeError as err:  # "cannot cache function ...: no locator available" (no writable directory)
         log.warning("numba cannot cache %s (%s); it compiles at each process start", fn.__name__, err)
-        return numba.njit(cache=False, nogil=True, fastmath=False)(fn)
+        return numba.njit(cache=False, nogil=True, fastmath=False, error_model=error_model)(fn)
 
 
 # Without numba (or with MODNN_NO_NUMBA=1) _gru_step and the kernels stay plain Python and are not served:
 # NumpyGRU runs numpy_call and plan is plan_generic.
 if numba is not None:  # a compiled kernel's callees must be compiled functions when it compiles
+    _exp = numba.njit(cache=True, nogil=True, fastmath=False, inline="always")(_exp)
     _add_product = _jit(_add_product)
-    _gru_step = _jit(_gru_step)
+    _gru_step = _jit(_gru_step, error_model="numpy")
 _gru_kernel = _jit(_gru_steps) if numba is not None else None
 _kernel_lock = threading.Lock()
 _kernel_state: dict[str, Any] = {}  # "ok" (bool), "seconds" (first call: compile or cache load), "error"
@@ -513,8 +571,8 @@ class FastModNN:
 
 
 def _tanh_e(y):
-    """tanh(y) = sign(y) (1 - e) / (1 + e), e = exp(-2 |y|): one libm exp, never overflows (as _gru_steps)."""
-    e = math.exp(-2.0 * abs(y))
+    """tanh(y) = sign(y) (1 - e) / (1 + e), e = exp(-2 |y|): one exp, never overflows (as _gru_steps)."""
+    e = _exp(-2.0 * abs(y))
     return math.copysign((1.0 - e) / (1.0 + e), y)
 
 
@@ -727,8 +785,8 @@ def _plan_steps(zone, hvac, tout_h, solar_h, occ_h, tout_f, solar_f, occ_f, uppe
 
 
 if numba is not None:  # the kernel's helpers must be compiled functions when it compiles (calls, not globals)
-    _tanh_e, _softplus_s, _dense, _halves_gru_run = (
-        _jit(f) for f in (_tanh_e, _softplus_s, _dense, _halves_gru_run))
+    _tanh_e = _jit(_tanh_e, error_model="numpy")
+    _softplus_s, _dense, _halves_gru_run = (_jit(f) for f in (_softplus_s, _dense, _halves_gru_run))
 _plan_kernel = _jit(_plan_steps) if numba is not None else None
 
 

@@ -165,6 +165,35 @@ def test_numba_kernel_is_the_numpy_loop(batch, steps, with_h0) -> None:
     np.testing.assert_allclose(g(x_odd, h0)[0], g.numpy_call(x_odd.astype(np.float64), h0)[0], rtol=0, atol=1e-12)
 
 
+def test_the_kernels_exp_is_libms_within_a_few_ulp() -> None:
+    """The compiled kernels' exp (arithmetic LLVM vectorises) against math.exp, over the clamp's range and
+    past it, with NaN kept."""
+    import math
+
+    import numba
+
+    from service.ml import serving
+
+    if not _numba_on():
+        pytest.skip("numba switched off (MODNN_NO_NUMBA) or not importable")
+
+    @numba.njit(error_model="numpy")
+    def each(x, out):
+        for j in range(x.shape[0]):
+            out[j] = serving._exp(x[j])
+
+    x = np.concatenate([np.linspace(-708.0, 708.0, 200_001), np.random.default_rng(0).normal(0.0, 3.0, 10_000),
+                        [0.0, -0.0, 1e-300, -1e-300, math.log(2.0) / 2, -math.log(2.0) / 2]])
+    got = np.empty_like(x)
+    each(x, got)
+    want = np.array([math.exp(v) for v in x])
+    assert np.max(np.abs(got - want) / want) < 4 * np.finfo(float).eps
+    edge = np.array([709.0, 1e4, np.inf, -709.0, -1e4, -np.inf, np.nan, 708.0, -708.0])
+    out = np.empty_like(edge)
+    each(edge, out)
+    assert (out[:3] == out[7]).all() and (out[3:6] == out[8]).all() and np.isnan(out[6])  # clamped to +-708
+
+
 def test_numba_kernel_propagates_non_finite_values() -> None:
     from service.ml.serving import NumpyGRU
 
