@@ -20,6 +20,7 @@ from __future__ import annotations
 import concurrent.futures
 import datetime as dt
 import gc
+import itertools
 import logging
 import math
 import threading
@@ -31,7 +32,7 @@ from typing import Any, NamedTuple
 from zoneinfo import ZoneInfo
 
 import numpy as np
-from sqlalchemy import bindparam, case, cast, func, literal_column, select, union_all
+from sqlalchemy import Row, bindparam, case, cast, func, literal_column, select, union_all
 from sqlalchemy.dialects.postgresql import insert as postgresql_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
@@ -142,7 +143,9 @@ def read_recent(
         {"building_id": building_id, "since": at - HISTORY_READ, "at": at, "start": at + STEP,
          "end": at + STEP * (FORECAST_STEPS_READ + 1), "token_hash": token_hash},
     )
-    both = np.array(rows, dtype=np.float64).reshape(len(rows), _COLUMNS)
+    # fromiter over the flattened tuples: a third less than np.array on the list of tuples
+    both = np.fromiter(itertools.chain.from_iterable(rows), np.float64, count=len(rows) * _COLUMNS).reshape(
+        len(rows), _COLUMNS)
     both = both[np.lexsort((both[:, _TS], both[:, _KIND]))]
     n_readings, n_points, n_champion = (int(i) for i in np.searchsorted(both[:, _KIND], (1.0, 2.0, 3.0)))
     champion = None if n_champion == n_points else (int(both[n_points, _TS]), int(both[n_points, _ZONE]))
@@ -586,7 +589,7 @@ def _fallback(
     *, building: Building, at: dt.datetime, latest: LatestReading | None, setpoint_c: float, reason: str
 ) -> DecisionResult:
     """Apply the baseline on-off rule to the latest reading (hold the state inside the band)."""
-    hvac = buildings_domain.hvac_of(building)
+    hvac = _settings_of(building).hvac
     if latest is None:
         # Nothing measured: cooling at full flow is the safe side for comfort in a cooling season,
         # but with no temperature at all we cannot know; hold the minimum and say so.
@@ -613,8 +616,34 @@ def _fallback(
     )
 
 
+class _BuildingSettings(NamedTuple):
+    comfort: buildings_domain.ComfortBand
+    hvac: buildings_domain.HvacLimits
+    peak: buildings_domain.PeakWindow
+
+
+_SETTINGS: dict[int, tuple[Any, _BuildingSettings]] = {}
+_SETTINGS_MAX = 4096
+
+
+def _settings_of(building: Any) -> _BuildingSettings:
+    """The building's comfort band, HVAC limits and peak window; for a plain row (immutable: what the
+    decisions get, the gateway's cached one among them) built once per row, not per use."""
+    hit = _SETTINGS.get(id(building))
+    if hit is not None and hit[0] is building:
+        return hit[1]
+    value = _BuildingSettings(buildings_domain.comfort_of(building), buildings_domain.hvac_of(building),
+                              buildings_domain.peak_of(building))
+    # An ORM object may change, a row may not; the entry keeps the row alive, so its id stays its own.
+    if isinstance(building, Row):
+        if len(_SETTINGS) >= _SETTINGS_MAX:
+            _SETTINGS.clear()
+        _SETTINGS[id(building)] = (building, value)
+    return value
+
+
 def _active_setpoint(building: Building, latest: LatestReading | None) -> float:
-    comfort = buildings_domain.comfort_of(building)
+    comfort = _settings_of(building).comfort
     occupied = latest is None or latest.occupancy > 0.0  # unknown: assume someone is home
     return comfort.occupied_upper_c if occupied else comfort.unoccupied_upper_c
 
@@ -689,14 +718,15 @@ def _horizon_inputs(
 
     # Occupancy: a learned typical day over the lookback, conservative about arrivals.
     prob = occupancy_prob
-    peak = buildings_domain.peak_of(building)
+    settings = _settings_of(building)
+    peak = settings.peak
     ends_s = at_s + step_s * np.arange(1, horizon_steps + 1, dtype=np.int64)
     horizon_slots, in_peak = fc.horizon_calendar(ends_s, tz, peak_start=peak.start, peak_end=peak.end,
                                                  peak_price=1.0, offpeak_price=0.0)
     in_peak = in_peak > 0.5
     price = np.where(in_peak, control.peak_price, 1.0)
     mask = fc.occupied_mask(prob, horizon_slots)
-    comfort = buildings_domain.comfort_of(building)
+    comfort = settings.comfort
     upper = fc.comfort_upper_c(mask, occupied_upper_c=comfort.occupied_upper_c, unoccupied_upper_c=comfort.unoccupied_upper_c)
     occupancy = prob[horizon_slots]
     occupancy = np.where(np.isnan(occupancy), 1.0, occupancy)  # expected occupancy, for the internal gains
@@ -712,7 +742,7 @@ def _horizon_inputs(
         peak=in_peak,
         control=control,
         comfort=comfort,
-        hvac=buildings_domain.hvac_of(building),
+        hvac=settings.hvac,
     )
 
 
@@ -801,7 +831,7 @@ def decide(
         logger.exception("inference failed for building %s", building.id)
         return fallback(f"{FallbackReason.INFERENCE_ERROR}: {type(exc).__name__}: {exc}")
 
-    hvac = buildings_domain.hvac_of(building)
+    hvac = inputs.hvac
     power_w = np.asarray(power_w, dtype=float)
     temp_c = np.asarray(temp_c, dtype=float)
     k = controller.horizon_steps
@@ -824,10 +854,8 @@ def decide(
         airflow_max_m3s=hvac.airflow_max_m3s,
         heat_capacity_j_m3k=controller.air_heat_capacity_j_m3k,
     )
-    plan = [
-        PlanStep(timestamp=end, supply_airflow_m3s=q, hvac_power_w=p, predicted_zone_temp_c=t)
-        for end, q, p, t in zip(ends, airflow.tolist(), power_w.tolist(), temp_c.tolist(), strict=True)
-    ]
+    # map over the columns: positional construction, no loop in Python (96 keyword constructions: ~0.1 ms)
+    plan = list(map(PlanStep, ends, airflow.tolist(), power_w.tolist(), temp_c.tolist()))
     first = plan[0]
     return DecisionResult(
         building_id=building.id,

@@ -11,6 +11,7 @@ from __future__ import annotations
 import concurrent.futures
 import math
 import threading
+from datetime import time as dt_time
 from datetime import timedelta
 
 import anyio.to_thread
@@ -263,11 +264,14 @@ def test_the_views_of_served_decisions_see_one_served_just_before(client, make_b
 
 
 class _Building:
-    """What _fallback reads of a building."""
+    """What _fallback reads of a building: its id and settings (the testbed's)."""
 
     def __init__(self, building_id: str) -> None:
         self.id = building_id
         self.hvac_supply_air_temp_c, self.hvac_airflow_min_m3s, self.hvac_airflow_max_m3s = 13.0, 0.0, 0.16
+        self.comfort_occupied_lower_c, self.comfort_occupied_upper_c = 18.0, 24.0
+        self.comfort_unoccupied_lower_c, self.comfort_unoccupied_upper_c = 18.0, 32.0
+        self.peak_start, self.peak_end = dt_time(15, 0), dt_time(18, 0)
 
 
 def test_a_failed_record_loses_only_the_record(client, make_building, app, monkeypatch, caplog) -> None:

@@ -135,3 +135,22 @@ def test_offsets_and_frames_equal_one_conversion_per_row(tz, start, hours) -> No
     frame = frame_for_building(rows, zone)
     np.testing.assert_array_equal(frame.utc_offset_min, np.array(want) // 60)
     np.testing.assert_array_equal(frame.timestamps_utc.astype(np.int64), secs)
+
+
+def test_a_building_rows_settings_are_built_once_and_an_orm_objects_each_time(session, make_building) -> None:
+    """The decision's settings of a building (comfort band, HVAC limits, peak window): a plain row (what
+    decisions get; immutable) is read once, an ORM object (which may change) every time."""
+    from sqlalchemy import select
+
+    from service.domain import decisions
+    from service.storage.models import Building
+
+    b = make_building()
+    row = session.execute(select(*Building.__table__.columns).where(Building.id == b.id)).first()
+    first = decisions._settings_of(row)
+    assert decisions._settings_of(row) is first
+    orm = session.get(Building, b.id)
+    assert first.comfort.occupied_upper_c == orm.comfort_occupied_upper_c and first.peak.start == orm.peak_start
+    before = decisions._settings_of(orm)
+    orm.comfort_occupied_upper_c = before.comfort.occupied_upper_c + 1.0
+    assert decisions._settings_of(orm).comfort.occupied_upper_c == before.comfort.occupied_upper_c + 1.0
