@@ -29,7 +29,7 @@ def slot_of_interval_end(ts: dt.datetime, tz: ZoneInfo) -> int:
 def horizon_timestamps(at: dt.datetime, steps: int) -> list[dt.datetime]:
     """Return the interval-end timestamps of the ``steps`` intervals that follow ``at``."""
     offsets = _OFFSETS if steps <= len(_OFFSETS) else [STEP * (k + 1) for k in range(steps)]
-    return [at + o for o in offsets[:steps]]
+    return list(map(at.__add__, offsets[:steps]))
 
 
 _OFFSETS = [STEP * (k + 1) for k in range(4 * SLOTS_PER_DAY)]  # the offsets of the steps of up to 4 days
