@@ -13,7 +13,7 @@ from collections.abc import Callable
 
 import pytest
 from sqlalchemy import Engine, select, update
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, sessionmaker
 
 from service.config import Settings
 from service.domain import registry, training
@@ -163,18 +163,26 @@ def test_shutdown_gives_the_run_back_to_the_queue(session: Session, engine: Engi
     assert run.progress == {"stage": "queued", "note": "worker shut down; re-queued"}
 
 
-def test_a_lost_lease_kills_the_child_and_records_nothing(session: Session, engine: Engine,
-                                                          tiny_settings: Callable[..., Settings]) -> None:
-    b = new_building(session)
-    run_id = queue(session, b.id)
+def _supervise_in_thread(session: Session, engine: Engine, settings: Settings, code: str
+                         ) -> tuple[str, sessionmaker[Session], threading.Thread, list[str]]:
+    """A queued run claimed by a worker whose child is ``code``, supervised in a thread (renewing its lease
+    every ``settings.lease_s`` / 3); returns the run's id, a sessionmaker, the thread and its outcome."""
+    run_id = queue(session, new_building(session).id)
     sm = make_sessionmaker(engine)
-    worker = TrainingWorker(tiny_settings(lease_s=0.6), sm, command=child("import time; time.sleep(120)"))
+    worker = TrainingWorker(settings, sm, command=child(code))
     with sm() as s:
         claimed = training.claim_next(s, owner=worker.owner, lease_s=60)
         assert claimed is not None
     result: list[str] = []
     thread = threading.Thread(target=lambda: result.append(worker.supervise(claimed)))
     thread.start()
+    return run_id, sm, thread, result
+
+
+def test_a_lost_lease_kills_the_child_and_records_nothing(session: Session, engine: Engine,
+                                                          tiny_settings: Callable[..., Settings]) -> None:
+    run_id, sm, thread, result = _supervise_in_thread(session, engine, tiny_settings(lease_s=0.6),
+                                                      "import time; time.sleep(120)")
     time.sleep(0.5)
     with sm() as s:  # another worker took the run over (as after an expiry)
         s.execute(update(TrainingRun).where(TrainingRun.id == run_id).values(lease_owner="someone-else"))
@@ -189,16 +197,8 @@ def test_a_child_that_recorded_its_outcome_is_let_exit_not_killed(session: Sessi
                                                                    tiny_settings: Callable[..., Settings]) -> None:
     # Storing the outcome ends the lease, and the child takes a moment to exit after it (torch's
     # teardown): a renewal in that moment finds no lease, which is the run being over, not lost.
-    b = new_building(session)
-    run_id = queue(session, b.id)
-    sm = make_sessionmaker(engine)
-    worker = TrainingWorker(tiny_settings(lease_s=0.6), sm, command=child("import time; time.sleep(1.5)"))
-    with sm() as s:
-        claimed = training.claim_next(s, owner=worker.owner, lease_s=60)
-        assert claimed is not None
-    result: list[str] = []
-    thread = threading.Thread(target=lambda: result.append(worker.supervise(claimed)))
-    thread.start()
+    run_id, sm, thread, result = _supervise_in_thread(session, engine, tiny_settings(lease_s=0.6),
+                                                      "import time; time.sleep(1.5)")
     time.sleep(0.3)
     with sm() as s:  # what the child's training.finish stores
         run = s.get(TrainingRun, run_id)
