@@ -244,10 +244,15 @@ class TrainingWorker:
                     return "lease_lost"
 
     def _recorded(self, run_id: str) -> bool:
-        """Whether the run is over: its child stored the outcome, which also ends the lease."""
-        with self.sm() as session:
-            run = session.get(TrainingRun, run_id)
-            return run is not None and run.status not in ACTIVE_RUN_STATUSES
+        """Whether the run is over: its child stored the outcome, which also ends the lease (False if the
+        database cannot tell: the child is then killed as for a lost lease)."""
+        try:
+            with self.sm() as session:
+                run = session.get(TrainingRun, run_id)
+                return run is not None and run.status not in ACTIVE_RUN_STATUSES
+        except Exception:
+            logger.warning("training run %s: its status could not be read", run_id, exc_info=True)
+            return False
 
     def _after_exit(self, run_id: str, returncode: int, stderr_tail: str) -> str:
         with self.sm() as session:

@@ -13,6 +13,7 @@ from collections.abc import Callable
 
 import pytest
 from sqlalchemy import Engine, select, update
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.config import Settings
@@ -208,6 +209,34 @@ def test_a_child_that_recorded_its_outcome_is_let_exit_not_killed(session: Sessi
     thread.join(15)
     assert result == ["succeeded"]
     assert finished(engine, run_id).status == "succeeded"
+
+
+def test_a_lost_lease_whose_run_cannot_be_read_still_kills_the_child(session: Session, engine: Engine, monkeypatch,
+                                                                     tiny_settings: Callable[..., Settings]) -> None:
+    # The renewal finds no lease, then the database fails the read of whether the child recorded its
+    # outcome: the child is killed, as for any lost lease (never left running unsupervised).
+    real_sm = make_sessionmaker(engine)
+    down = threading.Event()
+
+    def sm() -> Session:
+        if down.is_set():
+            raise OperationalError("SELECT", {}, Exception("database is gone"))
+        return real_sm()
+
+    def renew_lease(*_a: object, **_k: object) -> bool:
+        down.set()
+        return False
+
+    run_id = queue(session, new_building(session).id)
+    worker = TrainingWorker(tiny_settings(lease_s=0.6), sm, command=child("import time; time.sleep(120)"))  # type: ignore[arg-type]
+    with real_sm() as s:
+        claimed = training.claim_next(s, owner=worker.owner, lease_s=60)
+        assert claimed is not None
+    monkeypatch.setattr(training, "renew_lease", renew_lease)
+    t0 = time.monotonic()
+    assert worker.supervise(claimed) == "lease_lost"
+    assert time.monotonic() - t0 < 15
+    assert finished(engine, run_id).status == "running"  # nothing recorded by this worker
 
 
 def test_a_prestarted_child_executes_the_next_run_and_is_replaced(session: Session, engine: Engine, rc_records,
