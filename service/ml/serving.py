@@ -288,23 +288,25 @@ def _gru_steps(x, h0, w_ih_t, b_ih, w_hh_t):
     return out, h_last
 
 
-def _jit(fn, error_model: str = "python"):
+def _jit(fn, error_model: str = "python", inline: str = "never"):
     """``fn`` compiled without the GIL, cached on disk (numba's cache: NUMBA_CACHE_DIR, else the package's
     __pycache__ if writable, else the user's cache directory); without a writable one, compiled per process.
 
     ``error_model="numpy"``: a float division by zero gives inf or NaN instead of raising, which leaves
-    LLVM free to vectorise a loop that divides (the gates' sigmoid and tanh: their divisors are >= 1)."""
+    LLVM free to vectorise a loop that divides (the gates' sigmoid and tanh: their divisors are >= 1).
+    ``inline="always"``: compiled into each caller (the exp, inside the loops LLVM vectorises)."""
+    options = {"nogil": True, "fastmath": False, "error_model": error_model, "inline": inline}
     try:
-        return numba.njit(cache=True, nogil=True, fastmath=False, error_model=error_model)(fn)
+        return numba.njit(cache=True, **options)(fn)
     except RuntimeError as err:  # "cannot cache function ...: no locator available" (no writable directory)
         log.warning("numba cannot cache %s (%s); it compiles at each process start", fn.__name__, err)
-        return numba.njit(cache=False, nogil=True, fastmath=False, error_model=error_model)(fn)
+        return numba.njit(cache=False, **options)(fn)
 
 
 # Without numba (or with MODNN_NO_NUMBA=1) _gru_step and the kernels stay plain Python and are not served:
 # NumpyGRU runs numpy_call and plan is plan_generic.
 if numba is not None:  # a compiled kernel's callees must be compiled functions when it compiles
-    _exp = numba.njit(cache=True, nogil=True, fastmath=False, inline="always")(_exp)
+    _exp = _jit(_exp, inline="always")
     _add_product = _jit(_add_product)
     _gru_step = _jit(_gru_step, error_model="numpy")
 _gru_kernel = _jit(_gru_steps) if numba is not None else None
