@@ -10,7 +10,9 @@ building with a trained champion, a fortnight of hourly forecasts, control mode 
 ``decision_bench`` set-up, built once by this checkout), and one lean client (http.client, keep-alive)
 asks each in turn for the same decision, A B B A A B ...: the two see the same moments of the
 machine, and only one computes at a time. ``--old`` and ``--new`` the same checkout (an A/A run)
-shows the method's own spread (a p50 ratio of 0.99 here).
+shows the method's own spread (a p50 ratio of 0.99 here). Both checkouts must share the database
+schema (the same migrations): the database is built once, by this checkout, and each server starts on
+a copy of it.
 
 Reported: p10 / p50 / p90 / p99 ms per checkout, the p50 ratio new / old, and the decisions' sources
 (all ``policy`` when both served the champion's plan).
