@@ -158,9 +158,9 @@ class SqliteCheckpointer:
                                                  timeout=SQLITE_BUSY_TIMEOUT_MS / 1000)
                 connection.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
                 self.checkpoints += 1
-            except sqlite3.Error:
-                logger.warning("SQLite WAL checkpoint of %s failed; retrying in %.0f s", self._path,
-                               self._period_s, exc_info=True)
+            except sqlite3.Error as exc:  # the database's state, not a fault of this code: no traceback
+                logger.warning("SQLite WAL checkpoint of %s failed (%s); retrying in %g s", self._path, exc,
+                               self._period_s)
                 if connection is not None:
                     connection.close()
                     connection = None

@@ -73,6 +73,7 @@ def test_a_missing_database_file_is_not_created_and_the_thread_keeps_going(tmp_p
         checkpointer.start()
         assert _wait(lambda: caplog.text.count("checkpoint") >= 2)
     checkpointer.stop()
+    assert "unable to open database file" in caplog.text and "Traceback" not in caplog.text
     assert not path.exists()
     assert checkpointer._thread is not None and not checkpointer._thread.is_alive()
 
