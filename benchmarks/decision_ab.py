@@ -36,6 +36,7 @@ import httpx
 from benchmarks.decision_bench import (
     ADMIN,
     SERVER_ENV,
+    _pct,
     _post_forecasts,
     _setup,
     _testbed_readings,
@@ -63,12 +64,9 @@ def _trained_database(tmp: Path) -> tuple[Path, str, dict[str, str], str]:
 
 
 def _pcts(xs: list[float]) -> dict[str, float]:
-    d = sorted(xs)
-
-    def q(p: float) -> float:
-        return round(d[min(len(d) - 1, int(p * len(d)))], 3)
-
-    return {"p10_ms": q(0.10), "p50_ms": round(statistics.median(d), 3), "p90_ms": q(0.90), "p99_ms": q(0.99)}
+    """p10 / p50 / p90 / p99 as decision_bench reports them (its ``_pct``; the median for p50)."""
+    return {"p10_ms": round(_pct(xs, 0.10), 3), "p50_ms": round(statistics.median(xs), 3),
+            "p90_ms": round(_pct(xs, 0.90), 3), "p99_ms": round(_pct(xs, 0.99), 3)}
 
 
 def bench(old: Path, new: Path, *, requests: int, warm_up: int = 400) -> dict:

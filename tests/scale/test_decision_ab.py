@@ -19,4 +19,5 @@ def test_it_refuses_a_directory_that_is_not_a_checkout(tmp_path: Path, capsys: p
 
 def test_percentiles_are_of_the_sorted_latencies() -> None:
     xs = [float(x) for x in range(100, 0, -1)]  # 100 ... 1, unsorted
-    assert decision_ab._pcts(xs) == {"p10_ms": 11.0, "p50_ms": 50.5, "p90_ms": 91.0, "p99_ms": 100.0}
+    # decision_bench's percentile (nearest rank of q * (n - 1)), so the two benchmarks' figures compare
+    assert decision_ab._pcts(xs) == {"p10_ms": 11.0, "p50_ms": 50.5, "p90_ms": 90.0, "p99_ms": 99.0}
